@@ -1,0 +1,23 @@
+"""The ``mfns`` command line: thin; each subcommand parses its arguments and calls one room."""
+
+from __future__ import annotations
+
+import typer
+
+from cli import dataset_commands, sim_commands
+
+app = typer.Typer(no_args_is_help=True, add_completion=False,
+                  help="MFNS calibration station (CPC method, Sensors 2017, 17, 655).")
+
+
+@app.callback()
+def _main() -> None:
+    """MFNS calibration station (CPC method, Sensors 2017, 17, 655)."""
+
+
+dataset_commands.register(app)
+sim_commands.register(app)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,256 @@
+"""The simulated station's ground truth: body, cameras, turntable, fixed board, beacons, laser.
+
+A scenario is a data file in ``simulators/scenarios/`` (``paper``, ``paper-misaligned``) or is
+drawn by :func:`random_scenario`. Frames and symbols as ../shared/design/CONVENTIONS.md:
+C_k^b and r_bk^b per camera, C_t^w and r_wt^w of the turntable, the mount height h.
+Degrees and millimetres throughout.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from solver.camera import PinholeCamera
+from solver.dataset import (
+    CameraResult, CameraSpec, CheckerboardSpec, Gauge, Intrinsics, ResultDocument, TurntableResult, TurntableSpec,
+)
+from solver.frames import (
+    C_b_t, Kinematics, Mat3, Vec3, body_origin_in_world, camera_pose_in_world, euler213_to_matrix, matrix_to_euler213,
+)
+from solver.planning import MountedCamera, StationGeometry
+
+Triple = tuple[float, float, float]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CameraTruth(_Strict):
+    id: str
+    width: int = 1280
+    height: int = 1024
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    skew: float = 0.0
+    dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    euler_213_deg: Triple
+    """C_k^b as Euler 2-1-3."""
+    r_bk_b_mm: Triple
+
+    @property
+    def C_k_b(self) -> Mat3:
+        return euler213_to_matrix(self.euler_213_deg)
+
+    @property
+    def r_bk_b(self) -> Vec3:
+        return np.asarray(self.r_bk_b_mm, dtype=float)
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy, skew=self.skew, dist=self.dist)
+
+    @property
+    def pinhole(self) -> PinholeCamera:
+        return PinholeCamera.from_intrinsics(self.intrinsics, self.width, self.height)
+
+
+class TurntableTruth(_Strict):
+    euler_213_deg: Triple
+    """C_t^w as Euler 2-1-3 (alpha, beta, gamma)."""
+    r_wt_w_mm: Triple
+    """Turntable origin in the board frame, after any board shift."""
+    mount_height_mm: float
+    accuracy_arcsec: float = 8.0
+    kinematics: Kinematics = Kinematics.OUTER_AUX_X
+    main_limits_deg: tuple[float, float] = (-360.0, 360.0)
+    aux_limits_deg: tuple[float, float] = (-95.0, 95.0)
+    max_speed_deg_s: float = 20.0
+    accel_deg_s2: float = 10.0
+    settle_s: float = 0.3
+
+    @property
+    def C_t_w(self) -> Mat3:
+        return euler213_to_matrix(self.euler_213_deg)
+
+    @property
+    def r_wt_w(self) -> Vec3:
+        return np.asarray(self.r_wt_w_mm, dtype=float)
+
+
+class BoardTruth(_Strict):
+    type: Literal["checkerboard"] = "checkerboard"
+    inner_corners: tuple[int, int] = (11, 8)
+    square_mm: float = 15.0
+    origin_square: Literal["black", "white"] = "black"
+    border_squares: float = 1.0
+    """White margin around the outer squares, in squares."""
+
+    @property
+    def spec(self) -> CheckerboardSpec:
+        return CheckerboardSpec(inner_corners=self.inner_corners, square_mm=self.square_mm,
+                                origin_square=self.origin_square)
+
+    def outline_w(self) -> np.ndarray:
+        """The four outer corners of the squares (not the white margin), (4, 3) mm in the board frame."""
+        s = self.square_mm
+        cols, rows = self.inner_corners
+        x0, x1, y0, y1 = -s, cols * s, -s, rows * s
+        return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=float)
+
+
+class LaserTruth(_Strict):
+    """A point laser on the turntable platform (paper Appendix A.3), in body coordinates."""
+
+    origin_b_mm: Triple = (0.0, -40.0, 20.0)
+    direction_b: Triple = (0.0, 0.0, 1.0)
+    """Beam direction (m, n, 1) in the body frame; m = 0 gives a trace parallel to Y_t."""
+
+
+class Beacon(_Strict):
+    id: int
+    position_mm: Triple
+    """In the navigation world frame (turntable-centred, SCENARIO.md)."""
+
+
+class CaptureSettings(_Strict):
+    turntable_frames: int = 11
+    free_frames: int = 10
+    margin_px: float = 40.0
+    free_distance_mm: tuple[float, float] = (300.0, 600.0)
+    free_tilt_deg: float = 35.0
+
+
+class RenderSettings(_Strict):
+    black_dn: float = 30.0
+    white_dn: float = 210.0
+    background_dn: float = 90.0
+    read_noise_dn: float = 1.0
+    blur_sigma_px: float = 0.6
+    bit_depth: Literal[8, 16] = 8
+
+
+class Scenario(_Strict):
+    name: str
+    note: str = ""
+    cameras: Annotated[list[CameraTruth], Field(min_length=1)]
+    turntable: TurntableTruth
+    board: BoardTruth = Field(default_factory=BoardTruth)
+    laser: LaserTruth = Field(default_factory=LaserTruth)
+    beacons: list[Beacon] = Field(default_factory=list)
+    beacon_sigma_mm: float = 0.0
+    corner_noise_px: float = 0.1
+    capture: CaptureSettings = Field(default_factory=CaptureSettings)
+    render: RenderSettings = Field(default_factory=RenderSettings)
+
+    def camera(self, camera_id: str) -> CameraTruth:
+        return next(c for c in self.cameras if c.id == camera_id)
+
+    @property
+    def camera_ids(self) -> list[str]:
+        return [c.id for c in self.cameras]
+
+    def geometry(self) -> StationGeometry:
+        """The station as the capture planner sees it (here: the truth)."""
+        tt = self.turntable
+        return StationGeometry(
+            cameras={c.id: MountedCamera(c.pinhole, c.C_k_b, c.r_bk_b) for c in self.cameras},
+            C_t_w=tt.C_t_w, r_wt_w=tt.r_wt_w, mount_height_mm=tt.mount_height_mm,
+            board_outline_w=self.board.outline_w(), kinematics=tt.kinematics,
+            main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg,
+        )
+
+    def camera_pose(self, camera_id: str, main_deg: float, aux_deg: float) -> tuple[Mat3, Vec3]:
+        """True (C_k^w, r_wk^w) at true turntable angles."""
+        tt, cam = self.turntable, self.camera(camera_id)
+        return camera_pose_in_world(tt.C_t_w, tt.r_wt_w, C_b_t(main_deg, aux_deg, tt.kinematics),
+                                    tt.mount_height_mm, cam.C_k_b, cam.r_bk_b)
+
+    def truth_result(self) -> ResultDocument:
+        """The scenario's truth as a DATASET.md result document (method ``truth``)."""
+        tt = self.turntable
+        cameras = {
+            c.id: CameraResult(
+                intrinsics=c.intrinsics,
+                rotation_cam_to_body=tuple(map(tuple, c.C_k_b.tolist())),
+                euler_213_deg=c.euler_213_deg,
+                position_in_body_mm=c.r_bk_b_mm,
+            )
+            for c in self.cameras
+        }
+        return ResultDocument(
+            method="truth",
+            cameras=cameras,
+            turntable=TurntableResult(
+                rotation_tt_to_world=tuple(map(tuple, tt.C_t_w.tolist())),
+                euler_213_deg=tt.euler_213_deg,
+                origin_in_world_mm=tt.r_wt_w_mm,
+            ),
+            body_origin_in_world_mm=tuple(body_origin_in_world(tt.C_t_w, tt.r_wt_w, tt.mount_height_mm).tolist()),
+            gauge=Gauge(mount_height_mm=tt.mount_height_mm),
+        )
+
+    def camera_specs(self) -> list[CameraSpec]:
+        return [CameraSpec(id=c.id, width=c.width, height=c.height) for c in self.cameras]
+
+    def turntable_spec(self) -> TurntableSpec:
+        return TurntableSpec(kinematics=self.turntable.kinematics, accuracy_arcsec=self.turntable.accuracy_arcsec)
+
+
+# --- loading --------------------------------------------------------------------------
+
+SCENARIO_FILES = ("paper", "paper-misaligned")
+
+
+def load_scenario(name: str, seed: int = 0) -> Scenario:
+    """A scenario by name: a data file in simulators/scenarios/, or ``random`` (drawn from ``seed``)."""
+    if name == "random":
+        return random_scenario(seed)
+    if name not in SCENARIO_FILES:
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIO_FILES + ('random',))}")
+    text = resources.files("simulators").joinpath("scenarios", f"{name}.toml").read_text(encoding="utf-8")
+    return Scenario.model_validate(tomllib.loads(text))
+
+
+def random_scenario(seed: int) -> Scenario:
+    """A plausible station drawn from ``seed``: the paper's layout with every number perturbed.
+
+    Intrinsics within a few per cent, installation angles within ±2° of the nominal axes,
+    camera positions within ±15 mm, C_t^w within ±0.5° (an aligned table), board offset
+    within ±20 mm, mount height 80..140 mm.
+    """
+    rng = np.random.default_rng(seed)
+    base = load_scenario("paper")
+    cams = []
+    for c in base.cameras:
+        f = c.fx * rng.uniform(0.95, 1.05)
+        cams.append(c.model_copy(update={
+            "fx": f, "fy": f * rng.uniform(0.998, 1.002),
+            "cx": c.width / 2 + rng.uniform(-20, 20), "cy": c.height / 2 + rng.uniform(-20, 20),
+            "dist": (float(rng.uniform(-0.2, -0.05)), float(rng.uniform(0.0, 0.2)),
+                     float(rng.normal(0, 5e-4)), float(rng.normal(0, 5e-4)), 0.0),
+            "euler_213_deg": tuple(float(x) for x in np.asarray(c.euler_213_deg) + rng.uniform(-2, 2, 3)),
+            "r_bk_b_mm": tuple(float(x) for x in np.asarray(c.r_bk_b_mm) + rng.uniform(-15, 15, 3)),
+        }))
+    tt = base.turntable
+    turntable = tt.model_copy(update={
+        "euler_213_deg": tuple(float(x) for x in rng.uniform(-0.5, 0.5, 3)),
+        "r_wt_w_mm": tuple(float(x) for x in np.asarray(tt.r_wt_w_mm) + np.r_[rng.uniform(-20, 20, 2), rng.uniform(-30, 30)]),
+        "mount_height_mm": float(rng.uniform(80, 140)),
+    })
+    return base.model_copy(update={
+        "name": f"random-{seed}", "note": f"drawn by random_scenario({seed}) around the paper station",
+        "cameras": cams, "turntable": turntable,
+    })
+
+
+def nominal_euler(C: Mat3, nominal: Triple) -> Triple:
+    """Euler 2-1-3 of C on the branch nearest a nominal installation."""
+    return tuple(float(x) for x in matrix_to_euler213(C, nominal))

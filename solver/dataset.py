@@ -1,0 +1,427 @@
+"""The capture folder and the result document of ../shared/design/DATASET.md, as pydantic models.
+
+A capture folder is ``manifest.json`` plus ``images/<camera-id>/<frame-id>.png``. This module
+reads and validates one (every error names the file and the field), loads its images, and
+writes one atomically with the sha256 of every image. Lengths in mm, angles in degrees.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path, PurePosixPath
+from typing import Annotated, Any, Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from solver.frames import Kinematics
+
+DATASET_FORMAT = "mfns-dataset/1"
+RESULT_FORMAT = "mfns-result/1"
+
+
+class DatasetError(ValueError):
+    """A capture folder or result document that cannot be used; the message names file and field."""
+
+
+class _Model(BaseModel):
+    # A reader ignores keys it does not know, and a writer may add keys: keep them.
+    model_config = ConfigDict(extra="allow")
+
+
+# --- manifest -------------------------------------------------------------------------
+
+class CheckerboardSpec(_Model):
+    """Checkerboard: inner corner (i, j) at (i·s, j·s, 0); the square diagonal to (0, 0) has ``origin_square``."""
+
+    type: Literal["checkerboard"] = "checkerboard"
+    inner_corners: tuple[Annotated[int, Field(ge=2)], Annotated[int, Field(ge=2)]]
+    square_mm: Annotated[float, Field(gt=0)]
+    origin_square: Literal["black", "white"] = "black"
+
+    @property
+    def columns(self) -> int:
+        return self.inner_corners[0]
+
+    @property
+    def rows(self) -> int:
+        return self.inner_corners[1]
+
+    def object_points(self) -> np.ndarray:
+        """Inner corners in the physical board frame, (N, 3) mm, row-major: index j·columns + i."""
+        i, j = np.meshgrid(np.arange(self.columns), np.arange(self.rows))
+        pts = np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], axis=1)
+        return pts * self.square_mm
+
+
+class CharucoSpec(_Model):
+    """ChArUco board; the board frame is OpenCV's for that board."""
+
+    type: Literal["charuco"]
+    squares: tuple[Annotated[int, Field(ge=3)], Annotated[int, Field(ge=3)]]
+    square_mm: Annotated[float, Field(gt=0)]
+    marker_mm: Annotated[float, Field(gt=0)]
+    dictionary: str = "DICT_5X5_100"
+
+    @model_validator(mode="after")
+    def _marker_fits(self) -> "CharucoSpec":
+        if self.marker_mm >= self.square_mm:
+            raise ValueError("marker_mm must be smaller than square_mm")
+        if not hasattr(cv2.aruco, self.dictionary):
+            raise ValueError(f"unknown ArUco dictionary {self.dictionary!r}")
+        return self
+
+    @property
+    def inner_corners(self) -> tuple[int, int]:
+        return self.squares[0] - 1, self.squares[1] - 1
+
+    def object_points(self) -> np.ndarray:
+        """ChArUco corner ids 0..N-1 in OpenCV's board frame, (N, 3) mm."""
+        cols, rows = self.inner_corners
+        i, j = np.meshgrid(np.arange(cols), np.arange(rows))
+        pts = np.stack([(i.ravel() + 1), (j.ravel() + 1), np.zeros(i.size)], axis=1)
+        return pts * self.square_mm
+
+
+BoardSpec = Annotated[CheckerboardSpec | CharucoSpec, Field(discriminator="type")]
+
+
+class CameraSpec(_Model):
+    id: Annotated[str, Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_-]+$")]
+    width: Annotated[int, Field(gt=0, le=65535)]
+    height: Annotated[int, Field(gt=0, le=65535)]
+
+
+class TurntableSpec(_Model):
+    kinematics: Kinematics = Kinematics.OUTER_AUX_X
+    accuracy_arcsec: Annotated[float, Field(ge=0, le=3600)] = 8.0
+
+
+class Gauge(_Model):
+    """The one outside number that splits r_tb^b + r_bk^b (CONVENTIONS.md, Gauge)."""
+
+    mount_height_mm: float | None = None
+    body_origin_world_z_mm: float | None = None
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> "Gauge":
+        given = [k for k in ("mount_height_mm", "body_origin_world_z_mm") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(
+                "give exactly one of mount_height_mm (turntable datum h) or body_origin_world_z_mm "
+                f"(caliper); got {given or 'none'}"
+            )
+        return self
+
+
+class TurntableReading(_Model):
+    main: Annotated[float, Field(allow_inf_nan=False, ge=-3600, le=3600)]
+    aux: Annotated[float, Field(allow_inf_nan=False, ge=-360, le=360)]
+
+
+class Frame(_Model):
+    id: Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.-]+$")]
+    camera: str
+    file: str
+    kind: Literal["free", "turntable"]
+    turntable_deg: TurntableReading | None = None
+    exposure_us: float | None = None
+    gain_db: float | None = None
+    timestamp: str | None = None
+    sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = None
+    note: str | None = None
+
+    @field_validator("file")
+    @classmethod
+    def _relative_inside(cls, value: str) -> str:
+        path = PurePosixPath(value)
+        if path.is_absolute() or ".." in path.parts or "\\" in value or not value:
+            raise ValueError(f"{value!r} must be a relative path inside the capture folder")
+        return value
+
+    @model_validator(mode="after")
+    def _readings_for_turntable(self) -> "Frame":
+        if self.kind == "turntable" and self.turntable_deg is None:
+            raise ValueError("a turntable frame needs turntable_deg {main, aux}")
+        return self
+
+
+class Manifest(_Model):
+    format: str
+    created: str = Field(default_factory=lambda: datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+    station: dict[str, Any] = Field(default_factory=dict)
+    board: BoardSpec
+    cameras: Annotated[list[CameraSpec], Field(min_length=1)]
+    turntable: TurntableSpec = Field(default_factory=TurntableSpec)
+    gauge: Gauge
+    frames: list[Frame]
+    truth: dict[str, Any] | None = None
+
+    @field_validator("format")
+    @classmethod
+    def _supported(cls, value: str) -> str:
+        if value != DATASET_FORMAT:
+            raise ValueError(f"unsupported format {value!r}; this reader knows {DATASET_FORMAT!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Manifest":
+        ids = [c.id for c in self.cameras]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"camera ids must be unique, got {ids}")
+        seen: set[str] = set()
+        for n, frame in enumerate(self.frames):
+            if frame.camera not in ids:
+                raise ValueError(f"frames[{n}] ({frame.id}): unknown camera id {frame.camera!r}; cameras are {ids}")
+            if frame.id in seen:
+                raise ValueError(f"frames[{n}]: duplicate frame id {frame.id!r}")
+            seen.add(frame.id)
+        return self
+
+    def camera(self, camera_id: str) -> CameraSpec:
+        return next(c for c in self.cameras if c.id == camera_id)
+
+    def frames_of(self, camera_id: str, kind: str | None = None) -> list[Frame]:
+        return [f for f in self.frames if f.camera == camera_id and (kind is None or f.kind == kind)]
+
+
+# --- result ---------------------------------------------------------------------------
+
+Vector3 = tuple[float, float, float]
+Matrix3 = tuple[Vector3, Vector3, Vector3]
+
+
+class Intrinsics(_Model):
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    skew: float = 0.0
+    dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    rms_px: float | None = None
+
+    def camera_matrix(self) -> np.ndarray:
+        return np.array([[self.fx, self.skew, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def dist_coeffs(self) -> np.ndarray:
+        return np.asarray(self.dist, dtype=float)
+
+
+class CameraSigma(_Model):
+    fx: float = 0.0
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    euler_213_deg: Vector3 = (0.0, 0.0, 0.0)
+    rotation_body_deg: Vector3 = (0.0, 0.0, 0.0)
+    position_in_body_mm: Vector3 = (0.0, 0.0, 0.0)
+
+
+class CameraResult(_Model):
+    intrinsics: Intrinsics
+    rotation_cam_to_body: Matrix3
+    euler_213_deg: Vector3
+    position_in_body_mm: Vector3
+    sigma: CameraSigma | None = None
+
+
+class TurntableSigma(_Model):
+    euler_213_deg: Vector3 = (0.0, 0.0, 0.0)
+    origin_in_world_mm: Vector3 = (0.0, 0.0, 0.0)
+
+
+class TurntableResult(_Model):
+    rotation_tt_to_world: Matrix3
+    euler_213_deg: Vector3
+    origin_in_world_mm: Vector3
+    sigma: TurntableSigma | None = None
+
+
+class Residuals(_Model):
+    rms_px: float | None = None
+    per_frame: dict[str, float] = Field(default_factory=dict)
+
+
+class ResultDocument(_Model):
+    format: Literal["mfns-result/1"] = RESULT_FORMAT
+    method: str
+    dataset: dict[str, Any] = Field(default_factory=dict)
+    cameras: dict[str, CameraResult]
+    turntable: TurntableResult
+    body_origin_in_world_mm: Vector3
+    gauge: Gauge
+    residuals: Residuals = Field(default_factory=Residuals)
+    rejected_frames: dict[str, str] = Field(default_factory=dict)
+    warnings: list[str] = Field(default_factory=list)
+
+
+class TruthFrame(_Model):
+    """Per-frame truth of simulated data: the true readings and the camera's world-to-camera pose."""
+
+    turntable_deg: TurntableReading | None = None
+    rvec: Vector3
+    tvec_mm: Vector3
+
+
+# --- reading --------------------------------------------------------------------------
+
+def _describe(error: ValidationError, source: str) -> str:
+    lines = []
+    for item in error.errors():
+        where = ".".join(str(p) for p in item["loc"]) or "(top level)"
+        lines.append(f"{source}: {where}: {item['msg']}")
+    return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A validated capture folder: its root and its manifest."""
+
+    root: Path
+    manifest: Manifest
+
+    def image_path(self, frame: Frame) -> Path:
+        return self.root / frame.file
+
+    def load_image(self, frame: Frame, verify_hash: bool = True) -> np.ndarray:
+        """The frame's image as a 2-D grey array (uint8 or uint16). Raises DatasetError if unreadable."""
+        path = self.image_path(frame)
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise DatasetError(f"{path}: cannot read image of frame {frame.id!r}: {exc.strerror}") from exc
+        if verify_hash and frame.sha256 and hashlib.sha256(data).hexdigest() != frame.sha256:
+            raise DatasetError(f"{path}: sha256 does not match frames[{frame.id}].sha256 in manifest.json")
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise DatasetError(f"{path}: not a decodable image (frame {frame.id!r})")
+        if image.ndim == 3:
+            raise DatasetError(f"{path}: image has {image.shape[2]} channels; DATASET.md wants grey")
+        return image
+
+    def truth_frames(self) -> dict[str, TruthFrame]:
+        """Per-frame truth (simulated data only; a solver never reads it)."""
+        frames = (self.manifest.truth or {}).get("frames", {})
+        return {k: TruthFrame.model_validate(v) for k, v in frames.items()}
+
+    def truth_result(self) -> ResultDocument | None:
+        truth = self.manifest.truth
+        if not truth:
+            return None
+        return ResultDocument.model_validate({k: v for k, v in truth.items() if k != "frames"})
+
+
+def parse_manifest(data: Any, source: str = "manifest.json") -> Manifest:
+    """Validate a manifest already parsed from JSON; errors name ``source`` and the field."""
+    if not isinstance(data, dict):
+        raise DatasetError(f"{source}: top level must be a JSON object")
+    try:
+        return Manifest.model_validate(data)
+    except ValidationError as exc:
+        raise DatasetError(_describe(exc, source)) from None
+
+
+def load_dataset(folder: str | os.PathLike[str], check_images: bool = True) -> Dataset:
+    """Read and validate a capture folder. With ``check_images`` every listed image must exist inside it."""
+    root = Path(folder)
+    manifest_path = root / "manifest.json"
+    try:
+        text = manifest_path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DatasetError(f"{manifest_path}: missing; a capture folder holds manifest.json and images/") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{manifest_path}: cannot read: {exc}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{manifest_path}: not valid JSON: {exc}") from None
+    manifest = parse_manifest(data, str(manifest_path))
+    dataset = Dataset(root=root, manifest=manifest)
+    if check_images:
+        resolved_root = root.resolve()
+        for n, frame in enumerate(manifest.frames):
+            path = dataset.image_path(frame).resolve()
+            if not path.is_relative_to(resolved_root):
+                raise DatasetError(f"{manifest_path}: frames[{n}].file {frame.file!r} points outside the folder")
+            if not path.is_file():
+                raise DatasetError(f"{manifest_path}: frames[{n}].file: missing image {frame.file!r} (frame {frame.id!r})")
+    return dataset
+
+
+def load_result(path: str | os.PathLike[str]) -> ResultDocument:
+    """Read a result.json; errors name the file and the field."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{p}: cannot read result: {exc}") from None
+    try:
+        return ResultDocument.model_validate(data)
+    except ValidationError as exc:
+        raise DatasetError(_describe(exc, str(p))) from None
+
+
+# --- writing --------------------------------------------------------------------------
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file, fsync'd, then renamed: never half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """Lossless PNG of an 8- or 16-bit grey image."""
+    if image.ndim != 2 or image.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"want a 2-D uint8 or uint16 image, got {image.dtype} {image.shape}")
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def to_json(model: BaseModel) -> bytes:
+    return (model.model_dump_json(indent=2, exclude_none=True) + "\n").encode()
+
+
+class DatasetWriter:
+    """Writes a capture folder frame by frame; each image is written, fsync'd and hashed before it is listed."""
+
+    def __init__(self, folder: str | os.PathLike[str], manifest: Manifest) -> None:
+        self.root = Path(folder)
+        self.manifest = manifest
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def add_frame(self, frame: Frame, image: np.ndarray) -> Frame:
+        data = encode_png(image)
+        write_atomic(self.root / frame.file, data)
+        stored = frame.model_copy(update={"sha256": hashlib.sha256(data).hexdigest()})
+        self.manifest.frames.append(stored)
+        return stored
+
+    def finish(self) -> Path:
+        """Validate and write manifest.json; returns its path."""
+        parse_manifest(self.manifest.model_dump(mode="json", exclude_none=True), str(self.root / "manifest.json"))
+        path = self.root / "manifest.json"
+        write_atomic(path, to_json(self.manifest))
+        return path
+
+
+def frame_file(camera_id: str, frame_id: str) -> str:
+    """DATASET.md's image path for a frame."""
+    return f"images/{camera_id}/{frame_id}.png"
