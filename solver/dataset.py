@@ -408,7 +408,11 @@ class DatasetWriter:
         self.root.mkdir(parents=True, exist_ok=True)
 
     def add_frame(self, frame: Frame, image: np.ndarray) -> Frame:
-        data = encode_png(image)
+        """Write ``image`` as the frame's PNG and list the frame with its sha256."""
+        return self.add_encoded(frame, encode_png(image))
+
+    def add_encoded(self, frame: Frame, data: bytes) -> Frame:
+        """Write already encoded image bytes as the frame's file and list the frame with its sha256."""
         write_atomic(self.root / frame.file, data)
         stored = frame.model_copy(update={"sha256": hashlib.sha256(data).hexdigest()})
         self.manifest.frames.append(stored)

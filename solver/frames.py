@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from enum import Enum
 
-import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
 
 Mat3 = NDArray[np.float64]
 Vec3 = NDArray[np.float64]
@@ -80,8 +80,14 @@ def matrix_to_euler213_branches(C: ArrayLike) -> tuple[Vec3, Vec3]:
     """
     C = np.asarray(C, dtype=float)
     phi = np.degrees(np.arcsin(np.clip(-C[2, 1], -1.0, 1.0)))
-    theta = np.degrees(np.arctan2(C[2, 0], C[2, 2]))
-    psi = np.degrees(np.arctan2(C[0, 1], C[1, 1]))
+    if np.hypot(C[2, 0], C[2, 2]) < 1e-12:
+        # Gimbal lock (phi = ±90°): only psi - theta (phi = +90°) or psi + theta (phi = -90°)
+        # is defined; report theta = 0 and that combination as psi, from r11 and r21.
+        theta = 0.0
+        psi = np.degrees(np.arctan2(-C[1, 0], C[0, 0]))
+    else:
+        theta = np.degrees(np.arctan2(C[2, 0], C[2, 2]))
+        psi = np.degrees(np.arctan2(C[0, 1], C[1, 1]))
     first = np.array([phi, theta, psi])
     second = _wrap180(np.array([180.0 - phi, theta + 180.0, psi + 180.0]))
     return first, second
@@ -121,14 +127,16 @@ def skew(v: ArrayLike) -> Mat3:
 
 def rotvec_to_matrix(rotvec_rad: ArrayLike) -> Mat3:
     """Rodrigues: exp([v]x) for a rotation vector in radians."""
-    R, _ = cv2.Rodrigues(np.asarray(rotvec_rad, dtype=float).reshape(3, 1))
-    return R
+    return Rotation.from_rotvec(np.asarray(rotvec_rad, dtype=float).ravel()).as_matrix()
 
 
 def matrix_to_rotvec(R: ArrayLike) -> Vec3:
-    """Inverse of :func:`rotvec_to_matrix`: the rotation vector (radians) of ``R``."""
-    v, _ = cv2.Rodrigues(np.asarray(R, dtype=float))
-    return v.ravel()
+    """Inverse of :func:`rotvec_to_matrix`: the rotation vector (radians) of ``R``.
+
+    SciPy's, not cv2.Rodrigues: OpenCV returns an exact zero below about 5.7e-4°, which would
+    hide the small rotation errors this project measures.
+    """
+    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
 
 
 def rotation_error_body_deg(C_est: ArrayLike, C_true: ArrayLike) -> Vec3:

@@ -1,0 +1,197 @@
+"""From detected corners to a DATASET.md result: Zhang per camera, then method=joint or method=paper.
+
+Input is a list of :class:`solver.model.FrameObservation` (corners already in the physical
+board frame) plus the image sizes and the gauge; output is a
+:class:`solver.dataset.ResultDocument` with σ. Degrees and mm in the result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from solver.dataset import (
+    CameraResult, CameraSigma, Gauge, Intrinsics, Residuals, ResultDocument, TurntableResult, TurntableSigma,
+)
+from solver.frames import (
+    Kinematics, Mat3, body_origin_in_world, matrix_to_euler213, rvec_tvec_to_pose,
+)
+from solver.initial import InitialRig, ObservabilityError, PoseView, initial_rig
+from solver.joint import JointSolution, solve_joint
+from solver.model import INTRINSIC_NAMES, FrameObservation, ModelOptions, ParameterLayout, rodrigues
+
+MIN_FRAMES_PER_CAMERA = 4
+
+
+@dataclass
+class ZhangCamera:
+    """Zhang's method for one camera: intrinsics and each view's board-to-camera pose."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    rms_px: float
+    poses: dict[str, tuple[np.ndarray, np.ndarray]]
+    per_view_rms_px: dict[str, float]
+
+
+def zhang(frames: list[FrameObservation], image_size: tuple[int, int]) -> ZhangCamera:
+    """cv2.calibrateCamera over all of one camera's frames (skew 0, k1, k2, p1, p2, k3)."""
+    obj = [f.object_points.astype(np.float32) for f in frames]
+    img = [f.image_points.astype(np.float32) for f in frames]
+    rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(
+        obj, img, image_size, None, None,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))
+    ids = [f.frame_id for f in frames]
+    return ZhangCamera(K=K, dist=dist.ravel()[:5], rms_px=float(rms),
+                       poses={i: (r.ravel(), t.ravel()) for i, r, t in zip(ids, rvecs, tvecs)},
+                       per_view_rms_px={i: float(e) for i, e in zip(ids, np.ravel(per_view))})
+
+
+def check_frames(frames: list[FrameObservation], camera_ids: list[str]) -> None:
+    """Structural refusals before any solving: each camera needs frames, turntable ones among them."""
+    for c in camera_ids:
+        mine = [f for f in frames if f.camera_id == c]
+        if len(mine) < MIN_FRAMES_PER_CAMERA:
+            raise ObservabilityError(
+                f"intrinsics of camera {c!r}: {len(mine)} usable frames, need at least {MIN_FRAMES_PER_CAMERA} "
+                "with the board at varied poses (add free frames)")
+        if not any(f.kind == "turntable" for f in mine):
+            raise ObservabilityError(
+                f"C_k_b, r_bk_b of camera {c!r}: no usable turntable frame; take turntable frames at which "
+                "it sees the whole board")
+    tt = [f.reading_deg for f in frames if f.kind == "turntable"]
+    mains = {round(m, 3) for m, _ in tt}
+    auxes = {round(a, 3) for _, a in tt}
+    if len(mains) < 2 or len(auxes) < 2:
+        axis = "main (Z_t)" if len(mains) < 2 else "auxiliary (X_t)"
+        raise ObservabilityError(
+            f"C_t_w: every turntable frame has the same {axis} reading, so rotations about one axis only; the "
+            f"turntable's orientation in the board frame is then confounded with the cameras' installation. "
+            f"Add frames turned about the {axis} axis.")
+
+
+def start_point(frames: list[FrameObservation], cameras: dict[str, ZhangCamera], rig: InitialRig,
+                layout: ParameterLayout) -> np.ndarray:
+    """The joint estimator's start vector from Zhang and the closed-form rig."""
+    x = np.zeros(layout.size)
+    for k, c in enumerate(layout.camera_ids):
+        K, d = cameras[c].K, cameras[c].dist
+        o = layout.camera_offset(k)
+        x[o:o + 9] = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *d[:5]]
+        x[o + 12:o + 15] = rig.r_bk_b[c]
+    x[layout.o_turntable + 3:layout.o_turntable + 6] = rig.r_wt_w
+    for n, i in enumerate(layout.free_frames):
+        f = layout.frames[i]
+        rvec, tvec = cameras[f.camera_id].poses[f.frame_id]
+        x[layout.o_free + 6 * n:layout.o_free + 6 * n + 6] = np.r_[rvec, tvec]
+    return x
+
+
+def _euler_sigma(C0: Mat3, cov_rot: np.ndarray, nominal: np.ndarray) -> np.ndarray:
+    """1σ of the Euler 2-1-3 angles (deg) of exp([δ]x) C0 for a small-rotation covariance (rad²)."""
+    base = matrix_to_euler213(C0, nominal)
+    J = np.empty((3, 3))
+    h = 1e-7
+    for j in range(3):
+        d = np.zeros(3)
+        d[j] = h
+        plus = matrix_to_euler213(rodrigues(d) @ C0, base)
+        minus = matrix_to_euler213(rodrigues(-d) @ C0, base)
+        J[:, j] = (plus - minus) / (2 * h)
+    return np.sqrt(np.clip(np.diag(J @ cov_rot @ J.T), 0.0, None))
+
+
+def _tuple3(v: np.ndarray) -> tuple[float, float, float]:
+    return tuple(float(a) for a in np.asarray(v).ravel())  # type: ignore[return-value]
+
+
+def _matrix(C: np.ndarray) -> tuple:
+    return tuple(_tuple3(row) for row in C)
+
+
+def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] | None = None) -> ResultDocument:
+    """The result document of a joint solution, σ from its covariance."""
+    lay, x, cov = solution.layout, solution.x, solution.covariance
+    sig = solution.sigma()
+    nominal_euler = nominal_euler or {}
+    cameras = {}
+    for k, c in enumerate(lay.camera_ids):
+        o = lay.camera_offset(k)
+        v = x[o:o + 9]
+        C = lay.C_k_b(x, k)
+        nominal = nominal_euler.get(c)
+        euler = matrix_to_euler213(C, nominal)
+        rot_cov = cov[o + 9:o + 12, o + 9:o + 12]
+        cam_frames = [f.frame_id for f in lay.frames if f.camera_id == c]
+        rms = np.sqrt(np.mean([solution.per_frame_rms_px[f] ** 2 for f in cam_frames]) * 2.0)
+        cameras[c] = CameraResult(
+            intrinsics=Intrinsics(fx=v[0], fy=v[1], cx=v[2], cy=v[3], dist=tuple(v[4:9]), rms_px=float(rms)),
+            rotation_cam_to_body=_matrix(C),
+            euler_213_deg=_tuple3(euler),
+            position_in_body_mm=_tuple3(lay.r_bk_b(x, k)),
+            sigma=CameraSigma(
+                fx=sig[o], fy=sig[o + 1], cx=sig[o + 2], cy=sig[o + 3], dist=tuple(sig[o + 4:o + 9]),
+                euler_213_deg=_tuple3(_euler_sigma(C, rot_cov, euler)),
+                rotation_body_deg=_tuple3(np.degrees(sig[o + 9:o + 12])),
+                position_in_body_mm=_tuple3(sig[o + 12:o + 15]),
+            ),
+        )
+    ot = lay.o_turntable
+    C_t_w, r_wt_w, h = lay.C_t_w(x), lay.r_wt_w(x), lay.mount_height(x)
+    euler_t = matrix_to_euler213(C_t_w)
+    per_frame = solution.per_frame_rms_px
+    warnings = list(solution.warnings)
+    if lay.options.estimate_nonorthogonality:
+        warnings.append(f"axis non-orthogonality estimated: {x[lay.o_nonorth]:.5f} ± {sig[lay.o_nonorth]:.5f} deg")
+    total = np.sqrt(np.mean(np.square(list(per_frame.values()))) * 2.0)
+    gauge = lay.gauge
+    return ResultDocument(
+        method="joint",
+        cameras=cameras,
+        turntable=TurntableResult(
+            rotation_tt_to_world=_matrix(C_t_w), euler_213_deg=_tuple3(euler_t), origin_in_world_mm=_tuple3(r_wt_w),
+            sigma=TurntableSigma(euler_213_deg=_tuple3(_euler_sigma(C_t_w, cov[ot:ot + 3, ot:ot + 3], euler_t)),
+                                 origin_in_world_mm=_tuple3(sig[ot + 3:ot + 6])),
+        ),
+        body_origin_in_world_mm=_tuple3(body_origin_in_world(C_t_w, r_wt_w, h)),
+        gauge=gauge if gauge.mount_height_mm is not None else Gauge(body_origin_world_z_mm=gauge.body_origin_world_z_mm,
+                                                                    derived_mount_height_mm=h),
+        residuals=Residuals(rms_px=float(total), per_frame=per_frame, sigma_px=solution.sigma_px,
+                            outlier_corners=solution.outliers),
+        warnings=warnings,
+    )
+
+
+def calibrate_joint(frames: list[FrameObservation], image_sizes: dict[str, tuple[int, int]], gauge: Gauge,
+                    kinematics: Kinematics | str = Kinematics.OUTER_AUX_X, reading_sigma_arcsec: float = 8.0,
+                    estimate_nonorthogonality: bool = False,
+                    nominal_euler: dict[str, np.ndarray] | None = None,
+                    progress: Callable[[str], None] | None = None) -> tuple[ResultDocument, JointSolution]:
+    """method=joint on detected corners: Zhang per camera, closed-form rig, then the joint fit."""
+    camera_ids = sorted(image_sizes)
+    check_frames(frames, camera_ids)
+    say = progress or (lambda _m: None)
+    cameras = {}
+    for c in camera_ids:
+        say(f"Zhang's method for camera {c}")
+        cameras[c] = zhang([f for f in frames if f.camera_id == c], image_sizes[c])
+    views = []
+    for f in frames:
+        if f.kind == "turntable":
+            C_k_w, r_wk_w = rvec_tvec_to_pose(*cameras[f.camera_id].poses[f.frame_id])
+            views.append(PoseView(f.frame_id, f.camera_id, f.reading_deg[0], f.reading_deg[1], C_k_w, r_wk_w))
+    rig = initial_rig(views, gauge, camera_ids, kinematics)
+    options = ModelOptions(kinematics=Kinematics(kinematics), reading_sigma_arcsec=reading_sigma_arcsec,
+                           estimate_nonorthogonality=estimate_nonorthogonality)
+    layout = ParameterLayout(camera_ids=camera_ids, frames=frames, gauge=gauge, options=options,
+                             C_k_b0=rig.C_k_b, C_t_w0=rig.C_t_w)
+    x0 = start_point(frames, cameras, rig, layout)
+    sigma0 = max(min(c.rms_px for c in cameras.values()) / np.sqrt(2.0), 0.01)
+    solution = solve_joint(layout, x0, sigma0, progress=say)
+    return joint_result(solution, nominal_euler), solution
+
+
+__all__ = ["calibrate_joint", "zhang", "check_frames", "joint_result", "INTRINSIC_NAMES"]

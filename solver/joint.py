@@ -1,0 +1,238 @@
+"""method=joint: one nonlinear least squares over raw corner pixels for every parameter at once.
+
+Intrinsics of all cameras, C_k^b and r_bk^b, C_t^w and r_wt^w, a reading correction per
+turntable frame under the turntable's accuracy prior, and a free pose per free frame
+(solver/model.py). Sparse Jacobian by grouped central differences, Levenberg-Marquardt on the normal
+equations with a Huber loss (as iteratively reweighted least squares), outlier corners reported, σ of the corners estimated from the residuals, 1σ of every parameter
+from the covariance at the optimum, and an observability check at the start point that
+names what the frames leave undetermined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.sparse import csr_matrix
+
+from solver.initial import ObservabilityError
+from solver.model import ARCSEC, CAMERA_BLOCK, INTRINSIC_NAMES, Array, ParameterLayout
+
+OUTLIER_SIGMA = 5.0
+"""A corner whose misfit exceeds this many σ is reported as an outlier and left out of the covariance."""
+
+
+def column_groups(layout: ParameterLayout) -> Array:
+    """Columns that share no residual row, grouped so one model evaluation perturbs them all."""
+    groups = np.empty(layout.size, dtype=int)
+    for k in range(len(layout.camera_ids)):
+        o = layout.camera_offset(k)
+        groups[o:o + CAMERA_BLOCK] = np.arange(CAMERA_BLOCK)          # cameras never share a row
+    g = CAMERA_BLOCK
+    groups[layout.o_turntable:layout.o_readings] = g + np.arange(layout.o_readings - layout.o_turntable)
+    g += layout.o_readings - layout.o_turntable
+    groups[layout.o_readings:layout.o_free] = g + np.arange(layout.o_free - layout.o_readings) % 2
+    g += 2
+    groups[layout.o_free:layout.size] = g + np.arange(layout.size - layout.o_free) % 6
+    return groups
+
+
+def finite_difference_steps(layout: ParameterLayout, x: Array) -> Array:
+    steps = 1e-6 * np.maximum(1.0, np.abs(x))
+    steps[layout.o_readings:layout.o_free] = 1e-3  # arcsec
+    return steps
+
+
+class SparseJacobian:
+    """Central-difference Jacobian of ``fun`` with a known sparsity, one evaluation pair per column group."""
+
+    def __init__(self, fun: Callable[[Array], Array], sparsity: csr_matrix, groups: Array,
+                 steps: Callable[[Array], Array]) -> None:
+        coo = sparsity.tocoo()
+        self.fun, self.rows, self.cols = fun, coo.row, coo.col
+        self.groups, self.steps, self.shape = groups, steps, sparsity.shape
+        self.n_groups = int(groups.max()) + 1
+
+    def __call__(self, x: Array, *_: object) -> csr_matrix:
+        h = self.steps(x)
+        diffs = np.empty((self.n_groups, self.shape[0]))
+        for g in range(self.n_groups):
+            dx = np.where(self.groups == g, h, 0.0)
+            diffs[g] = (self.fun(x + dx) - self.fun(x - dx)) / 2.0
+        values = diffs[self.groups[self.cols], self.rows] / h[self.cols]
+        return csr_matrix((values, (self.rows, self.cols)), shape=self.shape)
+
+
+HUBER_K = 3.0
+"""Huber threshold in σ: a weighted residual beyond it counts linearly, not quadratically."""
+
+
+@dataclass(frozen=True)
+class Fit:
+    x: Array
+    iterations: int
+    evaluations: int
+    converged: bool
+    message: str
+
+
+def huber_weights(r: Array, k: float = HUBER_K) -> Array:
+    """IRLS weights (square roots) of the Huber loss for weighted residuals ``r``."""
+    a = np.abs(r)
+    return np.where(a <= k, 1.0, np.sqrt(k / np.maximum(a, 1e-300)))
+
+
+def huber_cost(r: Array, k: float = HUBER_K) -> float:
+    a = np.abs(r)
+    return float(np.sum(np.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k)))
+
+
+def levenberg_marquardt(fun: Callable[[Array], Array], jac: Callable[[Array], csr_matrix], x0: Array,
+                        max_iterations: int = 50, rtol: float = 1e-10) -> Fit:
+    """Robust Levenberg-Marquardt on the normal equations (J^T W J + λ diag) δ = -J^T W r.
+
+    Why not scipy.optimize.least_squares: on the paper capture (297 parameters, 11,088
+    corner residuals) its trf/lsmr did not converge in 100 evaluations and trf/exact spent
+    a dense SVD per step (91 s measured); with J sparse and only a few hundred parameters
+    the normal equations are small and dense, and each step costs one Jacobian.
+    """
+    x = np.asarray(x0, dtype=float).copy()
+    r = fun(x)
+    cost = huber_cost(r)
+    lam, evaluations = 1e-3, 1
+    for it in range(1, max_iterations + 1):
+        J = jac(x)
+        w = huber_weights(r)
+        Jw = J.multiply(w[:, None]).tocsr()
+        A = (Jw.T @ Jw).toarray()
+        g = Jw.T @ (w * r)
+        diag = np.maximum(np.diag(A), 1e-12)
+        while True:
+            step = np.linalg.solve(A + lam * np.diag(diag), -g)
+            x_new = x + step
+            r_new = fun(x_new)
+            evaluations += 1
+            cost_new = huber_cost(r_new)
+            if cost_new <= cost:
+                break
+            lam *= 4.0
+            if lam > 1e12:
+                return Fit(x, it, evaluations, False, "no step lowers the cost (λ exhausted)")
+        small_step = np.linalg.norm(step * np.sqrt(diag)) <= rtol * (1.0 + np.linalg.norm(x * np.sqrt(diag)))
+        small_gain = cost - cost_new <= rtol * max(cost, 1e-300)
+        x, r, cost = x_new, r_new, cost_new
+        lam = max(lam / 3.0, 1e-9)
+        if small_step or small_gain:
+            return Fit(x, it, evaluations, True, f"converged after {it} iterations")
+    return Fit(x, max_iterations, evaluations, False, f"not converged in {max_iterations} iterations")
+
+
+@dataclass
+class JointSolution:
+    layout: ParameterLayout
+    x: Array
+    covariance: Array
+    sigma_px: float
+    """Estimated 1σ of a corner coordinate, px."""
+    per_frame_rms_px: dict[str, float]
+    outliers: dict[str, int]
+    condition_number: float
+    nfev: int
+    message: str
+    warnings: list[str] = field(default_factory=list)
+
+    def sigma(self) -> Array:
+        return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+
+def check_observability(layout: ParameterLayout, J: csr_matrix, threshold: float = 1e-9) -> float:
+    """Refuse when the Jacobian at the start point is rank deficient; returns its condition number.
+
+    Columns are scaled to unit norm first, so the test is on geometry, not on units. The
+    parameters that dominate the null direction are named.
+    """
+    Jd = J.toarray()
+    norms = np.linalg.norm(Jd, axis=0)
+    names = layout.names()
+    dead = [names[i] for i in np.nonzero(norms == 0)[0]]
+    if dead:
+        raise ObservabilityError(f"unobservable: {', '.join(dead[:6])} (no frame constrains them)")
+    _, s, Vt = np.linalg.svd(Jd / norms, full_matrices=False)
+    ratio = s[-1] / s[0]
+    if ratio < threshold:
+        null = np.abs(Vt[-1])
+        worst = [names[i] for i in np.argsort(null)[::-1][:4] if null[i] > 0.1]
+        raise ObservabilityError(
+            "unobservable with these frames: " + ", ".join(worst)
+            + " move together without changing any image; add turntable frames that turn about both axes, "
+              "more free frames for that camera, or give the gauge"
+        )
+    return float(1.0 / ratio)
+
+
+def _per_frame_rms(layout: ParameterLayout, misfit_px: Array) -> dict[str, float]:
+    sq = np.bincount(layout.corner_frame, weights=np.sum(misfit_px**2, axis=1), minlength=len(layout.frames))
+    n = np.bincount(layout.corner_frame, minlength=len(layout.frames))
+    return {f.frame_id: float(np.sqrt(sq[i] / max(n[i], 1) / 2.0)) for i, f in enumerate(layout.frames)}
+
+
+def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
+                progress: Callable[[str], None] | None = None) -> JointSolution:
+    """Fit every parameter at once from the start ``x0`` (from solver/initial.py and Zhang).
+
+    Two passes: the first with corner σ ``sigma_px0``, the second with σ re-estimated from the
+    first's residuals, so the reading priors are weighed against the corners correctly.
+    """
+    say = progress or (lambda _msg: None)
+    S, groups = layout.sparsity(), column_groups(layout)
+    steps = lambda x: finite_difference_steps(layout, x)  # noqa: E731
+
+    jac0 = SparseJacobian(lambda x: layout.residuals(x, sigma_px0), S, groups, steps)
+    condition = check_observability(layout, jac0(x0))
+    warnings = []
+    if condition > 1e7:
+        warnings.append(f"poorly conditioned: the scaled Jacobian's condition number is {condition:.2g}")
+
+    x, sigma_px, nfev, message = x0.copy(), sigma_px0, 0, ""
+    for pass_no in (1, 2):
+        fun = lambda p, s=sigma_px: layout.residuals(p, s)  # noqa: E731
+        say(f"joint solve, pass {pass_no}: {layout.size} parameters, {2 * layout.n_corners} corner residuals")
+        fit = levenberg_marquardt(fun, SparseJacobian(fun, S, groups, steps), x)
+        x, nfev, message = fit.x, nfev + fit.evaluations, fit.message
+        if not fit.converged:
+            warnings.append(f"joint solve pass {pass_no}: {fit.message}")
+        misfit = layout.project(x) - layout.image_points
+        norm = np.linalg.norm(misfit, axis=1)
+        inlier = norm < OUTLIER_SIGMA * sigma_px * np.sqrt(2.0)
+        dof = max(2 * int(inlier.sum()) - layout.size + 2 * len(layout.tt_frames), 1)
+        sigma_px = float(np.sqrt(np.sum(misfit[inlier] ** 2) / dof))
+
+    # Covariance at the optimum from the inlier corners and the priors, at the final σ.
+    fun = lambda p: layout.residuals(p, sigma_px)  # noqa: E731
+    J = SparseJacobian(fun, S, groups, steps)(x).toarray()
+    keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
+    Jk = J[keep]
+    norms = np.linalg.norm(Jk, axis=0)
+    norms[norms == 0] = 1.0
+    covariance = np.linalg.inv((Jk / norms).T @ (Jk / norms)) / np.outer(norms, norms)
+
+    outliers: dict[str, int] = {}
+    for c in np.nonzero(~inlier)[0]:
+        fid = layout.frames[layout.corner_frame[c]].frame_id
+        outliers[fid] = outliers.get(fid, 0) + 1
+    if outliers:
+        warnings.append(f"{int((~inlier).sum())} outlier corners (> {OUTLIER_SIGMA:g} σ) left out of the covariance")
+    return JointSolution(layout=layout, x=x, covariance=covariance, sigma_px=sigma_px,
+                         per_frame_rms_px=_per_frame_rms(layout, misfit), outliers=outliers,
+                         condition_number=condition, nfev=nfev, message=str(message), warnings=warnings)
+
+
+def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float, float]]:
+    """The estimated correction of each turntable frame's recorded readings, arcsec."""
+    lay = solution.layout
+    d = lay.reading_corrections_rad(solution.x) / ARCSEC
+    return {lay.frames[i].frame_id: (float(d[n, 0]), float(d[n, 1])) for n, i in enumerate(lay.tt_frames)}
+
+
+__all__ = ["JointSolution", "solve_joint", "check_observability", "reading_corrections_arcsec", "INTRINSIC_NAMES"]

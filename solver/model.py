@@ -1,0 +1,272 @@
+"""The CPC measurement model: where every board corner of every frame lands in its camera.
+
+One vectorised function maps a parameter vector to the pixel positions of all observed
+corners; the joint estimator, its covariance and the Cramér-Rao bound all use it.
+
+Parameters (``ParameterLayout``), per CONVENTIONS.md:
+- per camera k: fx, fy, cx, cy, k1, k2, p1, p2, k3 (px, unitless), then ρ_k (rad), a small
+  rotation with C_k^b = exp([ρ_k]x) C_k^b,0 (so its σ is DATASET.md's ``rotation_body_deg``),
+  then r_bk^b (mm);
+- the turntable: τ (rad) with C_t^w = exp([τ]x) C_t^w,0, then r_wt^w (mm);
+- optionally the turntable axes' non-orthogonality ε (deg): C_b^t = Rx(aux) Ry(ε) Rz(main);
+- per turntable frame: corrections (δmain, δaux) in arcsec to the recorded readings, each
+  under a zero-mean prior of the turntable's stated accuracy;
+- per free frame: the board-to-camera pose as OpenCV rvec (rad) and tvec (mm).
+The gauge is fixed per CONVENTIONS.md: h given, or h derived from the caliper value of the
+body origin's world Z.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import coo_matrix, csr_matrix
+
+from solver.dataset import Gauge
+from solver.frames import Kinematics
+
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+CAMERA_BLOCK = len(INTRINSIC_NAMES) + 6
+ARCSEC = np.pi / (180.0 * 3600.0)
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FrameObservation:
+    """The corners detected in one frame, in the physical board frame."""
+
+    frame_id: str
+    camera_id: str
+    kind: str
+    """``turntable`` or ``free``."""
+    reading_deg: tuple[float, float] | None
+    """Recorded turntable readings (main, aux) for a turntable frame."""
+    object_points: Array
+    """(N, 3) mm, board frame."""
+    image_points: Array
+    """(N, 2) px."""
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    kinematics: Kinematics = Kinematics.OUTER_AUX_X
+    reading_sigma_arcsec: float = 8.0
+    estimate_nonorthogonality: bool = False
+
+
+# --- batched rotations -------------------------------------------------------------------
+
+def rodrigues(v: Array) -> Array:
+    """exp([v]x) for rotation vectors (..., 3) in radians; (..., 3, 3)."""
+    v = np.asarray(v, dtype=float)
+    theta = np.linalg.norm(v, axis=-1)[..., None, None]
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def rot_x(angle_rad: Array) -> Array:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    R = np.zeros(np.shape(angle_rad) + (3, 3))
+    R[..., 0, 0] = 1.0
+    R[..., 1, 1], R[..., 1, 2], R[..., 2, 1], R[..., 2, 2] = c, -s, s, c
+    return R
+
+
+def rot_z(angle_rad: Array) -> Array:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    R = np.zeros(np.shape(angle_rad) + (3, 3))
+    R[..., 2, 2] = 1.0
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1] = c, -s, s, c
+    return R
+
+
+def rot_y(angle_rad: float) -> Array:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def distort_project(X_cam: Array, intr: Array) -> Array:
+    """OpenCV's projection of camera-frame points (N, 3) with per-point intrinsics (N, 9): (N, 2) px."""
+    z = X_cam[:, 2]
+    x, y = X_cam[:, 0] / z, X_cam[:, 1] / z
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = intr.T
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return np.stack([fx * xd + cx, fy * yd + cy], axis=1)
+
+
+# --- the layout -----------------------------------------------------------------------
+
+@dataclass
+class ParameterLayout:
+    """Where each parameter lives in the vector, and the fixed data the model needs."""
+
+    camera_ids: list[str]
+    frames: list[FrameObservation]
+    gauge: Gauge
+    options: ModelOptions
+    C_k_b0: dict[str, Array]
+    C_t_w0: Array
+    # derived
+    tt_frames: list[int] = field(init=False)
+    free_frames: list[int] = field(init=False)
+
+    def __post_init__(self) -> None:
+        if (self.gauge.mount_height_mm is None) == (self.gauge.body_origin_world_z_mm is None):
+            raise ValueError("the solver needs exactly one gauge: mount_height_mm or body_origin_world_z_mm")
+        self.tt_frames = [i for i, f in enumerate(self.frames) if f.kind == "turntable"]
+        self.free_frames = [i for i, f in enumerate(self.frames) if f.kind == "free"]
+        k = len(self.camera_ids)
+        self.o_turntable = k * CAMERA_BLOCK
+        self.o_nonorth = self.o_turntable + 6
+        self.o_readings = self.o_nonorth + (1 if self.options.estimate_nonorthogonality else 0)
+        self.o_free = self.o_readings + 2 * len(self.tt_frames)
+        self.size = self.o_free + 6 * len(self.free_frames)
+        # per-corner bookkeeping
+        counts = [len(f.image_points) for f in self.frames]
+        self.corner_frame = np.repeat(np.arange(len(self.frames)), counts)
+        cam_index = {c: n for n, c in enumerate(self.camera_ids)}
+        self.frame_camera = np.array([cam_index[f.camera_id] for f in self.frames])
+        self.corner_camera = self.frame_camera[self.corner_frame]
+        self.object_points = np.concatenate([f.object_points for f in self.frames])
+        self.image_points = np.concatenate([f.image_points for f in self.frames])
+        self.readings_rad = np.radians(np.array([self.frames[i].reading_deg for i in self.tt_frames]).reshape(-1, 2))
+        self.n_corners = len(self.object_points)
+
+    def camera_offset(self, k: int) -> int:
+        return k * CAMERA_BLOCK
+
+    # --- names, for reporting and for observability messages
+    def names(self) -> list[str]:
+        out: list[str] = []
+        for c in self.camera_ids:
+            out += [f"{c}.{n}" for n in INTRINSIC_NAMES]
+            out += [f"{c}.rotation_body_{a}" for a in "xyz"] + [f"{c}.r_bk_b_{a}" for a in "xyz"]
+        out += [f"C_t_w.rotation_{a}" for a in "xyz"] + [f"r_wt_w_{a}" for a in "xyz"]
+        if self.options.estimate_nonorthogonality:
+            out.append("axis_nonorthogonality")
+        for i in self.tt_frames:
+            out += [f"{self.frames[i].frame_id}.d_main", f"{self.frames[i].frame_id}.d_aux"]
+        for i in self.free_frames:
+            out += [f"{self.frames[i].frame_id}.pose_{n}" for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
+        return out
+
+    # --- the model
+    def world_to_camera(self, x: Array) -> tuple[Array, Array]:
+        """Per frame, OpenCV's world-to-camera rotation (F, 3, 3) and translation (F, 3) mm."""
+        F = len(self.frames)
+        R = np.empty((F, 3, 3))
+        t = np.empty((F, 3))
+        if self.tt_frames:
+            R[self.tt_frames], t[self.tt_frames] = self._turntable_poses(x)
+        if self.free_frames:
+            p = x[self.o_free:self.size].reshape(-1, 6)
+            R[self.free_frames] = rodrigues(p[:, :3])
+            t[self.free_frames] = p[:, 3:]
+        return R, t
+
+    def C_t_w(self, x: Array) -> Array:
+        return rodrigues(x[self.o_turntable:self.o_turntable + 3]) @ self.C_t_w0
+
+    def r_wt_w(self, x: Array) -> Array:
+        return x[self.o_turntable + 3:self.o_turntable + 6]
+
+    def C_k_b(self, x: Array, k: int) -> Array:
+        o = self.camera_offset(k) + len(INTRINSIC_NAMES)
+        return rodrigues(x[o:o + 3]) @ self.C_k_b0[self.camera_ids[k]]
+
+    def r_bk_b(self, x: Array, k: int) -> Array:
+        o = self.camera_offset(k) + len(INTRINSIC_NAMES) + 3
+        return x[o:o + 3]
+
+    def intrinsics(self, x: Array, k: int) -> Array:
+        o = self.camera_offset(k)
+        return x[o:o + len(INTRINSIC_NAMES)]
+
+    def mount_height(self, x: Array) -> float:
+        """h in mm: the gauge itself, or derived from the caliper value: (b_z - r_wt_z) / C_t^w[2, 2]."""
+        if self.gauge.mount_height_mm is not None:
+            return float(self.gauge.mount_height_mm)
+        return float((self.gauge.body_origin_world_z_mm - self.r_wt_w(x)[2]) / self.C_t_w(x)[2, 2])
+
+    def nonorthogonality_rad(self, x: Array) -> float:
+        return float(np.radians(x[self.o_nonorth])) if self.options.estimate_nonorthogonality else 0.0
+
+    def reading_corrections_rad(self, x: Array) -> Array:
+        return x[self.o_readings:self.o_free].reshape(-1, 2) * ARCSEC
+
+    def C_b_t(self, x: Array) -> Array:
+        """Body-to-turntable rotations (T, 3, 3) at the corrected readings of the turntable frames."""
+        ang = self.readings_rad + self.reading_corrections_rad(x)
+        Rm, Ra = rot_z(ang[:, 0]), rot_x(ang[:, 1])
+        N = rot_y(self.nonorthogonality_rad(x))
+        if Kinematics(self.options.kinematics) is Kinematics.OUTER_AUX_X:
+            return Ra @ N @ Rm
+        return Rm @ N @ Ra
+
+    def _turntable_poses(self, x: Array) -> tuple[Array, Array]:
+        C_t_w, r_wt_w, h = self.C_t_w(x), self.r_wt_w(x), self.mount_height(x)
+        C_b_w = C_t_w @ self.C_b_t(x)                                      # (T, 3, 3)
+        cams = self.frame_camera[self.tt_frames]
+        C_k_b = np.stack([self.C_k_b(x, k) for k in range(len(self.camera_ids))])[cams]
+        r_bk_b = np.stack([self.r_bk_b(x, k) for k in range(len(self.camera_ids))])[cams]
+        C_k_w = C_b_w @ C_k_b
+        r_wk_w = r_wt_w + np.einsum("tij,tj->ti", C_b_w, r_bk_b + np.array([0.0, 0.0, h]))
+        R = np.transpose(C_k_w, (0, 2, 1))
+        return R, -np.einsum("tij,tj->ti", R, r_wk_w)
+
+    def project(self, x: Array) -> Array:
+        """Pixel positions (N, 2) of all observed corners under parameters ``x``."""
+        R, t = self.world_to_camera(x)
+        f = self.corner_frame
+        X_cam = np.einsum("nij,nj->ni", R[f], self.object_points) + t[f]
+        intr = np.stack([self.intrinsics(x, k) for k in range(len(self.camera_ids))])[self.corner_camera]
+        return distort_project(X_cam, intr)
+
+    def residuals(self, x: Array, sigma_px: float) -> Array:
+        """Weighted residuals: corner misfits in units of σ_px, then the reading priors in units of their σ."""
+        pix = ((self.project(x) - self.image_points) / sigma_px).ravel()
+        prior = x[self.o_readings:self.o_free] / self.options.reading_sigma_arcsec
+        return np.concatenate([pix, prior])
+
+    def sparsity(self) -> csr_matrix:
+        """Which residual depends on which parameter (for scipy's grouped finite differences)."""
+        n_pix = 2 * self.n_corners
+        frame_of_row = np.repeat(self.corner_frame, 2)
+        tt_pos = {i: n for n, i in enumerate(self.tt_frames)}
+        free_pos = {i: n for n, i in enumerate(self.free_frames)}
+        rows: list[Array] = []
+        cols: list[Array] = []
+        for i, frame in enumerate(self.frames):
+            r = np.nonzero(frame_of_row == i)[0]
+            ko = self.camera_offset(int(self.frame_camera[i]))
+            c = list(range(ko, ko + len(INTRINSIC_NAMES)))
+            if frame.kind == "turntable":
+                n = tt_pos[i]
+                c += list(range(ko + len(INTRINSIC_NAMES), ko + CAMERA_BLOCK))
+                c += list(range(self.o_turntable, self.o_turntable + 6))
+                c += [self.o_readings + 2 * n, self.o_readings + 2 * n + 1]
+                if self.options.estimate_nonorthogonality:
+                    c.append(self.o_nonorth)
+            else:
+                n = free_pos[i]
+                c += list(range(self.o_free + 6 * n, self.o_free + 6 * n + 6))
+            rows.append(np.repeat(r, len(c)))
+            cols.append(np.tile(np.array(c), len(r)))
+        prior = np.arange(2 * len(self.tt_frames))
+        rows.append(n_pix + prior)
+        cols.append(self.o_readings + prior)
+        r_all, c_all = np.concatenate(rows), np.concatenate(cols)
+        shape = (n_pix + len(prior), self.size)
+        return coo_matrix((np.ones(len(r_all), dtype=np.int8), (r_all, c_all)), shape=shape).tocsr()
