@@ -32,7 +32,8 @@ class DatasetError(ValueError):
 
 class _Model(BaseModel):
     # A reader ignores keys it does not know, and a writer may add keys: keep them.
-    model_config = ConfigDict(extra="allow")
+    # JSON as Python reads it allows NaN and Infinity; no number in these documents may be either.
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
 
 
 # --- manifest -------------------------------------------------------------------------
@@ -73,8 +74,8 @@ class CharucoSpec(_Model):
     def _marker_fits(self) -> "CharucoSpec":
         if self.marker_mm >= self.square_mm:
             raise ValueError("marker_mm must be smaller than square_mm")
-        if not hasattr(cv2.aruco, self.dictionary):
-            raise ValueError(f"unknown ArUco dictionary {self.dictionary!r}")
+        if not (self.dictionary.startswith("DICT_") and isinstance(getattr(cv2.aruco, self.dictionary, None), int)):
+            raise ValueError(f"unknown ArUco dictionary {self.dictionary!r}; use a predefined one such as DICT_5X5_100")
         return self
 
     @property

@@ -112,12 +112,14 @@ def find_facing_pose(geometry: StationGeometry, camera_id: str, step_deg: float 
                     scored.append((round(view.obliquity_deg, 3), abs(m_) + abs(a_), m_, a_))
         return min(scored)[2:] if scored else None
 
-    coarse = best_of(np.arange(-180.0, 180.0, step_deg), np.arange(lo, hi + 1e-9, step_deg))
+    main_lo = max(geometry.main_limits_deg[0], -180.0)
+    main_hi = min(geometry.main_limits_deg[1], main_lo + 360.0 - 1e-9)
+    coarse = best_of(np.arange(main_lo, main_hi + 1e-9, step_deg), np.arange(lo, hi + 1e-9, step_deg))
     if coarse is None:
         return None
     m0, a0 = coarse
     fine = step_deg / 5
-    return best_of(np.arange(m0 - step_deg, m0 + step_deg + 1e-9, fine),
+    return best_of(np.arange(max(main_lo, m0 - step_deg), min(main_hi, m0 + step_deg) + 1e-9, fine),
                    np.arange(max(lo, a0 - step_deg), min(hi, a0 + step_deg) + 1e-9, fine))
 
 
@@ -149,11 +151,6 @@ def _spread(values: list[float], count: int) -> list[float]:
     return [values[i] for i in sorted(set(idx.tolist()))]
 
 
-def wrap_main(main_deg: float) -> float:
-    """A main-axis reading wrapped into (-180, 180]."""
-    return float(180.0 - (180.0 - main_deg) % 360.0)
-
-
 def plan_camera(geometry: StationGeometry, camera_id: str, count: int = 11, margin_px: float = 40.0,
                 step_deg: float = 0.5, span_deg: float = 60.0) -> CameraPlan:
     """Plan ``count`` readings for one camera: a sweep of the main axis alone and a sweep of the
@@ -164,7 +161,8 @@ def plan_camera(geometry: StationGeometry, camera_id: str, count: int = 11, marg
     paper), so its sweeps are the pure rotations about Z_t and X_t of Appendix A.1.
     Raises ValueError when the camera never sees the whole board, or over too small a range.
     """
-    if board_view(geometry, camera_id, 0.0, 0.0, margin_px).visible:
+    main_lo, main_hi = geometry.main_limits_deg
+    if main_lo <= 0.0 <= main_hi and board_view(geometry, camera_id, 0.0, 0.0, margin_px).visible:
         facing: tuple[float, float] | None = (0.0, 0.0)
     else:
         facing = find_facing_pose(geometry, camera_id, margin_px=margin_px)
@@ -175,14 +173,15 @@ def plan_camera(geometry: StationGeometry, camera_id: str, count: int = 11, marg
              if a != facing[1]]
     n_aux = min(len(auxes), count // 2)
     readings = [(facing[0], float(a)) for a in _spread(auxes, n_aux)]
-    readings = [(wrap_main(m), float(round(a, 4))) for m, a in
+    # Readings stay contiguous with the facing pose (never wrapped), so a sweep never crosses a seam.
+    readings = [(float(round(m, 4)), float(round(a, 4))) for m, a in
                 [(float(m), facing[1]) for m in _spread(mains, count - len(readings))] + readings]
     if len(readings) < min(count, 4):
         raise ValueError(
             f"camera {camera_id!r} sees the whole board over too small a range "
             f"(main {mains[0]:.1f}..{mains[-1]:.1f}°, aux {facing[1]:.1f}° +- {len(auxes) * step_deg / 2:.1f}°)"
         )
-    return CameraPlan(camera_id, (wrap_main(facing[0]), facing[1]), readings)
+    return CameraPlan(camera_id, facing, readings)
 
 
 def order_for_travel(readings: list[tuple[float, float]], start: tuple[float, float] = (0.0, 0.0),
