@@ -198,7 +198,11 @@ class Scenario(_Strict):
         )
 
     def camera_specs(self) -> list[CameraSpec]:
-        return [CameraSpec(id=c.id, width=c.width, height=c.height) for c in self.cameras]
+        """Manifest camera entries; each carries its nominal installation (angles rounded to 90°)
+        for the Euler branch choice, as a real station's file would."""
+        return [CameraSpec(id=c.id, width=c.width, height=c.height,
+                           nominal_euler_213_deg=[float(90.0 * round(a / 90.0)) for a in c.euler_213_deg])
+                for c in self.cameras]
 
     def turntable_spec(self) -> TurntableSpec:
         return TurntableSpec(kinematics=self.turntable.kinematics, accuracy_arcsec=self.turntable.accuracy_arcsec)

@@ -1,4 +1,4 @@
-"""From detected corners to a DATASET.md result: Zhang per camera, then method=joint or method=paper.
+"""From detected corners to a DATASET.md result with method=joint: Zhang per camera, closed-form rig, joint fit.
 
 Input is a list of :class:`solver.model.FrameObservation` (corners already in the physical
 board frame) plus the image sizes and the gauge; output is a
@@ -7,10 +7,8 @@ board frame) plus the image sizes and the gauge; output is a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from solver.dataset import (
@@ -19,6 +17,7 @@ from solver.dataset import (
 from solver.frames import (
     Kinematics, Mat3, body_origin_in_world, matrix_to_euler213, rvec_tvec_to_pose,
 )
+from solver.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from solver.initial import InitialRig, ObservabilityError, PoseView, initial_rig
 from solver.joint import JointSolution, solve_joint
 from solver.model import INTRINSIC_NAMES, FrameObservation, ModelOptions, ParameterLayout, rodrigues
@@ -26,28 +25,15 @@ from solver.model import INTRINSIC_NAMES, FrameObservation, ModelOptions, Parame
 MIN_FRAMES_PER_CAMERA = 4
 
 
-@dataclass
-class ZhangCamera:
-    """Zhang's method for one camera: intrinsics and each view's board-to-camera pose."""
-
-    K: np.ndarray
-    dist: np.ndarray
-    rms_px: float
-    poses: dict[str, tuple[np.ndarray, np.ndarray]]
-    per_view_rms_px: dict[str, float]
-
-
-def zhang(frames: list[FrameObservation], image_size: tuple[int, int]) -> ZhangCamera:
-    """cv2.calibrateCamera over all of one camera's frames (skew 0, k1, k2, p1, p2, k3)."""
-    obj = [f.object_points.astype(np.float32) for f in frames]
-    img = [f.image_points.astype(np.float32) for f in frames]
-    rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(
-        obj, img, image_size, None, None,
-        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))
-    ids = [f.frame_id for f in frames]
-    return ZhangCamera(K=K, dist=dist.ravel()[:5], rms_px=float(rms),
-                       poses={i: (r.ravel(), t.ravel()) for i, r, t in zip(ids, rvecs, tvecs)},
-                       per_view_rms_px={i: float(e) for i, e in zip(ids, np.ravel(per_view))})
+def check_gauge(gauge: Gauge | None) -> None:
+    """Images see only r_tb^b + r_bk^b; splitting it needs exactly one outside number (CONVENTIONS.md)."""
+    given = [] if gauge is None else [k for k in ("mount_height_mm", "body_origin_world_z_mm")
+                                      if getattr(gauge, k, None) is not None]
+    if len(given) != 1:
+        raise ObservabilityError(
+            "gauge: the images fix only the sum r_tb^b + r_bk^b; give exactly one of mount_height_mm (the "
+            "turntable's h) or body_origin_world_z_mm (the caliper value), got "
+            + (", ".join(given) if given else "none"))
 
 
 def check_frames(frames: list[FrameObservation], camera_ids: list[str]) -> None:
@@ -73,7 +59,7 @@ def check_frames(frames: list[FrameObservation], camera_ids: list[str]) -> None:
             f"Add frames turned about the {axis} axis.")
 
 
-def start_point(frames: list[FrameObservation], cameras: dict[str, ZhangCamera], rig: InitialRig,
+def start_point(frames: list[FrameObservation], cameras: dict[str, IntrinsicsResult], rig: InitialRig,
                 layout: ParameterLayout) -> np.ndarray:
     """The joint estimator's start vector from Zhang and the closed-form rig."""
     x = np.zeros(layout.size)
@@ -85,7 +71,7 @@ def start_point(frames: list[FrameObservation], cameras: dict[str, ZhangCamera],
     x[layout.o_turntable + 3:layout.o_turntable + 6] = rig.r_wt_w
     for n, i in enumerate(layout.free_frames):
         f = layout.frames[i]
-        rvec, tvec = cameras[f.camera_id].poses[f.frame_id]
+        rvec, tvec = cameras[f.camera_id].rvecs[f.frame_id], cameras[f.camera_id].tvecs[f.frame_id]
         x[layout.o_free + 6 * n:layout.o_free + 6 * n + 6] = np.r_[rvec, tvec]
     return x
 
@@ -172,16 +158,18 @@ def calibrate_joint(frames: list[FrameObservation], image_sizes: dict[str, tuple
                     progress: Callable[[str], None] | None = None) -> tuple[ResultDocument, JointSolution]:
     """method=joint on detected corners: Zhang per camera, closed-form rig, then the joint fit."""
     camera_ids = sorted(image_sizes)
+    check_gauge(gauge)
     check_frames(frames, camera_ids)
     say = progress or (lambda _m: None)
     cameras = {}
     for c in camera_ids:
         say(f"Zhang's method for camera {c}")
-        cameras[c] = zhang([f for f in frames if f.camera_id == c], image_sizes[c])
+        cameras[c] = calibrate_intrinsics(
+            {f.frame_id: (f.object_points, f.image_points) for f in frames if f.camera_id == c}, image_sizes[c])
     views = []
     for f in frames:
         if f.kind == "turntable":
-            C_k_w, r_wk_w = rvec_tvec_to_pose(*cameras[f.camera_id].poses[f.frame_id])
+            C_k_w, r_wk_w = rvec_tvec_to_pose(cameras[f.camera_id].rvecs[f.frame_id], cameras[f.camera_id].tvecs[f.frame_id])
             views.append(PoseView(f.frame_id, f.camera_id, f.reading_deg[0], f.reading_deg[1], C_k_w, r_wk_w))
     rig = initial_rig(views, gauge, camera_ids, kinematics)
     options = ModelOptions(kinematics=Kinematics(kinematics), reading_sigma_arcsec=reading_sigma_arcsec,
@@ -194,4 +182,4 @@ def calibrate_joint(frames: list[FrameObservation], image_sizes: dict[str, tuple
     return joint_result(solution, nominal_euler), solution
 
 
-__all__ = ["calibrate_joint", "zhang", "check_frames", "joint_result", "INTRINSIC_NAMES"]
+__all__ = ["calibrate_joint", "check_frames", "joint_result", "INTRINSIC_NAMES"]

@@ -16,6 +16,9 @@ from solver.dataset import Intrinsics
 from solver.frames import Mat3, Vec3
 
 
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
     """Intrinsics A_k, distortion kc_k and the sensor size of one camera."""
@@ -42,9 +45,14 @@ class PinholeCamera:
         return self.project(pts_cam), pts_cam[:, 2] > 1e-6
 
     def normalized_rays(self, pixels: ArrayLike) -> NDArray[np.float64]:
-        """Undistorted normalised coordinates (x/z, y/z) of pixels (N, 2); exact to about 1e-8 px."""
+        """Undistorted normalised coordinates (x/z, y/z) of pixels (N, 2).
+
+        cv2.undistortPoints' default 5 iterations leave up to 1.6e-4 px round-trip error with
+        the scenarios' distortion (measured over full 1280 x 1024 pixel grids); these criteria
+        bring it to 1e-9 px.
+        """
         pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
-        return cv2.undistortPoints(pts, self.K, self.dist).reshape(-1, 2)
+        return cv2.undistortPoints(pts, self.K, self.dist, criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
 
     def inside(self, pixels: ArrayLike, margin_px: float = 0.0) -> NDArray[np.bool_]:
         """Which pixels (N, 2) lie inside the sensor with ``margin_px`` to spare."""

@@ -1,0 +1,183 @@
+"""``mfns intrinsics``: calibrate one plain camera from checkerboard images (Zhang's method).
+
+Detects the board in every image (in parallel, progress on stderr), calibrates, and prints a
+summary or, with ``--json``, exactly one JSON object on stdout. Exit codes: 0 done, 1 calibration
+impossible (too few usable images, degenerate views), 2 bad arguments or an unreadable image.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import Enum
+from pathlib import Path
+
+import cv2
+import numpy as np
+import typer
+
+from solver.dataset import CheckerboardSpec
+from solver.detection import DEFAULT_MIN_SHARPNESS, detect_many, require_orientable
+from solver.intrinsics import CalibrationError, calibrate_intrinsics
+
+
+class Method(str, Enum):
+    classic = "classic"
+    sb = "sb"
+
+
+class OriginSquare(str, Enum):
+    black = "black"
+    white = "white"
+
+
+class UnreadableImage(Exception):
+    def __init__(self, path: Path, why: str) -> None:
+        super().__init__(f"{path}: {why}")
+        self.path = path
+
+
+def parse_board(text: str) -> tuple[int, int]:
+    """'9x6' -> (9, 6): inner corners, columns x rows."""
+    parts = text.lower().replace("×", "x").split("x")
+    try:
+        cols, rows = (int(p) for p in parts)
+    except ValueError:
+        raise typer.BadParameter(f"{text!r}: want inner corners as COLUMNSxROWS, e.g. 9x6") from None
+    if cols < 2 or rows < 2:
+        raise typer.BadParameter(f"{text!r}: need at least 2 x 2 inner corners")
+    return cols, rows
+
+
+def read_image(path: Path) -> np.ndarray:
+    """An image file as an array (grey, colour or 16-bit as stored); UnreadableImage names the file."""
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise UnreadableImage(path, f"cannot read: {exc.strerror or exc}") from None
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise UnreadableImage(path, "not a decodable image")
+    return image
+
+
+def _names(paths: list[Path]) -> list[str]:
+    """File names as the keys of the report; the paths as given where two names clash."""
+    names = [p.name for p in paths]
+    return [p.name if names.count(p.name) == 1 else str(p) for p in paths]
+
+
+def _fail(message: str, code: int) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def intrinsics(
+    images: list[Path] = typer.Argument(..., help="checkerboard images of one camera"),
+    board: str = typer.Option(..., "--board", help="inner corners COLUMNSxROWS, e.g. 9x6"),
+    square: float = typer.Option(..., "--square", help="square side, mm"),
+    fix_aspect_ratio: bool = typer.Option(False, "--fix-aspect-ratio", help="keep fx = fy (CALIB_FIX_ASPECT_RATIO)"),
+    method: Method = typer.Option(Method.classic, "--method", help="corner detector"),
+    origin_square: OriginSquare = typer.Option(OriginSquare.black, "--origin-square",
+                                               help="colour of the square diagonal to corner (0, 0)"),
+    min_sharpness: float = typer.Option(DEFAULT_MIN_SHARPNESS, "--min-sharpness",
+                                        help="reject images whose sharpness (1 / edge width, 1/px) is lower"),
+    workers: int = typer.Option(0, "--workers", help="detection threads (0: one per core)"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+) -> None:
+    """Calibrate a plain camera's intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3) from board images."""
+    cols, rows = parse_board(board)
+    if not square > 0:
+        _fail(f"--square must be a positive length in mm, got {square}", 2)
+    spec = CheckerboardSpec(inner_corners=(cols, rows), square_mm=square, origin_square=origin_square.value)
+    try:
+        require_orientable(spec)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+    for path in images:
+        if not path.is_file():
+            _fail(f"{path}: no such image file", 2)
+
+    names = _names(images)
+    sizes: dict[str, tuple[int, int]] = {}
+
+    def loader(name: str, path: Path):
+        def load() -> np.ndarray:
+            image = read_image(path)
+            sizes[name] = (image.shape[1], image.shape[0])
+            return image
+        return load
+
+    def progress(done: int, total: int) -> None:
+        sys.stderr.write(f"\rdetecting {done}/{total} images")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    try:
+        detections = detect_many([(n, loader(n, p)) for n, p in zip(names, images)], spec,
+                                 workers=workers or None, progress=progress,
+                                 method=method.value, min_sharpness=min_sharpness)
+    except UnreadableImage as exc:
+        sys.stderr.write("\n")
+        _fail(str(exc), 2)
+
+    distinct = sorted(set(sizes.values()))
+    if len(distinct) > 1:
+        listing = ", ".join(f"{n} {w}x{h}" for n, (w, h) in sizes.items())
+        _fail(f"images differ in size ({listing}); calibrate one camera at a time", 2)
+    width, height = distinct[0]
+    rejected = {n: d.reason for n, d in detections.items() if not d.ok}
+    views = {n: (d.object_points, d.image_points) for n, d in detections.items() if d.ok}
+    try:
+        result = calibrate_intrinsics(views, (width, height), fix_aspect_ratio=fix_aspect_ratio)
+    except CalibrationError as exc:
+        message = f"{exc} ({len(views)} of {len(images)} images usable)"
+        if as_json:
+            typer.echo(json.dumps({"error": message, "rejected": rejected}))
+        typer.echo(f"error: {message}", err=True)
+        for n, why in rejected.items():
+            typer.echo(f"  rejected {n}: {why}", err=True)
+        raise typer.Exit(1) from None
+
+    if as_json:
+        typer.echo(json.dumps({
+            "fx": result.fx, "fy": result.fy, "cx": result.cx, "cy": result.cy,
+            "dist": [float(v) for v in result.dist], "rms_px": result.rms_px,
+            "per_view_rms_px": result.per_view_rms_px, "rejected": rejected,
+            "image_size": [width, height], "sigma": result.sigma,
+        }))
+        return
+    typer.echo(_summary(result, spec, method.value, len(images), rejected))
+
+
+def _summary(result, spec: CheckerboardSpec, method: str, n_images: int, rejected: dict[str, str]) -> str:
+    s = result.sigma or {}
+
+    def pm(key: str, digits: int = 3) -> str:
+        return f" ± {s[key]:.{digits}f}" if key in s and s[key] > 0 else ""
+
+    w, h = result.image_size
+    lines = [
+        f"{n_images} images, {len(result.per_view_rms_px)} used, {len(rejected)} rejected "
+        f"(board {spec.columns}x{spec.rows} inner corners, {spec.square_mm:g} mm squares, {method} detector)",
+        f"image size  {w} x {h} px",
+        f"fx  {result.fx:10.3f}{pm('fx')} px",
+        f"fy  {result.fy:10.3f}{pm('fy')} px",
+        f"cx  {result.cx:10.3f}{pm('cx')} px",
+        f"cy  {result.cy:10.3f}{pm('cy')} px",
+        "dist  " + "  ".join(f"{k} {v:+.6f}" for k, v in zip(("k1", "k2", "p1", "p2", "k3"), result.dist)),
+        f"RMS  {result.rms_px:.4f} px",
+        "per-view RMS (px):",
+    ]
+    worst = max(result.per_view_rms_px.values())
+    for name, err in result.per_view_rms_px.items():
+        lines.append(f"  {name:<24} {err:.4f}{'  <- worst' if err == worst else ''}")
+    if rejected:
+        lines.append("rejected:")
+        lines += [f"  {name:<24} {why}" for name, why in rejected.items()]
+    return "\n".join(lines)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("intrinsics")(intrinsics)

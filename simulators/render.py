@@ -1,0 +1,363 @@
+"""The renderer: what camera k sees of the fixed checkerboard, LED beacons and the laser spot.
+
+Each pixel takes the exact mean of the board's (piecewise constant) reflectance over its
+footprint in the board plane: a box filter, not point or supersampled samples, so rendered
+inner corners sit where the truth projection (``cv2.projectPoints``) puts them. Then a
+Gaussian blur, the exposure gain, beacons and the laser spot, read noise and quantisation.
+
+Frames and units as ../shared/design/CONVENTIONS.md: the board (world) frame w has inner
+corner (i, j) at (i·s, j·s, 0) mm (DATASET.md's physical board frame); a camera pose is
+(C_k^w, r_wk^w) with r_wk^w in mm; pixels follow OpenCV (centre of the top-left pixel at
+(0, 0)). Intensities are digital numbers (DN) on the 8-bit scale 0..255, as in
+:class:`simulators.scene.RenderSettings`; a 16-bit image is the same picture scaled by 257.
+
+Method (per frame, after a per-camera cache of the undistorted rays of every pixel corner):
+each corner ray is intersected with the plane Z_w = 0, which gives every pixel's footprint
+as a quad (straight edges in the board plane: exact to second order in the pixel size).
+Pixels whose quad lies in one cell of the colour grid take that cell's colour. For the
+others, Green's theorem turns the area integral of the colour f into the contour integral
+of G(x, y) dy, G(x, y) = ∫ f(x', y) dx' from the grid's left edge; each quad edge is split
+at the grid lines it crosses, G is linear along each piece, and the midpoint rule is exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import ndtr
+
+from simulators.scene import BoardTruth, RenderSettings, Scenario
+from solver.camera import PinholeCamera
+from solver.frames import Mat3, Vec3
+
+FloatImage = NDArray[np.float64]
+
+MAX_CROSSINGS = 8
+"""Grid lines per axis that one pixel edge may cross and still be integrated exactly;
+beyond that (far-away or grazing views, aliasing territory) a pixel takes the mean colour
+of its four corners."""
+
+BEACON_SIGMA_PX = 2.0
+LASER_SIGMA_PX = 3.0
+BEACON_PEAK = 0.95
+"""A beacon's peak at exposure 1, as a fraction of full scale, over the background level."""
+LASER_PEAK = 0.9
+"""The laser spot's added peak at exposure 1, as a fraction of full scale."""
+FULL_SCALE_DN = 255.0
+"""Top of the 8-bit DN scale on which RenderSettings are given."""
+
+
+# --- the board's colour grid ------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ColourGrid:
+    """The board's reflectance as a table over a rectilinear grid of the board plane, mm and DN.
+
+    Breakpoints ``xb`` (nx,) and ``yb`` (ny,) in mm, board frame. Cell (i, j) of ``colour``
+    ((ny + 1) x (nx + 1), indexed [j, i]) covers [xb[i-1], xb[i]) x [yb[j-1], yb[j]), with
+    xb[-1] = -inf and xb[nx] = +inf; the outermost cells are background and extend to
+    infinity. ``cum[j, i]`` = ∫ colour dx from xb[0] to the cell's left edge ``x_left[i]``
+    (x_left[0] = xb[0], where G is extended linearly into the infinite cell).
+    """
+
+    xb: NDArray[np.float64]
+    yb: NDArray[np.float64]
+    colour: NDArray[np.float64]
+    cum: NDArray[np.float64]
+    x_left: NDArray[np.float64]
+
+    def cell(self, x: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """Cell indices (i, j) of board points (x, y) mm."""
+        return np.searchsorted(self.xb, x, side="right"), np.searchsorted(self.yb, y, side="right")
+
+    def primitive(self, x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """G(x, y) = ∫ f(x', y) dx' from xb[0] to x, DN·mm (negative left of xb[0])."""
+        i, j = self.cell(x, y)
+        return self.cum[j, i] + self.colour[j, i] * (x - self.x_left[i])
+
+
+def board_colour(board: BoardTruth, settings: RenderSettings, x: NDArray[np.float64],
+                 y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Reflectance in DN at board points (x, y) mm: squares, white margin, background.
+
+    Squares cover X in [-s, cols·s), Y in [-s, rows·s); square [i s, (i+1) s) x [j s, (j+1) s)
+    has the colour ``origin_square`` when i + j is even (the square at i = j = -1 is the one
+    diagonal to inner corner (0, 0)), the other colour when odd. A white margin of
+    ``border_squares``·s surrounds them; beyond it, ``background_dn``.
+    """
+    s = board.square_mm
+    cols, rows = board.inner_corners
+    m = board.border_squares * s
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    in_squares = (x >= -s) & (x < cols * s) & (y >= -s) & (y < rows * s)
+    in_board = (x >= -s - m) & (x < cols * s + m) & (y >= -s - m) & (y < rows * s + m)
+    parity_even = (np.floor(x / s) + np.floor(y / s)) % 2 == 0
+    origin_black = board.origin_square == "black"
+    black = parity_even == origin_black
+    square = np.where(black, settings.black_dn, settings.white_dn)
+    return np.where(in_squares, square, np.where(in_board, settings.white_dn, settings.background_dn))
+
+
+def _breakpoints(square_mm: float, inner: int, border_mm: float) -> NDArray[np.float64]:
+    """Grid lines along one axis, mm: the margin's outer edges and the squares' edges."""
+    lines = square_mm * np.arange(-1, inner + 1, dtype=float)
+    if border_mm > 0:
+        lines = np.concatenate([[lines[0] - border_mm], lines, [lines[-1] + border_mm]])
+    return lines
+
+
+def colour_grid(board: BoardTruth, settings: RenderSettings) -> ColourGrid:
+    """The board's :class:`ColourGrid`; a fractional ``border_squares`` is exact too."""
+    if board.border_squares < 0:
+        raise ValueError(f"border_squares must be >= 0, got {board.border_squares}")
+    s = board.square_mm
+    cols, rows = board.inner_corners
+    xb = _breakpoints(s, cols, board.border_squares * s)
+    yb = _breakpoints(s, rows, board.border_squares * s)
+
+    def centres(b: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.concatenate([[b[0] - s], 0.5 * (b[:-1] + b[1:]), [b[-1] + s]])
+
+    cx, cy = np.meshgrid(centres(xb), centres(yb))
+    colour = board_colour(board, settings, cx, cy)
+    widths = np.concatenate([[0.0], np.diff(xb), [0.0]])  # cell 0 and the last: integrated from their left edge
+    cum = np.concatenate([np.zeros((colour.shape[0], 1)), np.cumsum(colour * widths, axis=1)[:, :-1]], axis=1)
+    x_left = np.concatenate([[xb[0]], xb])
+    return ColourGrid(xb, yb, colour, cum, x_left)
+
+
+# --- per-camera cache -------------------------------------------------------------------
+
+def pixel_corner_rays(camera: PinholeCamera) -> NDArray[np.float64]:
+    """Undistorted normalised rays (x/z, y/z) of every pixel corner, (H+1, W+1, 2).
+
+    Corner (r, c) is at pixel coordinates (c - 0.5, r - 0.5) (OpenCV pixel centres are
+    integers); round-trip error to cv2.projectPoints about 1e-9 px.
+    """
+    u = np.arange(camera.width + 1, dtype=np.float64) - 0.5
+    v = np.arange(camera.height + 1, dtype=np.float64) - 0.5
+    uu, vv = np.meshgrid(u, v)
+    rays = camera.normalized_rays(np.stack([uu, vv], axis=-1).reshape(-1, 2))
+    return rays.reshape(camera.height + 1, camera.width + 1, 2)
+
+
+# --- per-frame geometry -----------------------------------------------------------------
+
+def corners_on_board(ray_x: NDArray[np.float64], ray_y: NDArray[np.float64], C_k_w: Mat3,
+                     r_wk_w: Vec3) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Where the pixel-corner rays (x/z, y/z, 1) in the camera frame, each (H+1, W+1), meet Z_w = 0.
+
+    A ray's world point is r_wk^w + lambda C_k^w (x, y, 1). Returns (X, Y) mm in the board
+    frame and a mask of the rays that hit the plane in front of the camera (lambda > 0)
+    while the camera is on the board's visible side (r_wk^w z < 0).
+    """
+    C = np.asarray(C_k_w, dtype=float)
+    r = np.asarray(r_wk_w, dtype=float)
+    dz = C[2, 0] * ray_x + C[2, 1] * ray_y + C[2, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = -r[2] / dz
+    valid = np.isfinite(lam) & (lam > 0) & (r[2] < 0)
+    lam[~valid] = 0.0
+    X = (C[0, 0] * ray_x + C[0, 1] * ray_y + C[0, 2]) * lam + r[0]
+    Y = (C[1, 0] * ray_x + C[1, 1] * ray_y + C[1, 2]) * lam + r[1]
+    return X, Y, valid
+
+
+def _quad_corners(a: NDArray, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> NDArray:
+    """Values of a corner array (H+1, W+1) at the 4 corners of pixels (rows, cols), (N, 4),
+    in the order top-left, top-right, bottom-right, bottom-left."""
+    return np.stack([a[rows, cols], a[rows, cols + 1], a[rows + 1, cols + 1], a[rows + 1, cols]], axis=1)
+
+
+def _crossing_params(p0: NDArray[np.float64], p1: NDArray[np.float64], c0: NDArray[np.intp],
+                     c1: NDArray[np.intp], lines: NDArray[np.float64], k: int) -> NDArray[np.float64]:
+    """Parameters t in [0, 1] (E, k) where edges p0 -> p1 (one coordinate) cross grid ``lines``;
+    cell indices c0, c1 of the ends; unused slots are 1."""
+    lo = np.minimum(c0, c1)
+    n = np.abs(c1 - c0)
+    m = lo[:, None] + np.arange(k)[None, :]
+    used = np.arange(k)[None, :] < n[:, None]
+    line = lines[np.clip(m, 0, len(lines) - 1)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (line - p0[:, None]) / (p1 - p0)[:, None]
+    return np.where(used, np.clip(t, 0.0, 1.0), 1.0)
+
+
+def exact_pixel_means(grid: ColourGrid, qx: NDArray[np.float64], qy: NDArray[np.float64], qi: NDArray[np.intp],
+                      qj: NDArray[np.intp], k: int) -> NDArray[np.float64]:
+    """Exact mean colour (DN) over quads (N, 4) of board points mm, by Green's theorem.
+
+    ``qi``, ``qj`` are the corners' cell indices; every edge must cross at most ``k`` grid
+    lines per axis. Mean = ∮ G dy / ∮ x dy, both over the same closed polygon.
+    """
+    x0, y0 = qx.ravel(), qy.ravel()
+    x1, y1 = np.roll(qx, -1, axis=1).ravel(), np.roll(qy, -1, axis=1).ravel()
+    i0, j0 = qi.ravel(), qj.ravel()
+    i1, j1 = np.roll(qi, -1, axis=1).ravel(), np.roll(qj, -1, axis=1).ravel()
+    t = np.concatenate([
+        np.zeros((x0.size, 1)),
+        _crossing_params(x0, x1, i0, i1, grid.xb, k),
+        _crossing_params(y0, y1, j0, j1, grid.yb, k),
+        np.ones((x0.size, 1)),
+    ], axis=1)
+    t.sort(axis=1)
+    tm = 0.5 * (t[:, 1:] + t[:, :-1])
+    dt = t[:, 1:] - t[:, :-1]
+    ex, ey = (x1 - x0)[:, None], (y1 - y0)[:, None]
+    xm, ym = x0[:, None] + tm * ex, y0[:, None] + tm * ey
+    flux = (grid.primitive(xm, ym) * dt * ey).sum(axis=1).reshape(qx.shape).sum(axis=1)
+    area = (0.5 * (x0 + x1) * (y1 - y0)).reshape(qx.shape).sum(axis=1)
+    return flux / area
+
+
+def board_image(grid: ColourGrid, X: NDArray[np.float64], Y: NDArray[np.float64], valid: NDArray[np.bool_],
+                background_dn: float) -> FloatImage:
+    """Pixel-area means (H, W) DN of the board's colour, from the pixel corners' board points
+    (X, Y) mm (H+1, W+1) and their validity mask. Pixels with an invalid corner show background."""
+    ci, cj = grid.cell(X, Y)
+    tl_i, tl_j = ci[:-1, :-1], cj[:-1, :-1]
+    same = ((tl_i == ci[:-1, 1:]) & (tl_i == ci[1:, 1:]) & (tl_i == ci[1:, :-1])
+            & (tl_j == cj[:-1, 1:]) & (tl_j == cj[1:, 1:]) & (tl_j == cj[1:, :-1]))
+    ok = valid[:-1, :-1] & valid[:-1, 1:] & valid[1:, 1:] & valid[1:, :-1]
+    image = np.where(ok, grid.colour[tl_j, tl_i], background_dn)
+    rows, cols = np.nonzero(ok & ~same)
+    if rows.size == 0:
+        return image
+    qi, qj = _quad_corners(ci, rows, cols), _quad_corners(cj, rows, cols)
+    span = np.maximum(np.abs(qi - np.roll(qi, -1, axis=1)).max(axis=1), np.abs(qj - np.roll(qj, -1, axis=1)).max(axis=1))
+    exact = span <= MAX_CROSSINGS
+    if not exact.all():  # fallback: the mean colour of the four corners
+        fr, fc = rows[~exact], cols[~exact]
+        image[fr, fc] = grid.colour[_quad_corners(cj, fr, fc), _quad_corners(ci, fr, fc)].mean(axis=1)
+        rows, cols, qi, qj, span = rows[exact], cols[exact], qi[exact], qj[exact], span[exact]
+    # Group by how many lines an edge crosses, so that the common single crossings stay cheap.
+    for k_lo, k_hi in ((0, 1), (1, 2), (2, MAX_CROSSINGS)):
+        sel = (span > k_lo) & (span <= k_hi)
+        if sel.any():
+            r, c = rows[sel], cols[sel]
+            image[r, c] = exact_pixel_means(grid, _quad_corners(X, r, c), _quad_corners(Y, r, c), qi[sel], qj[sel], k_hi)
+    return image
+
+
+# --- spots --------------------------------------------------------------------------------
+
+def add_gaussian_spot(image: FloatImage, uv: NDArray[np.float64], sigma_px: float, peak_dn: float) -> None:
+    """Add, in place, a pixel-area-integrated Gaussian of peak ``peak_dn`` DN centred at pixel ``uv``."""
+    h, w = image.shape
+    half = int(np.ceil(5 * sigma_px))
+    u0, v0 = int(np.floor(uv[0])) - half, int(np.floor(uv[1])) - half
+    u = np.arange(max(u0, 0), min(u0 + 2 * half + 2, w))
+    v = np.arange(max(v0, 0), min(v0 + 2 * half + 2, h))
+    if u.size == 0 or v.size == 0:
+        return
+    norm = np.sqrt(2 * np.pi) * sigma_px
+
+    def profile(p: NDArray[np.intp], centre: float) -> NDArray[np.float64]:
+        return norm * (ndtr((p + 0.5 - centre) / sigma_px) - ndtr((p - 0.5 - centre) / sigma_px))
+
+    image[v[0]:v[-1] + 1, u[0]:u[-1] + 1] += peak_dn * np.outer(profile(v, uv[1]), profile(u, uv[0]))
+
+
+def occluded_by_board(board: BoardTruth, points_w: NDArray[np.float64], r_wk_w: Vec3) -> NDArray[np.bool_]:
+    """Which world points (N, 3) mm the board (squares and margin) hides from a camera at r_wk_w."""
+    r = np.asarray(r_wk_w, dtype=float)
+    p = np.asarray(points_w, dtype=float).reshape(-1, 3)
+    crosses = p[:, 2] * r[2] < 0  # the segment camera -> point crosses Z_w = 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = r[2] / (r[2] - p[:, 2])
+    hit = r[None, :2] + f[:, None] * (p[:, :2] - r[None, :2])
+    s, m = board.square_mm, board.border_squares * board.square_mm
+    cols, rows = board.inner_corners
+    inside = ((hit[:, 0] >= -s - m) & (hit[:, 0] <= cols * s + m)
+              & (hit[:, 1] >= -s - m) & (hit[:, 1] <= rows * s + m))
+    return crosses & inside
+
+
+# --- the renderer -------------------------------------------------------------------------
+
+class Renderer:
+    """Renders camera images of a :class:`~simulators.scene.Scenario`'s board, beacons and laser.
+
+    The undistorted pixel-corner rays of each camera are computed once (about 0.1-0.2 s
+    for 1280 x 1024) on first use and reused for every frame.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.settings: RenderSettings = scenario.render
+        self.grid = colour_grid(scenario.board, scenario.render)
+        self._rays: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+
+    def rays(self, camera_id: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Cached undistorted pixel-corner rays of camera ``camera_id``: x/z and y/z, each (H+1, W+1)."""
+        if camera_id not in self._rays:
+            rays = pixel_corner_rays(self.scenario.camera(camera_id).pinhole)
+            self._rays[camera_id] = (np.ascontiguousarray(rays[..., 0]), np.ascontiguousarray(rays[..., 1]))
+        return self._rays[camera_id]
+
+    def render(self, camera_id: str, C_k_w: np.ndarray, r_wk_w: np.ndarray, rng: np.random.Generator, *,
+               exposure: float = 1.0, laser_spot_w: np.ndarray | None = None,
+               beacons_w: np.ndarray | None = None, blur_sigma_px: float | None = None) -> np.ndarray:
+        """The image (height, width) camera ``camera_id`` takes at pose (C_k^w, r_wk^w mm).
+
+        ``exposure`` multiplies all light (board, beacons, laser); the scene saturates at full
+        scale. ``beacons_w`` (N, 3) mm: LED beacons, each a Gaussian blob of sigma 2 px at
+        its projection, peak about 95 % of full scale over the background at exposure 1,
+        drawn when in front of the camera and not hidden behind the board. ``laser_spot_w``
+        (3,) mm: the laser's spot on the board, a Gaussian of sigma 3 px, drawn when the
+        board's front is seen. ``blur_sigma_px`` overrides the settings' blur (0: none).
+        Read noise (DN, from ``rng``) and quantisation last. Returns uint8, or uint16 scaled
+        to 0..65535 when ``bit_depth`` is 16.
+        """
+        st = self.settings
+        cam = self.scenario.camera(camera_id).pinhole
+        C = np.asarray(C_k_w, dtype=float)
+        r = np.asarray(r_wk_w, dtype=float).ravel()
+        X, Y, valid = corners_on_board(*self.rays(camera_id), C, r)
+        image = board_image(self.grid, X, Y, valid, st.background_dn)
+        sigma = st.blur_sigma_px if blur_sigma_px is None else blur_sigma_px
+        image = self._blur(image, sigma)
+        image = np.minimum(image * exposure, FULL_SCALE_DN)
+        if beacons_w is not None and len(beacons_w):
+            self._draw_beacons(image, cam, C, r, np.asarray(beacons_w, dtype=float).reshape(-1, 3), exposure)
+        if laser_spot_w is not None and r[2] < 0:
+            self._draw_points(image, cam, C, r, np.asarray(laser_spot_w, dtype=float).reshape(1, 3),
+                              LASER_SIGMA_PX, LASER_PEAK * FULL_SCALE_DN * exposure)
+        return self._digitise(np.minimum(image, FULL_SCALE_DN), rng)
+
+    @staticmethod
+    def _blur(image: FloatImage, sigma_px: float) -> FloatImage:
+        """Symmetric Gaussian blur (sigma px); mirrors at the sensor edge."""
+        if sigma_px <= 0:
+            return image
+        return cv2.GaussianBlur(image, (0, 0), sigma_px, sigmaY=sigma_px, borderType=cv2.BORDER_REFLECT)
+
+    def _draw_beacons(self, image: FloatImage, cam: PinholeCamera, C: Mat3, r: Vec3, beacons_w: NDArray[np.float64],
+                      exposure: float) -> None:
+        visible = ~occluded_by_board(self.scenario.board, beacons_w, r)
+        peak = (BEACON_PEAK * FULL_SCALE_DN - self.settings.background_dn) * exposure
+        self._draw_points(image, cam, C, r, beacons_w[visible], BEACON_SIGMA_PX, peak)
+
+    @staticmethod
+    def _draw_points(image: FloatImage, cam: PinholeCamera, C: Mat3, r: Vec3, points_w: NDArray[np.float64],
+                     sigma_px: float, peak_dn: float) -> None:
+        """Add a Gaussian spot at the exact projection of each world point (N, 3) mm in front."""
+        if len(points_w) == 0:
+            return
+        uv, in_front = cam.project_world(points_w, C, r)
+        near = cam.inside(uv, margin_px=-5 * sigma_px)
+        for p in uv[in_front & near]:
+            add_gaussian_spot(image, p, sigma_px, peak_dn)
+
+    def _digitise(self, image: FloatImage, rng: np.random.Generator) -> np.ndarray:
+        """Read noise (DN, 8-bit scale), then rounding and clipping to the bit depth."""
+        st = self.settings
+        scale = 257.0 if st.bit_depth == 16 else 1.0
+        if st.read_noise_dn > 0:
+            image = image + st.read_noise_dn * rng.standard_normal(image.shape)
+        top = 65535 if st.bit_depth == 16 else 255
+        out = np.clip(np.rint(image * scale), 0, top)
+        return out.astype(np.uint16 if st.bit_depth == 16 else np.uint8)

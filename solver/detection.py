@@ -1,0 +1,468 @@
+"""Calibration-board detection: image in, corners in the PHYSICAL board frame out (DATASET.md).
+
+A checkerboard detection is only useful once every corner carries its physical label. OpenCV's
+two chessboard detectors label the same board differently (``findChessboardCorners`` starts at the
+black-diagonal end of an even x odd board, ``findChessboardCornersSB`` usually, not always, at the
+other end), so this module never trusts their order. ``_orient_grid`` puts the corners into the board
+frame of DATASET.md:
+
+* inner corner (i, j), i < columns, j < rows, lies at (i·s, j·s, 0) mm;
+* the square diagonal to corner (0, 0), at X < 0 and Y < 0, has the colour ``board.origin_square``;
+* Z = X × Y points away from the camera (CONVENTIONS.md: a camera that sees the board sits on its
+  -Z side), so in the image the X direction turned by +90° (x right, y down) is the Y direction.
+
+Of the four orders a columns x rows grid can come in (as found, turned by 180°, reversed along i,
+reversed along j), the handedness rule keeps two (as found, 180°) and the colour rule picks one of
+those, provided columns + rows is odd: a 180° turn then swaps the colours of the squares around the
+first corner. Boards with columns + rows even (odd x odd or even x even squares, every square board)
+look the same after a 180° turn and are refused with ``ValueError``.
+
+The colour test reads the squares *inside* the corner grid: by the checkerboard parity the square
+between corners (0, 0), (1, 0), (0, 1), (1, 1) has the same colour as the outer square diagonal to
+(0, 0), so the whole interior votes (each pair of neighbouring squares compared locally, which keeps
+the test sound under uneven light); a low-contrast or inconsistent vote rejects the frame instead of
+guessing.
+
+ChArUco boards (``CharucoSpec``) carry their own ids; the board frame is OpenCV's for that board
+(``CharucoBoard.getChessboardCorners()``, which equals ``CharucoSpec.object_points()``).
+
+Every frame is judged before use and rejected with a reason, never guessed: no board, a partial or
+inconsistent grid, corners too close to the image edge, or blur. Sharpness is ``1 / edge width`` in
+1/px, where the edge width is the 10 %-90 % rise of the black-to-white edges between neighbouring
+corners, measured on the black side (OpenCV's ``estimateChessboardSharpness`` measures the same
+width; 1.3-1.7 px on a sharp render, 2.5-3.5 px on OpenCV's sample images, about 2.5·σ + 0.3 px
+under a Gaussian blur σ ≥ 1 px). Pixels follow OpenCV: the centre of the top-left pixel is (0, 0).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from solver.dataset import CharucoSpec, CheckerboardSpec
+
+Board = CheckerboardSpec | CharucoSpec
+
+METHODS = ("classic", "sb")
+DEFAULT_METHOD = "classic"
+DEFAULT_MIN_SHARPNESS = 0.15        # 1/px: edges wider than ~6.7 px (Gaussian σ ≳ 2 px) are "blurred"
+DEFAULT_EDGE_MARGIN_PX = 5.0        # corners nearer the image border than this are rejected
+MIN_CHARUCO_CORNERS = 6
+MIN_COLOUR_CONTRAST = 10.0          # grey levels (8-bit) between neighbouring squares for the colour test
+MIN_COLOUR_AGREEMENT = 0.9          # fraction of neighbouring-square pairs that must agree
+
+_CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+_SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+DEFAULT_SUBPIX_EPS = 1e-4           # px; OpenCV's left_intrinsics.yml was made with 0.1 (and a half window of 11)
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One frame's board detection, in the physical board frame; ``reason`` says why it was rejected."""
+
+    frame_id: str
+    image_points: np.ndarray | None     # (N, 2) float64 px, OpenCV pixel convention
+    object_points: np.ndarray | None    # (N, 3) float64 mm, physical board frame (DATASET.md)
+    ids: np.ndarray | None              # (N,) int: j·columns + i (checkerboard) or ChArUco corner id
+    reason: str | None                  # None when usable, else why the frame was rejected
+    sharpness: float | None = None      # 1 / edge width, 1/px (higher is sharper)
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None and self.image_points is not None
+
+    @property
+    def edge_width_px(self) -> float | None:
+        return None if not self.sharpness else 1.0 / self.sharpness
+
+
+def _rejected(frame_id: str, reason: str, sharpness: float | None = None) -> Detection:
+    return Detection(frame_id, None, None, None, reason, sharpness)
+
+
+# --- board checks ---------------------------------------------------------------------
+
+def checkerboard_orientable(board: CheckerboardSpec) -> bool:
+    """True when the colour rule can orient the board: columns + rows (inner corners) odd."""
+    return (board.columns + board.rows) % 2 == 1
+
+
+def require_orientable(board: CheckerboardSpec) -> None:
+    """Raise ValueError, with the reason and the fix, for a board no rotation test can orient."""
+    if checkerboard_orientable(board):
+        return
+    cols, rows = board.columns, board.rows
+    raise ValueError(
+        f"checkerboard with {cols} x {rows} inner corners ({cols + 1} x {rows + 1} squares) maps onto "
+        "itself under a 180° turn (the squares' colours repeat), so its detections cannot be put into "
+        "the physical board frame; use an even x odd count of squares, e.g. 12 x 9 squares = "
+        "11 x 8 inner corners (DATASET.md)")
+
+
+# --- image preparation ----------------------------------------------------------------
+
+def to_gray8(image: np.ndarray) -> np.ndarray:
+    """An 8-bit grey view of a grey or BGR image; 16-bit and float images are scaled to their 99.9th percentile."""
+    img = np.asarray(image)
+    if img.ndim == 3:
+        if img.shape[2] == 1:
+            img = img[:, :, 0]
+        else:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.ndim != 2 or img.size == 0:
+        raise ValueError(f"want a 2-D grey image (or BGR), got shape {np.shape(image)}")
+    if img.dtype == np.uint8:
+        return np.ascontiguousarray(img)
+    f = img.astype(np.float64)
+    if not np.isfinite(f).all():
+        f = np.nan_to_num(f, nan=0.0, posinf=0.0, neginf=0.0)
+    lo = float(f.min())
+    hi = float(np.percentile(f, 99.9))
+    if hi <= lo:
+        hi = lo + 1.0
+    return np.clip(np.round((f - lo) * (255.0 / (hi - lo))), 0, 255).astype(np.uint8)
+
+
+def _sample(gray_f: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float32 image at points (..., 2), OpenCV pixel convention."""
+    shape = pts.shape[:-1]
+    flat = pts.reshape(-1, 2).astype(np.float32)
+    mapx = np.ascontiguousarray(flat[:, 0].reshape(1, -1))
+    mapy = np.ascontiguousarray(flat[:, 1].reshape(1, -1))
+    out = cv2.remap(gray_f, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(shape).astype(np.float64)
+
+
+def _edge_distance(points: np.ndarray, width: int, height: int) -> float:
+    x, y = points[:, 0], points[:, 1]
+    return float(min(x.min(), y.min(), (width - 1) - x.max(), (height - 1) - y.max()))
+
+
+# --- sharpness ------------------------------------------------------------------------
+
+def _edge_width_px(gray_f: np.ndarray, a: np.ndarray, b: np.ndarray, black_on_left: np.ndarray) -> float | None:
+    """Median 10-90 % width (px) of the edges between corner pairs a -> b (E, 2).
+
+    ``black_on_left[e]`` says whether the black square lies on the side of (-d_y, d_x), d = b - a.
+    The profile runs from the edge's midpoint perpendicular into the black square; for a symmetric
+    blur the midpoint sits at 50 % and the 10 % level at half the full width from it.
+    """
+    if len(a) == 0:
+        return None
+    d = b - a
+    length = np.linalg.norm(d, axis=1)
+    keep = length > 4.0
+    if not keep.any():
+        return None
+    a, d, length, black_on_left = a[keep], d[keep], length[keep], black_on_left[keep]
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1) / length[:, None]
+    n[~black_on_left] *= -1.0
+    mid = a + 0.5 * d
+    steps = np.linspace(0.0, 0.45, 46)                       # fraction of the edge length
+    offsets = steps[None, :, None] * length[:, None, None] * n[:, None, :]
+    # average over a short stretch along the edge to beat noise
+    along = np.array([-0.15, 0.0, 0.15])[None, :, None] * d[:, None, :]
+    pts = mid[:, None, None, :] + offsets[:, :, None, :] + along[:, None, :, :]
+    prof = _sample(gray_f, pts).mean(axis=2)                 # (E, 46): edge -> black centre
+    edge = prof[:, 0]
+    black = prof[:, -6:].mean(axis=1)
+    rise = edge - black
+    ok = rise > 4.0
+    if not ok.any():
+        return None
+    prof, edge, black, rise, length = prof[ok], edge[ok], black[ok], rise[ok], length[ok]
+    level = black + 0.2 * rise                               # 10 % of the full black-to-white rise
+    below = prof <= level[:, None]
+    first = np.argmax(below, axis=1)                         # first sample at or below the level
+    first = np.where(below.any(axis=1), first, prof.shape[1] - 1)
+    first = np.maximum(first, 1)
+    rows = np.arange(len(prof))
+    p0, p1 = prof[rows, first - 1], prof[rows, first]
+    frac = np.clip((p0 - level) / np.maximum(p0 - p1, 1e-9), 0.0, 1.0)
+    t = (steps[first - 1] + frac * (steps[first] - steps[first - 1])) * length
+    return float(np.median(2.0 * t))
+
+
+# --- checkerboard ---------------------------------------------------------------------
+
+def _subpix_half_window(grid: np.ndarray) -> int:
+    steps = np.concatenate([np.linalg.norm(np.diff(grid, axis=1), axis=2).ravel(),
+                            np.linalg.norm(np.diff(grid, axis=0), axis=2).ravel()])
+    return int(np.clip(round(0.4 * np.percentile(steps, 5)), 2, 11))
+
+
+def _grid_problem(grid: np.ndarray) -> str | None:
+    """None if the (rows, cols, 2) grid is a consistent lattice (no jumps, one handedness), else why not."""
+    di = np.linalg.norm(np.diff(grid, axis=1), axis=2)
+    dj = np.linalg.norm(np.diff(grid, axis=0), axis=2)
+    for steps in (di, dj):
+        med = float(np.median(steps))
+        if med < 2.0 or steps.max() > 3.0 * med or steps.min() < med / 3.0:
+            return "corner grid inconsistent (uneven spacing)"
+    u = grid[:-1, 1:] - grid[:-1, :-1]
+    v = grid[1:, :-1] - grid[:-1, :-1]
+    cross = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    if not ((cross > 0).all() or (cross < 0).all()):
+        return "corner grid inconsistent (folded)"
+    return None
+
+
+def _colour_of_first_square(gray_f: np.ndarray, grid: np.ndarray) -> tuple[str | None, str]:
+    """Colour of the square between corners [0,0], [0,1], [1,0], [1,1] of the grid, by a local vote.
+
+    Returns (colour or None, explanation). Each square's mean is taken over its central part; every
+    pair of neighbouring squares votes on which parity class is darker.
+    """
+    p00, p10, p01, p11 = grid[:-1, :-1], grid[:-1, 1:], grid[1:, :-1], grid[1:, 1:]
+    u = np.linspace(0.3, 0.7, 5)
+    U, V = np.meshgrid(u, u)
+    U, V = U[None, None, :, :, None], V[None, None, :, :, None]
+    pts = ((1 - U) * (1 - V) * p00[:, :, None, None] + U * (1 - V) * p10[:, :, None, None]
+           + (1 - U) * V * p01[:, :, None, None] + U * V * p11[:, :, None, None])
+    means = _sample(gray_f, pts).mean(axis=(2, 3))           # (rows-1, cols-1)
+    qj, qi = np.indices(means.shape)
+    sign = np.where((qi + qj) % 2 == 0, 1.0, -1.0)           # +1: same class as the first square
+    # difference (first-class minus other-class) for every pair of neighbouring squares
+    diffs = np.concatenate([((means[:, :-1] - means[:, 1:]) * sign[:, :-1]).ravel(),
+                            ((means[:-1, :] - means[1:, :]) * sign[:-1, :]).ravel()])
+    if diffs.size == 0:
+        return None, "too few squares for the colour test"
+    darker = float(np.mean(diffs < 0))
+    agreement = max(darker, 1.0 - darker)
+    contrast = float(np.median(np.abs(diffs)))
+    if contrast < MIN_COLOUR_CONTRAST or agreement < MIN_COLOUR_AGREEMENT:
+        return None, (f"square colours ambiguous (contrast {contrast:.1f} grey levels, "
+                      f"{100 * agreement:.0f} % of neighbouring squares agree)")
+    return ("black" if darker > 0.5 else "white"), ""
+
+
+def _orient_grid(gray_f: np.ndarray, grid: np.ndarray, origin_square: str) -> tuple[np.ndarray | None, str]:
+    """Put a (rows, cols, 2) grid in OpenCV's order into the physical board order (module docstring)."""
+    u = (grid[:, 1:] - grid[:, :-1]).reshape(-1, 2).mean(axis=0)
+    v = (grid[1:, :] - grid[:-1, :]).reshape(-1, 2).mean(axis=0)
+    if u[0] * v[1] - u[1] * v[0] < 0:          # mirrored order: the i-turn-by-+90° is not j
+        grid = grid[::-1, :]
+    colour, why = _colour_of_first_square(gray_f, grid)
+    if colour is None:
+        return None, why
+    if colour != origin_square:
+        grid = grid[::-1, ::-1]
+    return np.ascontiguousarray(grid), ""
+
+
+def _find_checkerboard(gray: np.ndarray, board: CheckerboardSpec, method: str,
+                       subpix_window: int | None, subpix_eps: float) -> np.ndarray | None:
+    size = (board.columns, board.rows)
+    if method == "classic":
+        found, corners = cv2.findChessboardCorners(gray, size, flags=_CLASSIC_FLAGS)
+        if not found or corners is None:
+            return None
+        corners = corners.reshape(-1, 1, 2).astype(np.float32)
+        grid = corners.reshape(board.rows, board.columns, 2).astype(np.float64)
+        half = subpix_window if subpix_window is not None else _subpix_half_window(grid)
+        room = int(_edge_distance(grid.reshape(-1, 2), gray.shape[1], gray.shape[0])) - 1
+        half = max(1, min(half, room)) if subpix_window is None else half
+        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, float(subpix_eps))
+        corners = cv2.cornerSubPix(gray, corners, (half, half), (-1, -1), criteria)
+        return corners.reshape(-1, 2).astype(np.float64)
+    found, corners = cv2.findChessboardCornersSB(gray, size, flags=_SB_FLAGS)
+    if not found or corners is None:
+        return None
+    return np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+
+
+def _checkerboard_edges(grid: np.ndarray, origin_square: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Corner pairs (a, b) of every edge of the oriented grid and whether black lies left of a -> b."""
+    rows, cols = grid.shape[:2]
+    even_black = origin_square == "black"      # square class of (qi + qj) even is the origin colour
+    j, i = np.indices((rows, cols - 1))
+    # along +X: the left side (-d_y, d_x) is +Y, i.e. the square (qi, qj) = (i, j)
+    a_h, b_h = grid[:, :-1].reshape(-1, 2), grid[:, 1:].reshape(-1, 2)
+    black_h = (((i + j) % 2 == 0) == even_black).ravel()
+    j, i = np.indices((rows - 1, cols))
+    # along +Y: the left side is -X, i.e. the square (qi, qj) = (i - 1, j)
+    a_v, b_v = grid[:-1, :].reshape(-1, 2), grid[1:, :].reshape(-1, 2)
+    black_v = (((i - 1 + j) % 2 == 0) == even_black).ravel()
+    return np.vstack([a_h, a_v]), np.vstack([b_h, b_v]), np.concatenate([black_h, black_v])
+
+
+def _detect_checkerboard(gray: np.ndarray, board: CheckerboardSpec, frame_id: str, method: str,
+                         min_sharpness: float, edge_margin_px: float, subpix_window: int | None,
+                         subpix_eps: float) -> Detection:
+    points = _find_checkerboard(gray, board, method, subpix_window, subpix_eps)
+    if points is None:
+        return _rejected(frame_id, "board not found or partial")
+    if not np.isfinite(points).all():
+        return _rejected(frame_id, "board not found or partial (non-finite corners)")
+    grid = points.reshape(board.rows, board.columns, 2)
+    problem = _grid_problem(grid)
+    if problem:
+        return _rejected(frame_id, problem)
+    margin = _edge_distance(points, gray.shape[1], gray.shape[0])
+    if margin < edge_margin_px:
+        return _rejected(frame_id, f"corners too close to the image edge: {margin:.1f} px < {edge_margin_px:g} px")
+    gray_f = gray.astype(np.float32)
+    oriented, why = _orient_grid(gray_f, grid, board.origin_square)
+    if oriented is None:
+        return _rejected(frame_id, why)
+    width = _edge_width_px(gray_f, *_checkerboard_edges(oriented, board.origin_square))
+    sharpness = None if width is None else 1.0 / max(width, 1e-6)
+    if sharpness is None:
+        return _rejected(frame_id, "blurred or low contrast: no measurable edges")
+    if sharpness < min_sharpness:
+        return _rejected(frame_id, f"blurred: sharpness {sharpness:.3f} < {min_sharpness:g} "
+                                   f"(edges {width:.1f} px wide)", sharpness)
+    n = board.columns * board.rows
+    return Detection(frame_id, oriented.reshape(-1, 2).copy(), board.object_points().astype(np.float64),
+                     np.arange(n), None, sharpness)
+
+
+# --- ChArUco --------------------------------------------------------------------------
+
+@lru_cache(maxsize=16)
+def _charuco_board(squares: tuple[int, int], square_mm: float, marker_mm: float, dictionary: str):
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    return cv2.aruco.CharucoBoard(squares, square_mm, marker_mm, d)
+
+
+def charuco_board(board: CharucoSpec) -> "cv2.aruco.CharucoBoard":
+    """OpenCV's board for a CharucoSpec (cached; treat as read-only)."""
+    return _charuco_board(tuple(board.squares), float(board.square_mm), float(board.marker_mm), board.dictionary)
+
+
+def _black_squares(cv_board, squares: tuple[int, int], square_mm: float) -> np.ndarray:
+    """(rows, cols) bool: which squares of a ChArUco board are black (the ones without a marker)."""
+    cols, rows = squares
+    black = np.ones((rows, cols), bool)
+    for marker in cv_board.getObjPoints():
+        c = np.asarray(marker).reshape(-1, 3)[:, :2].mean(axis=0) / square_mm
+        black[int(c[1]), int(c[0])] = False
+    return black
+
+
+def _detect_charuco(gray: np.ndarray, board: CharucoSpec, frame_id: str, min_sharpness: float,
+                    edge_margin_px: float) -> Detection:
+    cv_board = charuco_board(board)
+    detector = cv2.aruco.CharucoDetector(cv_board)      # one per call: detectors are not shared across threads
+    corners, ids, _, marker_ids = detector.detectBoard(gray)
+    n_markers = 0 if marker_ids is None else len(marker_ids)
+    if corners is None or ids is None or len(ids) == 0:
+        return _rejected(frame_id, "board not found" if n_markers == 0 else
+                         f"board not found: {n_markers} markers but no ChArUco corners")
+    points = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    ids = np.asarray(ids, dtype=int).ravel()
+    order = np.argsort(ids)
+    points, ids = points[order], ids[order]
+    total = cv_board.getChessboardCorners().shape[0]
+    if len(ids) < MIN_CHARUCO_CORNERS:
+        return _rejected(frame_id, f"partial board: {len(ids)} of {total} corners (< {MIN_CHARUCO_CORNERS})")
+    if cv_board.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
+        return _rejected(frame_id, f"corners collinear ({len(ids)} of {total})")
+    keep = np.array([_edge_distance(p[None], gray.shape[1], gray.shape[0]) >= edge_margin_px for p in points])
+    if keep.sum() < MIN_CHARUCO_CORNERS:
+        return _rejected(frame_id, f"corners too close to the image edge: {keep.sum()} usable of {len(ids)}")
+    points, ids = points[keep], ids[keep]
+    objects = np.asarray(cv_board.getChessboardCorners(), dtype=np.float64)[ids]
+    # sharpness over the edges between neighbouring detected corners
+    cols_c = board.squares[0] - 1
+    black = _black_squares(cv_board, tuple(board.squares), float(board.square_mm))
+    where = {int(k): p for k, p in zip(ids, points)}
+    a, b, left = [], [], []
+    for k, p in where.items():
+        i, j = k % cols_c, k // cols_c
+        if i + 1 < cols_c and k + 1 in where:       # +X edge: left side is +Y, square (i + 1, j + 1)
+            a.append(p); b.append(where[k + 1]); left.append(bool(black[j + 1, i + 1]))
+        if k + cols_c in where:                     # +Y edge: left side is -X, square (i, j + 1)
+            a.append(p); b.append(where[k + cols_c]); left.append(bool(black[j + 1, i]))
+    width = _edge_width_px(gray.astype(np.float32), np.array(a).reshape(-1, 2), np.array(b).reshape(-1, 2),
+                           np.array(left, bool))
+    sharpness = None if width is None else 1.0 / max(width, 1e-6)
+    if sharpness is not None and sharpness < min_sharpness:
+        return _rejected(frame_id, f"blurred: sharpness {sharpness:.3f} < {min_sharpness:g} "
+                                   f"(edges {width:.1f} px wide)", sharpness)
+    return Detection(frame_id, points, objects, ids, None, sharpness)
+
+
+# --- public API -----------------------------------------------------------------------
+
+def detect_board(image: np.ndarray, board: Board, frame_id: str = "", *, method: str = DEFAULT_METHOD,
+                 min_sharpness: float = DEFAULT_MIN_SHARPNESS, edge_margin_px: float = DEFAULT_EDGE_MARGIN_PX,
+                 subpix_window: int | None = None, subpix_eps: float = DEFAULT_SUBPIX_EPS) -> Detection:
+    """Detect the board in one image and label its corners in the physical board frame.
+
+    ``method`` (checkerboards only): ``classic`` = findChessboardCorners + cornerSubPix, the default;
+    ``sb`` = findChessboardCornersSB (EXHAUSTIVE | ACCURACY; finds boards whose outer squares are cut).
+    Measured on the rendered ``paper`` capture (63 frames, 1280 x 1024, against the truth): classic
+    0.029 px RMS per coordinate, unbiased, 23 ms a frame; SB 0.015 px with a 0.003-0.006 px bias,
+    358 ms a frame. SB is the more accurate on clean renders, but at 15x the time it would break the
+    station's 10 s detection-plus-solve budget and it misses one of opencv-left's 13 real frames,
+    so classic is the default and SB is there when asked.
+    ``subpix_window``: cornerSubPix half window in px (default: 0.4 of the smallest corner spacing,
+    2..11) and ``subpix_eps`` its stopping step, px; OpenCV's ``left_intrinsics.yml`` was made with
+    11 and 0.1 (a window that large drifts on foreshortened views: left02). Raises ValueError for a checkerboard that cannot be
+    oriented (columns + rows even) or an unknown method; every other problem is a rejected Detection.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown detection method {method!r}; choose one of {', '.join(METHODS)}")
+    if isinstance(board, CheckerboardSpec):
+        require_orientable(board)
+    elif not isinstance(board, CharucoSpec):
+        raise TypeError(f"board must be a CheckerboardSpec or CharucoSpec, got {type(board).__name__}")
+    gray = to_gray8(image)
+    if isinstance(board, CheckerboardSpec):
+        return _detect_checkerboard(gray, board, frame_id, method, min_sharpness, edge_margin_px,
+                                    subpix_window, subpix_eps)
+    return _detect_charuco(gray, board, frame_id, min_sharpness, edge_margin_px)
+
+
+ImageSource = np.ndarray | Callable[[], np.ndarray]
+
+
+def detect_many(images: Iterable[tuple[str, ImageSource]] | Mapping[str, ImageSource], board: Board, *,
+                workers: int | None = None, progress: Callable[[int, int], None] | None = None,
+                **options) -> dict[str, Detection]:
+    """Detect the board in many frames in parallel threads (OpenCV releases the GIL).
+
+    ``images``: (frame id, image) pairs or a mapping; an image may be a zero-argument loader, called
+    in the worker thread so reading and decoding run in parallel too (a loader's exception
+    propagates). ``progress(done, total)`` is called in the caller's thread after each frame.
+    ``options`` go to ``detect_board``. Returns {frame id: Detection} in input order.
+    """
+    items = list(images.items() if isinstance(images, Mapping) else images)
+    ids = [fid for fid, _ in items]
+    if len(set(ids)) != len(ids):
+        dupes = sorted({f for f in ids if ids.count(f) > 1})
+        raise ValueError(f"duplicate frame ids: {', '.join(dupes)}")
+    if isinstance(board, CheckerboardSpec):
+        require_orientable(board)              # fail once, before any thread starts
+    method = options.get("method", DEFAULT_METHOD)
+    if method not in METHODS:
+        raise ValueError(f"unknown detection method {method!r}; choose one of {', '.join(METHODS)}")
+
+    def one(frame_id: str, source: ImageSource) -> Detection:
+        image = source() if callable(source) else source
+        return detect_board(image, board, frame_id, **options)
+
+    total = len(items)
+    results: dict[str, Detection] = {}
+    if progress:
+        progress(0, total)
+    n_workers = max(1, min(workers or os.cpu_count() or 1, total or 1))
+    with ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="detect") as pool:
+        futures = {pool.submit(one, fid, src): fid for fid, src in items}
+        try:
+            for done, future in enumerate(as_completed(futures), start=1):
+                results[futures[future]] = future.result()
+                if progress:
+                    progress(done, total)
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+    return {fid: results[fid] for fid in ids}

@@ -1,0 +1,183 @@
+"""Zhang's planar calibration of one camera's intrinsics (the paper's first step), via OpenCV.
+
+``calibrate_intrinsics`` takes per-view board correspondences (object points in mm on the board's
+Z = 0 plane, image points in px, OpenCV pixel convention) and returns the camera matrix, the five
+distortion terms k1, k2, p1, p2, k3 (OpenCV order = the paper's kc1..kc5), the reprojection RMS,
+per-view RMS, each view's board-to-camera pose (OpenCV rvec, tvec in mm) and the 1σ of the
+intrinsics from OpenCV's ``calibrateCameraExtended`` (residual-scaled covariance).
+
+Skew is fixed at 0: OpenCV's model has none (``fix_skew=False`` is refused).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from solver.dataset import Intrinsics
+
+MIN_VIEWS = 3
+MIN_POINTS_PER_VIEW = 6
+MAX_REL_SIGMA_FOCAL = 0.05      # 1σ of fx or fy above 5 % of the value: the views do not constrain the camera
+MAX_REL_SIGMA_CENTRE = 0.10     # 1σ of cx or cy above 10 % of the image size: likewise
+SIGMA_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
+
+class CalibrationError(ValueError):
+    """Input that cannot be calibrated (too few views or points, degenerate geometry) or a failed solve."""
+
+
+@dataclass
+class IntrinsicsResult:
+    """One camera's intrinsics. Lengths in mm, pixels in OpenCV's convention."""
+
+    K: np.ndarray                        # 3x3 camera matrix, skew 0
+    dist: np.ndarray                     # (5,) k1, k2, p1, p2, k3
+    rms_px: float                        # sqrt(sum |residual|^2 / number of points)
+    per_view_rms_px: dict[str, float]    # the same per view
+    rvecs: dict[str, np.ndarray]         # per view: OpenCV world(board)-to-camera rotation vector, rad
+    tvecs: dict[str, np.ndarray]         # per view: translation, mm
+    image_size: tuple[int, int]          # (width, height)
+    sigma: dict[str, float] | None       # 1σ of fx, fy, cx, cy, k1, k2, p1, p2, k3 (0 for a fixed term)
+    flags: int = 0                       # the OpenCV flags used
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    def to_intrinsics(self) -> Intrinsics:
+        return Intrinsics(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy, skew=0.0,
+                          dist=tuple(float(v) for v in self.dist), rms_px=float(self.rms_px))
+
+
+def _check_view(name: str, obj: np.ndarray, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    obj = np.asarray(obj, dtype=np.float64)
+    img = np.asarray(img, dtype=np.float64)
+    if obj.ndim == 3 and obj.shape[1] == 1:
+        obj = obj[:, 0]
+    if img.ndim == 3 and img.shape[1] == 1:
+        img = img[:, 0]
+    if obj.ndim != 2 or obj.shape[1] not in (2, 3):
+        raise CalibrationError(f"view {name!r}: object points must be (N, 3), got {obj.shape}")
+    if obj.shape[1] == 2:
+        obj = np.column_stack([obj, np.zeros(len(obj))])
+    if img.ndim != 2 or img.shape[1] != 2:
+        raise CalibrationError(f"view {name!r}: image points must be (N, 2), got {img.shape}")
+    if len(obj) != len(img):
+        raise CalibrationError(f"view {name!r}: {len(obj)} object points but {len(img)} image points")
+    if len(obj) < MIN_POINTS_PER_VIEW:
+        raise CalibrationError(f"view {name!r}: {len(obj)} points; need at least {MIN_POINTS_PER_VIEW}")
+    if not (np.isfinite(obj).all() and np.isfinite(img).all()):
+        raise CalibrationError(f"view {name!r}: non-finite coordinates")
+    if np.abs(obj[:, 2]).max() > 1e-9 * max(1.0, float(np.abs(obj).max())):
+        raise CalibrationError(f"view {name!r}: object points must lie on the board plane Z = 0")
+    for what, pts in (("object", obj[:, :2]), ("image", img)):
+        centred = pts - pts.mean(axis=0)
+        sv = np.linalg.svd(centred, compute_uv=False)
+        if sv[0] <= 0 or sv[1] < 1e-6 * sv[0]:
+            raise CalibrationError(f"view {name!r}: {what} points are collinear or coincident (degenerate)")
+    return obj, img
+
+
+def _check_constrained(sigma: dict[str, float], K: np.ndarray, width: int, height: int) -> None:
+    """Refuse a solution the views do not pin down (e.g. all views alike): its σ says so."""
+    for key, value in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if sigma[key] > MAX_REL_SIGMA_FOCAL * value:
+            raise CalibrationError(
+                f"views do not constrain the camera: 1σ of {key} is {sigma[key]:.1f} px "
+                f"({100 * sigma[key] / value:.0f} % of {value:.1f}); add views with the board tilted "
+                "differently (Zhang's method needs varied orientations)")
+    for key in ("cx", "cy"):
+        if sigma[key] > MAX_REL_SIGMA_CENTRE * max(width, height):
+            raise CalibrationError(
+                f"views do not constrain the camera: 1σ of {key} is {sigma[key]:.1f} px; add views with the "
+                "board tilted differently and covering the image")
+
+
+def calibrate_intrinsics(views: Mapping[str, tuple[np.ndarray, np.ndarray]], image_size: tuple[int, int], *,
+                         fix_aspect_ratio: bool = False, fix_skew: bool = True, fix_k3: bool = False,
+                         zero_tangent: bool = False, aspect_ratio: float = 1.0) -> IntrinsicsResult:
+    """Zhang's method (cv2.calibrateCameraExtended) on {view name: (object points (N,3) mm, image points (N,2) px)}.
+
+    ``fix_aspect_ratio`` keeps fx/fy at ``aspect_ratio`` (OpenCV's CALIB_FIX_ASPECT_RATIO); ``fix_k3``
+    and ``zero_tangent`` fix k3 = 0 and p1 = p2 = 0. Raises CalibrationError on bad input or a failed solve.
+    """
+    if not fix_skew:
+        raise CalibrationError("OpenCV's camera model has no skew; calibrate_intrinsics needs fix_skew=True")
+    try:
+        width, height = (int(v) for v in image_size)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"image_size must be (width, height), got {image_size!r}") from None
+    if width <= 0 or height <= 0:
+        raise CalibrationError(f"image_size must be positive, got {width} x {height}")
+    if len(views) < MIN_VIEWS:
+        raise CalibrationError(f"{len(views)} views; Zhang's method needs at least {MIN_VIEWS} views of the board")
+    names = list(views)
+    objs, imgs = [], []
+    for name in names:
+        obj, img = _check_view(name, *views[name])
+        objs.append(obj.astype(np.float32).reshape(-1, 1, 3))
+        imgs.append(img.astype(np.float32).reshape(-1, 1, 2))
+
+    flags = 0
+    K0 = np.eye(3)
+    if fix_aspect_ratio:
+        flags |= cv2.CALIB_FIX_ASPECT_RATIO
+        K0[0, 0] = float(aspect_ratio)
+    if fix_k3:
+        flags |= cv2.CALIB_FIX_K3
+    if zero_tangent:
+        flags |= cv2.CALIB_ZERO_TANGENT_DIST
+    dist0 = np.zeros(5)
+    try:
+        rms, K, dist, rvecs, tvecs, std_intr, _std_extr, per_view = cv2.calibrateCameraExtended(
+            objs, imgs, (width, height), K0, dist0, flags=flags, criteria=_CRITERIA)
+    except cv2.error as exc:
+        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "OpenCV error"
+        raise CalibrationError(f"calibration failed (degenerate views? vary the board's tilt): {msg}") from None
+    K = np.asarray(K, dtype=np.float64)
+    dist = np.asarray(dist, dtype=np.float64).ravel()[:5]
+    if not (np.isfinite(rms) and np.isfinite(K).all() and np.isfinite(dist).all()) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise CalibrationError("calibration diverged (non-finite or negative focal length); "
+                               "the views are probably degenerate (all nearly parallel to the image)")
+    std = np.asarray(std_intr, dtype=np.float64).ravel()
+    sigma = None
+    if std.size >= 9 and np.isfinite(std[:9]).all():
+        sigma = {k: float(v) for k, v in zip(SIGMA_NAMES, std[:9])}
+        if fix_aspect_ratio:            # fx = aspect·fy: OpenCV reports fy's σ only (fx's slot is 0)
+            s_fy = max(sigma["fx"] * K[1, 1] / K[0, 0], sigma["fy"])
+            sigma["fy"], sigma["fx"] = s_fy, s_fy * K[0, 0] / K[1, 1]
+        _check_constrained(sigma, K, width, height)
+    per_view = np.asarray(per_view, dtype=np.float64).ravel()
+    return IntrinsicsResult(
+        K=K, dist=dist, rms_px=float(rms),
+        per_view_rms_px={n: float(e) for n, e in zip(names, per_view)},
+        rvecs={n: np.asarray(r, dtype=np.float64).ravel() for n, r in zip(names, rvecs)},
+        tvecs={n: np.asarray(t, dtype=np.float64).ravel() for n, t in zip(names, tvecs)},
+        image_size=(width, height), sigma=sigma, flags=flags)
+
+
+def reprojection_errors(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Per view (N, 2) residuals image - projection, px, for the views the result was solved on."""
+    out = {}
+    for name, (obj, img) in views.items():
+        proj, _ = cv2.projectPoints(np.asarray(obj, np.float64).reshape(-1, 3), result.rvecs[name],
+                                    result.tvecs[name], result.K, result.dist)
+        out[name] = np.asarray(img, np.float64).reshape(-1, 2) - proj.reshape(-1, 2)
+    return out
