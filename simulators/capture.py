@@ -118,6 +118,28 @@ def _render_png(job: tuple[str, Mat3, Vec3, int]) -> bytes:
     return encode_png(_worker_renderer.render(camera_id, C_k_w, r_wk_w, np.random.default_rng(seed)))
 
 
+def capture_manifest(scenario: Scenario, planned: list[PlannedFrame], seed: int) -> Manifest:
+    """The manifest of a simulated capture, truth included, with the planned frames listed (no hashes)."""
+    truth = scenario.truth_result().model_dump(mode="json", exclude_none=True)
+    truth["frames"] = {}
+    for p in planned:
+        rvec, tvec = pose_to_rvec_tvec(p.C_k_w, p.r_wk_w)
+        reading = None if p.true_reading is None else TurntableReading(main=p.true_reading[0], aux=p.true_reading[1])
+        truth["frames"][p.frame.id] = TruthFrame(turntable_deg=reading, rvec=tuple(rvec), tvec_mm=tuple(tvec)).model_dump(
+            mode="json", exclude_none=True)
+    return Manifest(
+        format=DATASET_FORMAT,
+        station={"name": f"sim-{scenario.name}", "turntable_model": "sim-902E", "scenario": scenario.name,
+                 "seed": seed},
+        board=scenario.board.spec,
+        cameras=scenario.camera_specs(),
+        turntable=scenario.turntable_spec(),
+        gauge=Gauge(mount_height_mm=scenario.turntable.mount_height_mm),
+        frames=[p.frame for p in planned],
+        truth=truth,
+    )
+
+
 def write_capture(scenario: Scenario, out: str | os.PathLike[str], seed: int = 1, workers: int | None = None,
                   progress: Callable[[int, int], None] | None = None) -> Path:
     """Render scenario ``scenario``'s capture into folder ``out`` (DATASET.md, truth included).
@@ -126,24 +148,7 @@ def write_capture(scenario: Scenario, out: str | os.PathLike[str], seed: int = 1
     is called with (frames done, frames total). Returns the manifest's path.
     """
     planned = plan_capture(scenario, seed)
-    truth = scenario.truth_result().model_dump(mode="json", exclude_none=True)
-    truth["frames"] = {}
-    for p in planned:
-        rvec, tvec = pose_to_rvec_tvec(p.C_k_w, p.r_wk_w)
-        reading = None if p.true_reading is None else TurntableReading(main=p.true_reading[0], aux=p.true_reading[1])
-        truth["frames"][p.frame.id] = TruthFrame(turntable_deg=reading, rvec=tuple(rvec), tvec_mm=tuple(tvec)).model_dump(
-            mode="json", exclude_none=True)
-    manifest = Manifest(
-        format=DATASET_FORMAT,
-        station={"name": f"sim-{scenario.name}", "turntable_model": "sim-902E", "scenario": scenario.name,
-                 "seed": seed},
-        board=scenario.board.spec,
-        cameras=scenario.camera_specs(),
-        turntable=scenario.turntable_spec(),
-        gauge=Gauge(mount_height_mm=scenario.turntable.mount_height_mm),
-        frames=[],
-        truth=truth,
-    )
+    manifest = capture_manifest(scenario, planned, seed).model_copy(update={"frames": []})
     writer = DatasetWriter(out, manifest)
     seeds = np.random.SeedSequence(seed).spawn(len(planned))
     jobs = [(p.frame.camera, p.C_k_w, p.r_wk_w, int(s.generate_state(1)[0])) for p, s in zip(planned, seeds)]

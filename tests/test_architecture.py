@@ -134,8 +134,7 @@ def test_only_tests_bench_and_entry_point_import_simulators():
 
 def test_web_holds_no_python():
     web = REPO / "web"
-    if not web.exists():
-        pytest.skip("no web/ yet")
+    assert web.is_dir(), "web/ (the technician UI's static files) is missing"
     offenders = []
     for path in web.rglob("*"):
         if not path.is_file():

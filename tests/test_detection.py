@@ -320,7 +320,6 @@ def test_detect_many_errors():
 
 # --- real images ----------------------------------------------------------------------
 
-@pytest.mark.skipif(len(OPENCV_LEFT) != 13, reason="../shared/data/opencv-left not present")
 def test_opencv_left_all_detected_and_labelled_like_classic_with_black_origin():
     """OpenCV's 13 sample images (9 x 6 inner corners, 10 x 7 squares: orientable). With origin_square
     black our labels coincide with findChessboardCorners' order on every image (the square diagonal to

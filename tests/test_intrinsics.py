@@ -22,8 +22,9 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 OPENCV_LEFT = sorted((DATA / "opencv-left").glob("left*.jpg"))
 ZHANG = DATA / "zhang1998" / "points"
 
-needs_left = pytest.mark.skipif(len(OPENCV_LEFT) != 13, reason="../shared/data/opencv-left not present")
-needs_zhang = pytest.mark.skipif(not (ZHANG / "Model.txt").exists(), reason="../shared/data/zhang1998 not present")
+# The real data travels with every checkout (../shared/data); a missing folder is a failure, not a skip.
+assert len(OPENCV_LEFT) == 13, f"expected 13 opencv-left images in {DATA / 'opencv-left'}"
+assert (ZHANG / "Model.txt").exists(), f"expected Zhang's 1998 points in {ZHANG}"
 
 # OpenCV's samples/data/left_intrinsics.yml (samples/cpp/calibration.cpp, CALIB_FIX_ASPECT_RATIO, 9x6, 25 mm)
 REF_FX = 535.91573396163199
@@ -37,8 +38,6 @@ REF_PER_VIEW = [0.192965463, 1.18204820, 0.173180386, 0.193417311, 0.159574091, 
 
 @pytest.fixture(scope="module")
 def left_images():
-    if len(OPENCV_LEFT) != 13:
-        pytest.skip("../shared/data/opencv-left not present")
     return [(p.stem, cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)) for p in OPENCV_LEFT]
 
 
@@ -48,7 +47,6 @@ def _views(detections):
 
 # --- real data ------------------------------------------------------------------------
 
-@needs_left
 def test_reproduces_opencv_left_intrinsics_yml(left_images):
     """OpenCV's sample pipeline: findChessboardCorners, cornerSubPix half window 11 stopping at 0.1 px
     (the criteria of the sample that wrote the yml), calibrateCamera with CALIB_FIX_ASPECT_RATIO.
@@ -74,7 +72,6 @@ def test_reproduces_opencv_left_intrinsics_yml(left_images):
     assert r.sigma and 0 < r.sigma["fx"] < 2 and r.sigma["fy"] == pytest.approx(r.sigma["fx"])
 
 
-@needs_left
 def test_opencv_left_with_the_station_defaults(left_images):
     """Our default cornerSubPix window (0.4 x the smallest corner spacing) keeps left02's corners from
     drifting: RMS 0.24 px instead of 0.39, fx within 0.2 % of Bouguet's 533.0 (his own extractor)."""
@@ -93,7 +90,6 @@ def _zhang_views():
     return {f"data{k}": (obj, np.loadtxt(ZHANG / f"data{k}.txt").reshape(-1, 2)) for k in range(1, 6)}
 
 
-@needs_zhang
 def test_reproduces_zhang_1998():
     """Zhang's published alpha 832.5, beta 832.53, u0 303.959, v0 206.585, k1 -0.228601, k2 0.190353 (with
     his skew 0.2045, which OpenCV cannot estimate). Reached with k1, k2 only: 832.207 / 832.243 (-0.035 %)."""
@@ -185,7 +181,6 @@ def _app() -> typer.Typer:
     return app
 
 
-@needs_left
 def test_cli_json_on_opencv_left():
     args = ["intrinsics", *map(str, OPENCV_LEFT), "--board", "9x6", "--square", "25", "--fix-aspect-ratio", "--json"]
     result = CliRunner().invoke(_app(), args)
@@ -199,7 +194,6 @@ def test_cli_json_on_opencv_left():
     assert "detecting 13/13" in result.stderr
 
 
-@needs_left
 def test_cli_summary_and_rejections(tmp_path):
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((480, 640), 200, np.uint8))
@@ -230,7 +224,6 @@ def test_cli_errors(tmp_path):
     assert "at least 3 views" in out["error"] and out["rejected"] == {"a.png": "board not found or partial"}
 
 
-@needs_left
 def test_cli_refuses_mixed_image_sizes(tmp_path):
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.zeros((240, 320), np.uint8))

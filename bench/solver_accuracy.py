@@ -1,0 +1,240 @@
+"""Monte Carlo accuracy of the calibration methods against the simulator's truth.
+
+For each scenario (paper, paper-misaligned, random) and seed: the capture planner's frames,
+corners at the truth projection plus Gaussian noise of the scenario's corner σ (0.1 px for
+the paper station, the paper's own reprojection level) or, with --render, rendered and
+detected images; then method=joint, method=paper and OpenCV's calibrateRobotWorldHandEye
+(Shah and Li, per camera, on Zhang's poses). Prints, per parameter, the RMS error against
+the truth, and for joint the mean reported σ, the Cramér-Rao σ and the ratios RMS/CRLB and
+RMS/σ, beside the paper's Table 3 "Error" column.
+
+    .venv/bin/python bench/solver_accuracy.py [--seeds 20] [--scenarios paper,paper-misaligned,random]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from simulators.capture import capture_manifest, plan_capture, write_capture  # noqa: E402
+from simulators.scene import load_scenario  # noqa: E402
+from solver.calibrate import calibrate_joint  # noqa: E402
+from solver.crlb import cramer_rao  # noqa: E402
+from solver.dataset import Dataset, load_dataset  # noqa: E402
+from solver.frames import matrix_to_euler213, rotation_error_body_deg, rvec_tvec_to_pose  # noqa: E402
+from solver.intrinsics import calibrate_intrinsics  # noqa: E402
+from solver.model import FrameObservation  # noqa: E402
+from solver.pipeline import Detected, detect_dataset, nominal_euler, solve_paper_dataset  # noqa: E402
+
+CAMERAS = ("x", "y", "z")
+# The paper's Table 3 "Error" column (1σ): Euler angles (deg) and positions (mm).
+PAPER_TABLE3 = {
+    "C_t_w.euler": (0.0485, 0.0657, 0.0443),
+    "x.euler": (0.0413, 0.0990, 0.0153), "y.euler": (0.0301, 0.0920, 0.0157), "z.euler": (0.0485, 0.0657, 0.0443),
+    "x.position": (0.2529, 0.4498, 0.4959), "y.position": (0.5358, 0.0825, 0.1963),
+    "z.position": (0.3097, 0.3097, 0.2932), "r_wt_w": (0.1496, 0.1496, 0.1496),
+}
+
+
+def synthetic(scenario_name: str, seed: int) -> tuple[Dataset, list[FrameObservation]]:
+    """Truth dataset (in memory) and its corners: truth projection plus the scenario's corner noise."""
+    sc = load_scenario(scenario_name, seed)
+    planned = plan_capture(sc, seed)
+    ds = Dataset(root=Path("."), manifest=capture_manifest(sc, planned, seed))
+    rng = np.random.default_rng(10_000 + seed)
+    obj = sc.board.spec.object_points()
+    obs = []
+    for p in planned:
+        uv, _ = sc.camera(p.frame.camera).pinhole.project_world(obj, p.C_k_w, p.r_wk_w)
+        uv = uv + rng.normal(0.0, sc.corner_noise_px, uv.shape)
+        reading = None if p.frame.turntable_deg is None else (p.frame.turntable_deg.main, p.frame.turntable_deg.aux)
+        obs.append(FrameObservation(p.frame.id, p.frame.camera, p.frame.kind, reading, obj, uv))
+    return ds, obs
+
+
+def rendered(scenario_name: str, seed: int, folder: Path) -> tuple[Dataset, list[FrameObservation]]:
+    out = folder / f"{scenario_name}-{seed}"
+    write_capture(load_scenario(scenario_name, seed), out, seed=seed, workers=1)
+    ds = load_dataset(out)
+    return ds, detect_dataset(ds, workers=1).observations
+
+
+def opencv_hand_eye(ds: Dataset, obs: list[FrameObservation]) -> dict:
+    """cv2.calibrateRobotWorldHandEye per camera: base = turntable, gripper = body, world = board."""
+    h = ds.manifest.gauge.mount_height_mm
+    out: dict = {"C_k_b": {}, "r_bk_b": {}}
+    from solver.frames import C_b_t
+    for c in CAMERAS:
+        mine = [f for f in obs if f.camera_id == c]
+        z = calibrate_intrinsics({f.frame_id: (f.object_points, f.image_points) for f in mine}, (1280, 1024))
+        R_w2c, t_w2c, R_b2g, t_b2g = [], [], [], []
+        for f in mine:
+            if f.kind != "turntable":
+                continue
+            R_w2c.append(cv2.Rodrigues(z.rvecs[f.frame_id])[0])
+            t_w2c.append(z.tvecs[f.frame_id].reshape(3, 1))
+            R_b2g.append(C_b_t(*f.reading_deg).T)           # turntable -> body coordinates
+            t_b2g.append(np.array([[0.0], [0.0], [-h]]))   # O_t in body coordinates
+        R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(R_w2c, t_w2c, R_b2g, t_b2g)
+        out["C_k_b"][c] = R_g2c.T
+        out["r_bk_b"][c] = (-R_g2c.T @ t_g2c).ravel()
+        if c == "z":  # the camera with the widest rotations gives the turntable
+            out["C_t_w"], out["r_wt_w"] = R_b2w, t_b2w.ravel()
+    return out
+
+
+def errors_of(rig: dict, truth, nominal: dict) -> dict[str, np.ndarray]:
+    """Per parameter group, the error vector against the truth."""
+    e = {}
+    for c in CAMERAS:
+        C, C_true = rig["C_k_b"][c], np.asarray(truth.cameras[c].rotation_cam_to_body)
+        e[f"{c}.rotation_body"] = rotation_error_body_deg(C, C_true)
+        true_euler = np.asarray(truth.cameras[c].euler_213_deg)
+        e[f"{c}.euler"] = matrix_to_euler213(C, true_euler) - true_euler
+        e[f"{c}.position"] = rig["r_bk_b"][c] - np.asarray(truth.cameras[c].position_in_body_mm)
+        if "intrinsics" in rig:
+            i, t = rig["intrinsics"][c], truth.cameras[c].intrinsics
+            e[f"{c}.fx_fy_cx_cy"] = np.array([i.fx - t.fx, i.fy - t.fy, i.cx - t.cx, i.cy - t.cy])
+    C_tw_true = np.asarray(truth.turntable.rotation_tt_to_world)
+    e["C_t_w.rotation"] = rotation_error_body_deg(rig["C_t_w"], C_tw_true)
+    e["C_t_w.euler"] = matrix_to_euler213(rig["C_t_w"]) - np.asarray(truth.turntable.euler_213_deg)
+    e["r_wt_w"] = rig["r_wt_w"] - np.asarray(truth.turntable.origin_in_world_mm)
+    return e
+
+
+def rig_of_result(result) -> dict:
+    return {
+        "C_k_b": {c: np.asarray(result.cameras[c].rotation_cam_to_body) for c in CAMERAS},
+        "r_bk_b": {c: np.asarray(result.cameras[c].position_in_body_mm) for c in CAMERAS},
+        "C_t_w": np.asarray(result.turntable.rotation_tt_to_world),
+        "r_wt_w": np.asarray(result.turntable.origin_in_world_mm),
+        "intrinsics": {c: result.cameras[c].intrinsics for c in CAMERAS},
+    }
+
+
+def sigmas_of(result, bound) -> tuple[dict, dict]:
+    """Reported σ and the Cramér-Rao σ, per parameter group, same units as the errors."""
+    rep, crlb = {}, {}
+    for c in CAMERAS:
+        s = result.cameras[c].sigma
+        rep[f"{c}.rotation_body"] = np.array(s.rotation_body_deg)
+        rep[f"{c}.euler"] = np.array(s.euler_213_deg)
+        rep[f"{c}.position"] = np.array(s.position_in_body_mm)
+        rep[f"{c}.fx_fy_cx_cy"] = np.array([s.fx, s.fy, s.cx, s.cy])
+        b = bound.camera_bounds(c)
+        crlb[f"{c}.rotation_body"] = b["rotation_body_deg"]
+        crlb[f"{c}.position"] = b["position_in_body_mm"]
+        crlb[f"{c}.fx_fy_cx_cy"] = b["intrinsics"][:4]
+    ts = result.turntable.sigma
+    rep["C_t_w.euler"] = np.array(ts.euler_213_deg)
+    rep["r_wt_w"] = np.array(ts.origin_in_world_mm)
+    t = bound.turntable_bounds()
+    crlb["C_t_w.rotation"] = t["rotation_deg"]
+    crlb["r_wt_w"] = t["origin_in_world_mm"]
+    return rep, crlb
+
+
+def one_trial(args: tuple[str, int, str | None]) -> dict:
+    scenario_name, seed, render_dir = args
+    ds, obs = rendered(scenario_name, seed, Path(render_dir)) if render_dir else synthetic(scenario_name, seed)
+    truth = ds.truth_result()
+    nominal = nominal_euler(ds)
+    sizes = {c.id: (c.width, c.height) for c in ds.manifest.cameras}
+    t0 = time.perf_counter()
+    joint, solution = calibrate_joint(obs, sizes, ds.manifest.gauge, nominal_euler=nominal)
+    t_joint = time.perf_counter() - t0
+    out = {"joint": errors_of(rig_of_result(joint), truth, nominal), "t_joint": t_joint}
+    out["sigma"], out["crlb"] = sigmas_of(joint, cramer_rao(ds, solution.sigma_px if render_dir else
+                                                           load_scenario(scenario_name, seed).corner_noise_px,
+                                                           observations=obs))
+    try:
+        out["paper"] = errors_of(rig_of_result(solve_paper_dataset(ds, Detected(obs))), truth, nominal)
+    except ValueError as exc:
+        out["paper_error"] = str(exc)
+    try:
+        out["opencv"] = errors_of(opencv_hand_eye(ds, obs), truth, nominal)
+    except cv2.error as exc:
+        out["opencv_error"] = str(exc)
+    return out
+
+
+def rms(trials: list[dict], method: str, key: str) -> np.ndarray:
+    vals = [t[method][key] for t in trials if method in t and key in t[method]]
+    return np.sqrt(np.mean(np.square(vals), axis=0)) if vals else np.full(3, np.nan)
+
+
+def mean_of(trials: list[dict], block: str, key: str) -> np.ndarray:
+    vals = [t[block][key] for t in trials if key in t.get(block, {})]
+    return np.mean(vals, axis=0) if vals else np.full(3, np.nan)
+
+
+def fmt(v: np.ndarray, digits: int = 4) -> str:
+    return " ".join(f"{x:8.{digits}f}" for x in np.ravel(v))
+
+
+def report(scenario_name: str, trials: list[dict]) -> None:
+    n = len(trials)
+    print(f"\n=== {scenario_name}: {n} seeds; RMS error against the truth (deg / mm / px) ===")
+    for problem in ("paper_error", "opencv_error"):
+        fails = [t[problem] for t in trials if problem in t]
+        if fails:
+            print(f"  {problem.split('_')[0]} refused on {len(fails)} seeds: {fails[0]}")
+    rows = [f"{c}.{g}" for c in CAMERAS for g in ("rotation_body", "euler", "position")] + \
+           ["C_t_w.rotation", "C_t_w.euler", "r_wt_w"] + [f"{c}.fx_fy_cx_cy" for c in CAMERAS]
+    print(f"{'parameter':18} {'joint RMS':^27} {'joint mean σ':^27} {'CRLB σ':^27} {'RMS/CRLB':^27} "
+          f"{'RMS/mean σ':^27} {'paper method RMS':^27} {'OpenCV Shah-Li RMS':^27} {'paper Table 3 σ':^27}")
+    worst_crlb, calib = [], []
+    for key in rows:
+        j = rms(trials, "joint", key)
+        s = mean_of(trials, "sigma", key)
+        b = mean_of(trials, "crlb", key)
+        width = len(j)
+        r_b = j / b if not np.isnan(b).all() else np.full(width, np.nan)
+        r_s = j / s if not np.isnan(s).all() else np.full(width, np.nan)
+        if key.endswith(("rotation_body", "position", "C_t_w.rotation", "r_wt_w")):
+            worst_crlb.append((np.nanmax(r_b), key))
+            if not np.isnan(r_s).all():
+                calib.append((np.nanmin(r_s), np.nanmax(r_s), key))
+        p = rms(trials, "paper", key)
+        o = rms(trials, "opencv", key)
+        t3 = np.array(PAPER_TABLE3.get(key, (np.nan,) * 3))
+        cells = [fmt(j), fmt(s), fmt(b), fmt(r_b, 2), fmt(r_s, 2), fmt(p), fmt(o), fmt(t3)]
+        if width == 4:
+            cells = [" ".join(f"{x:6.3f}" for x in v) for v in (j, s, b)] + [fmt(r_b, 2), fmt(r_s, 2), "", "", ""]
+        print(f"{key:18} " + " ".join(f"{c:27}" for c in cells))
+    r, k = max(worst_crlb)
+    print(f"joint: worst RMS/CRLB over the extrinsic components {r:.2f} ({k}); target <= 1.25")
+    lo = min(c[0] for c in calib)
+    hi = max(c[1] for c in calib)
+    print(f"joint: RMS error / mean reported σ between {lo:.2f} and {hi:.2f} over the extrinsic components; target 0.8..1.25")
+    print(f"joint solve time: mean {np.mean([t['t_joint'] for t in trials]):.2f} s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--scenarios", default="paper,paper-misaligned,random")
+    ap.add_argument("--render", action="store_true", help="render and detect images instead of noisy truth corners")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.scenarios.split(","):
+            jobs = [(name, seed, tmp if args.render else None) for seed in range(1, args.seeds + 1)]
+            t0 = time.perf_counter()
+            with ProcessPoolExecutor(args.workers) as pool:
+                trials = list(pool.map(one_trial, jobs))
+            report(name, trials)
+            print(f"({time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
