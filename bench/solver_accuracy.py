@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from simulators.capture import capture_manifest, plan_capture, write_capture  # noqa: E402
+from simulators.capture import simulated_corners, write_capture  # noqa: E402
 from simulators.scene import load_scenario  # noqa: E402
 from solver.calibrate import calibrate_joint  # noqa: E402
 from solver.crlb import cramer_rao  # noqa: E402
@@ -47,18 +47,8 @@ PAPER_TABLE3 = {
 
 def synthetic(scenario_name: str, seed: int) -> tuple[Dataset, list[FrameObservation]]:
     """Truth dataset (in memory) and its corners: truth projection plus the scenario's corner noise."""
-    sc = load_scenario(scenario_name, seed)
-    planned = plan_capture(sc, seed)
-    ds = Dataset(root=Path("."), manifest=capture_manifest(sc, planned, seed))
-    rng = np.random.default_rng(10_000 + seed)
-    obj = sc.board.spec.object_points()
-    obs = []
-    for p in planned:
-        uv, _ = sc.camera(p.frame.camera).pinhole.project_world(obj, p.C_k_w, p.r_wk_w)
-        uv = uv + rng.normal(0.0, sc.corner_noise_px, uv.shape)
-        reading = None if p.frame.turntable_deg is None else (p.frame.turntable_deg.main, p.frame.turntable_deg.aux)
-        obs.append(FrameObservation(p.frame.id, p.frame.camera, p.frame.kind, reading, obj, uv))
-    return ds, obs
+    manifest, observations = simulated_corners(load_scenario(scenario_name, seed), seed)
+    return Dataset(root=Path("."), manifest=manifest), observations
 
 
 def rendered(scenario_name: str, seed: int, folder: Path) -> tuple[Dataset, list[FrameObservation]]:

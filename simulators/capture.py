@@ -21,6 +21,7 @@ from simulators.scene import Scenario
 from solver.dataset import (
     DATASET_FORMAT, DatasetWriter, Frame, Gauge, Manifest, TruthFrame, TurntableReading, encode_png, frame_file,
 )
+from solver.model import FrameObservation
 from solver.frames import Mat3, Vec3, matrix_to_rotvec, pose_to_rvec_tvec, rotvec_to_matrix, rvec_tvec_to_pose
 from solver.planning import order_for_travel, plan_camera
 
@@ -138,6 +139,24 @@ def capture_manifest(scenario: Scenario, planned: list[PlannedFrame], seed: int)
         frames=[p.frame for p in planned],
         truth=truth,
     )
+
+
+def simulated_corners(scenario: Scenario, seed: int, noise_px: float | None = None
+                      ) -> tuple[Manifest, list[FrameObservation]]:
+    """A capture without images: the manifest (truth included) and every frame's board corners at
+    the truth projection plus Gaussian noise of ``noise_px`` per coordinate (default: the
+    scenario's corner noise). For Monte Carlo, where rendering each seed would cost minutes."""
+    planned = plan_capture(scenario, seed)
+    rng = np.random.default_rng(10_000 + seed)
+    sigma = scenario.corner_noise_px if noise_px is None else noise_px
+    obj = scenario.board.spec.object_points()
+    observations = []
+    for p in planned:
+        uv, _ = scenario.camera(p.frame.camera).pinhole.project_world(obj, p.C_k_w, p.r_wk_w)
+        reading = None if p.frame.turntable_deg is None else (p.frame.turntable_deg.main, p.frame.turntable_deg.aux)
+        observations.append(FrameObservation(p.frame.id, p.frame.camera, p.frame.kind, reading, obj,
+                                             uv + rng.normal(0.0, sigma, uv.shape)))
+    return capture_manifest(scenario, planned, seed), observations
 
 
 def write_capture(scenario: Scenario, out: str | os.PathLike[str], seed: int = 1, workers: int | None = None,

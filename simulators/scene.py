@@ -75,6 +75,8 @@ class TurntableTruth(_Strict):
     max_speed_deg_s: float = 20.0
     accel_deg_s2: float = 10.0
     settle_s: float = 0.3
+    axis_nonorthogonality_deg: float = 0.0
+    """ε: the main axis leans by this much from 90° to the auxiliary axis (0 for an ideal table)."""
 
     @property
     def C_t_w(self) -> Mat3:
@@ -170,7 +172,8 @@ class Scenario(_Strict):
     def camera_pose(self, camera_id: str, main_deg: float, aux_deg: float) -> tuple[Mat3, Vec3]:
         """True (C_k^w, r_wk^w) at true turntable angles."""
         tt, cam = self.turntable, self.camera(camera_id)
-        return camera_pose_in_world(tt.C_t_w, tt.r_wt_w, C_b_t(main_deg, aux_deg, tt.kinematics),
+        return camera_pose_in_world(tt.C_t_w, tt.r_wt_w,
+                                    C_b_t(main_deg, aux_deg, tt.kinematics, tt.axis_nonorthogonality_deg),
                                     tt.mount_height_mm, cam.C_k_b, cam.r_bk_b)
 
     def truth_result(self) -> ResultDocument:

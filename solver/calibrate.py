@@ -130,8 +130,10 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
     euler_t = matrix_to_euler213(C_t_w)
     per_frame = solution.per_frame_rms_px
     warnings = list(solution.warnings)
+    turntable_extra = {}
     if lay.options.estimate_nonorthogonality:
-        warnings.append(f"axis non-orthogonality estimated: {x[lay.o_nonorth]:.5f} ± {sig[lay.o_nonorth]:.5f} deg")
+        turntable_extra = {"axis_nonorthogonality_deg": float(x[lay.o_nonorth]),
+                           "axis_nonorthogonality_sigma_deg": float(sig[lay.o_nonorth])}
     total = np.sqrt(np.mean(np.square(list(per_frame.values()))) * 2.0)
     gauge = lay.gauge
     return ResultDocument(
@@ -141,6 +143,7 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
             rotation_tt_to_world=_matrix(C_t_w), euler_213_deg=_tuple3(euler_t), origin_in_world_mm=_tuple3(r_wt_w),
             sigma=TurntableSigma(euler_213_deg=_tuple3(_euler_sigma(C_t_w, cov[ot:ot + 3, ot:ot + 3], euler_t)),
                                  origin_in_world_mm=_tuple3(sig[ot + 3:ot + 6])),
+            **turntable_extra,
         ),
         body_origin_in_world_mm=_tuple3(body_origin_in_world(C_t_w, r_wt_w, h)),
         gauge=gauge if gauge.mount_height_mm is not None else Gauge(body_origin_world_z_mm=gauge.body_origin_world_z_mm,

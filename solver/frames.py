@@ -171,12 +171,25 @@ class Kinematics(str, Enum):
     """Main axis fixed to the base, auxiliary axis on it: C_b^t = Rz(main) · Rx(aux)."""
 
 
-def C_b_t(main_deg: float, aux_deg: float, kinematics: Kinematics | str = Kinematics.OUTER_AUX_X) -> Mat3:
-    """Body-to-turntable rotation at turntable readings (main about Z_t, aux about X_t), degrees."""
+def Ry(angle_deg: float) -> Mat3:
+    """Active rotation about Y by ``angle_deg``: the tilt of a non-orthogonal main axis."""
+    a = np.radians(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def C_b_t(main_deg: float, aux_deg: float, kinematics: Kinematics | str = Kinematics.OUTER_AUX_X,
+          nonorthogonality_deg: float = 0.0) -> Mat3:
+    """Body-to-turntable rotation at turntable readings (main about Z_t, aux about X_t), degrees.
+
+    ``nonorthogonality_deg`` ε tilts the main axis away from 90° to the auxiliary axis:
+    C_b^t = Rx(aux) Ry(ε) Rz(main) (or Rz(main) Ry(ε) Rx(aux) for the other kinematics).
+    """
     k = Kinematics(kinematics)
+    N = Ry(nonorthogonality_deg) if nonorthogonality_deg else np.eye(3)
     if k is Kinematics.OUTER_AUX_X:
-        return Rx(aux_deg) @ Rz(main_deg)
-    return Rz(main_deg) @ Rx(aux_deg)
+        return Rx(aux_deg) @ N @ Rz(main_deg)
+    return Rz(main_deg) @ N @ Rx(aux_deg)
 
 
 def camera_pose_in_world(

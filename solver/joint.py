@@ -45,21 +45,30 @@ def finite_difference_steps(layout: ParameterLayout, x: Array) -> Array:
 
 
 class SparseJacobian:
-    """Central-difference Jacobian of ``fun`` with a known sparsity, one evaluation pair per column group."""
+    """Finite-difference Jacobian of ``fun`` with a known sparsity, one evaluation (pair) per column group.
+
+    ``central`` differences (error O(h²)) serve the covariance and the bound; forward ones (O(h),
+    half the evaluations) are enough for the solver's steps.
+    """
 
     def __init__(self, fun: Callable[[Array], Array], sparsity: csr_matrix, groups: Array,
-                 steps: Callable[[Array], Array]) -> None:
+                 steps: Callable[[Array], Array], central: bool = True) -> None:
         coo = sparsity.tocoo()
         self.fun, self.rows, self.cols = fun, coo.row, coo.col
         self.groups, self.steps, self.shape = groups, steps, sparsity.shape
         self.n_groups = int(groups.max()) + 1
+        self.central = central
 
     def __call__(self, x: Array, *_: object) -> csr_matrix:
         h = self.steps(x)
         diffs = np.empty((self.n_groups, self.shape[0]))
+        f0 = None if self.central else self.fun(x)
         for g in range(self.n_groups):
             dx = np.where(self.groups == g, h, 0.0)
-            diffs[g] = (self.fun(x + dx) - self.fun(x - dx)) / 2.0
+            if self.central:
+                diffs[g] = (self.fun(x + dx) - self.fun(x - dx)) / 2.0
+            else:
+                diffs[g] = self.fun(x + dx) - f0
         values = diffs[self.groups[self.cols], self.rows] / h[self.cols]
         return csr_matrix((values, (self.rows, self.cols)), shape=self.shape)
 
@@ -146,22 +155,24 @@ class JointSolution:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
 
 
-def check_observability(layout: ParameterLayout, J: csr_matrix, threshold: float = 1e-9) -> float:
+def check_observability(layout: ParameterLayout, J: csr_matrix, threshold: float = 1e-7) -> float:
     """Refuse when the Jacobian at the start point is rank deficient; returns its condition number.
 
-    Columns are scaled to unit norm first, so the test is on geometry, not on units. The
-    parameters that dominate the null direction are named.
+    Columns are scaled to unit norm first, so the test is on geometry, not on units; the
+    singular values come from the eigenvalues of the small normal matrix (a ratio below
+    ``threshold`` is taken as rank deficient). The parameters that dominate the null
+    direction are named.
     """
-    Jd = J.toarray()
-    norms = np.linalg.norm(Jd, axis=0)
+    A = (J.T @ J).toarray()
+    norms = np.sqrt(np.diag(A))
     names = layout.names()
     dead = [names[i] for i in np.nonzero(norms == 0)[0]]
     if dead:
         raise ObservabilityError(f"unobservable: {', '.join(dead[:6])} (no frame constrains them)")
-    _, s, Vt = np.linalg.svd(Jd / norms, full_matrices=False)
-    ratio = s[-1] / s[0]
+    eig, vec = np.linalg.eigh(A / np.outer(norms, norms))
+    ratio = np.sqrt(max(eig[0], 0.0) / eig[-1])
     if ratio < threshold:
-        null = np.abs(Vt[-1])
+        null = np.abs(vec[:, 0])
         worst = [names[i] for i in np.argsort(null)[::-1][:4] if null[i] > 0.1]
         raise ObservabilityError(
             "unobservable with these frames: " + ", ".join(worst)
@@ -188,7 +199,7 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     S, groups = layout.sparsity(), column_groups(layout)
     steps = lambda x: finite_difference_steps(layout, x)  # noqa: E731
 
-    jac0 = SparseJacobian(lambda x: layout.residuals(x, sigma_px0), S, groups, steps)
+    jac0 = SparseJacobian(lambda x: layout.residuals(x, sigma_px0), S, groups, steps, central=False)
     condition = check_observability(layout, jac0(x0))
     warnings = []
     if condition > 1e7:
@@ -198,7 +209,7 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     for pass_no in (1, 2):
         fun = lambda p, s=sigma_px: layout.residuals(p, s)  # noqa: E731
         say(f"joint solve, pass {pass_no}: {layout.size} parameters, {2 * layout.n_corners} corner residuals")
-        fit = levenberg_marquardt(fun, SparseJacobian(fun, S, groups, steps), x)
+        fit = levenberg_marquardt(fun, SparseJacobian(fun, S, groups, steps, central=False), x)
         x, nfev, message = fit.x, nfev + fit.evaluations, fit.message
         if not fit.converged:
             warnings.append(f"joint solve pass {pass_no}: {fit.message}")
