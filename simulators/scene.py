@@ -111,7 +111,7 @@ class BoardTruth(_Strict):
 class LaserTruth(_Strict):
     """A point laser on the turntable platform (paper Appendix A.3), in body coordinates."""
 
-    origin_b_mm: Triple = (0.0, -40.0, 20.0)
+    origin_b_mm: Triple = (20.0, 30.0, 20.0)
     direction_b: Triple = (0.0, 0.0, 1.0)
     """Beam direction (m, n, 1) in the body frame; m = 0 gives a trace parallel to Y_t."""
 

@@ -1,0 +1,179 @@
+"""The station file (../shared/design/HARDWARE.md): every device by URL, the turntable's kinematics
+and limits, the mount height h, the board, the station's nominal geometry and its tolerances.
+
+TOML. Unknown or misspelled keys are refused, and every error names the file and the key, so
+a station never starts on a file that says something other than what was meant. Degrees and
+millimetres throughout.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from drivers.urls import parse_device_url
+from solver.camera import PinholeCamera
+from solver.dataset import CheckerboardSpec, Intrinsics
+from solver.frames import Kinematics, euler213_to_matrix
+from solver.planning import MountedCamera, StationGeometry
+
+Triple = tuple[float, float, float]
+
+
+class StationFileError(ValueError):
+    """An invalid station file; the message names the file and the key."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _url(value: str) -> str:
+    parse_device_url(value)
+    return value
+
+
+DeviceUrlText = Annotated[str, AfterValidator(_url)]
+"""A device URL, checked by drivers.urls.parse_device_url."""
+
+
+class TurntableConfig(_Strict):
+    url: DeviceUrlText
+    kinematics: Kinematics = Kinematics.OUTER_AUX_X
+    mount_height_mm: Annotated[float, Field(gt=0, lt=1000)]
+    accuracy_arcsec: Annotated[float, Field(gt=0, le=3600)] = 8.0
+    main_limits_deg: tuple[float, float] = (-360.0, 360.0)
+    aux_limits_deg: tuple[float, float] = (-95.0, 95.0)
+    max_speed_deg_s: Annotated[float, Field(gt=0, le=100)] = 20.0
+    accel_deg_s2: Annotated[float, Field(gt=0, le=1000)] = 10.0
+    settle_s: Annotated[float, Field(ge=0, le=60)] = 0.3
+    expected_models: list[int] = Field(default_factory=lambda: [0x0902])
+
+    @model_validator(mode="after")
+    def _limits_ordered(self) -> "TurntableConfig":
+        for name in ("main_limits_deg", "aux_limits_deg"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name}: the lower limit {lo} must be below the upper {hi}")
+        if not (-180.0 <= self.aux_limits_deg[0] and self.aux_limits_deg[1] <= 180.0):
+            raise ValueError("aux_limits_deg must lie within -180..180")
+        return self
+
+
+class AccelerometerConfig(_Strict):
+    url: DeviceUrlText
+    averaging: Annotated[int, Field(ge=1, le=1000)] = 100
+
+
+class CameraConfig(_Strict):
+    url: DeviceUrlText
+    serial: str | None = None
+    width: Annotated[int, Field(gt=0)] = 1280
+    height: Annotated[int, Field(gt=0)] = 1024
+    exposure_us: Annotated[float, Field(gt=0)] | None = None
+    gain_db: float | None = None
+    # Nominal geometry, for capture planning and the Euler branch (design values, not results).
+    nominal_intrinsics: Intrinsics
+    nominal_euler_213_deg: Triple
+    nominal_position_mm: Triple
+
+
+class BoardPlacement(_Strict):
+    """The fixed board's nominal place: C_t^w and r_wt^w as designed (the calibration measures them)."""
+
+    euler_213_deg: Triple = (0.0, 0.0, 0.0)
+    r_wt_w_mm: Triple
+
+
+class Tolerances(_Strict):
+    levelling_arcsec: Annotated[float, Field(gt=0)] = 30.0
+    """Largest accepted tilt difference between turntable surface and board back, about either axis."""
+    laser_trace_deg: Annotated[float, Field(gt=0)] = 0.05
+    """Largest accepted angle between the laser trace and the board's grid lines."""
+    capture_margin_px: Annotated[float, Field(ge=0)] = 40.0
+
+
+class StationFile(_Strict):
+    name: str
+    turntable: TurntableConfig
+    accelerometer: AccelerometerConfig | None = None
+    cameras: Annotated[dict[str, CameraConfig], Field(min_length=1)]
+    board: CheckerboardSpec
+    board_placement: BoardPlacement
+    tolerances: Tolerances = Field(default_factory=Tolerances)
+    simulator: str | None = None
+    """Base URL of a simulated station's control API (``http://127.0.0.1:PORT``), if simulated."""
+
+    def geometry(self) -> StationGeometry:
+        """The nominal station for the capture planner."""
+        tt = self.turntable
+        return StationGeometry(
+            cameras={cid: MountedCamera(PinholeCamera.from_intrinsics(c.nominal_intrinsics, c.width, c.height),
+                                        euler213_to_matrix(c.nominal_euler_213_deg),
+                                        np.asarray(c.nominal_position_mm, dtype=float))
+                     for cid, c in self.cameras.items()},
+            C_t_w=euler213_to_matrix(self.board_placement.euler_213_deg),
+            r_wt_w=np.asarray(self.board_placement.r_wt_w_mm, dtype=float),
+            mount_height_mm=tt.mount_height_mm,
+            board_outline_w=_board_outline(self.board),
+            kinematics=tt.kinematics, main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg,
+        )
+
+
+def _board_outline(board: CheckerboardSpec) -> np.ndarray:
+    s, (cols, rows) = board.square_mm, board.inner_corners
+    return np.array([[-s, -s, 0], [cols * s, -s, 0], [cols * s, rows * s, 0], [-s, rows * s, 0]], dtype=float)
+
+
+def parse_station(data: dict, source: str = "station file") -> StationFile:
+    try:
+        return StationFile.model_validate(data)
+    except ValidationError as exc:
+        lines = [f"{source}: {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}" for e in exc.errors()]
+        raise StationFileError("\n".join(lines)) from None
+
+
+def load_station(path: str | Path) -> StationFile:
+    """Read and validate a station file; a StationFileError names the file and the key."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise StationFileError(f"{p}: no such station file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise StationFileError(f"{p}: not a readable TOML file: {exc}") from None
+    return parse_station(data, str(p))
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def dump_station(station: StationFile) -> str:
+    """The station file as TOML text (tables for nested models)."""
+    data = station.model_dump(mode="json", exclude_none=True)
+
+    def table(prefix: str, d: dict) -> list[str]:
+        plain = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
+        out = ([f"[{prefix}]"] if prefix else []) + plain
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out += [""] + table(f"{prefix}.{k}" if prefix else k, v)
+        return out
+
+    return "\n".join(table("", data)) + "\n"
+
+
+__all__ = ["StationFile", "StationFileError", "load_station", "parse_station", "dump_station"]
