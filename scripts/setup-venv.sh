@@ -21,6 +21,14 @@ fi
 
 py="${PYTHON:-python3}"
 "$py" -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 needed"'
+# Debian's own Python creates venvs only with python3-venv installed.
+if ! "$py" -c 'import ensurepip, venv' >/dev/null 2>&1; then
+    if [ "$(id -u)" = 0 ]; then
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-venv
+    else
+        echo "Python's venv module is missing: install python3-venv" >&2; exit 1
+    fi
+fi
 [ -x .venv/bin/python ] || "$py" -m venv .venv
 stamp=".venv/.installed-${extras:-base}"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then

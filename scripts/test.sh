@@ -2,5 +2,9 @@
 # README command 2: install everything the tests need, then run the whole suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-MFNS_DEBS="${MFNS_DEBS:-}" scripts/setup-venv.sh test
+# socat: Modbus RTU over a pty pair; mbpoll: a third-party Modbus master for interop tests;
+# aravis-tools, gir1.2-aravis-0.8: the fake GigE Vision camera and Aravis itself; the -dev
+# packages, pkg-config, gobject-introspection, gcc and python3-dev build PyGObject for the Aravis backend.
+MFNS_DEBS="${MFNS_DEBS:-socat mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config gobject-introspection gcc python3-dev}" \
+    scripts/setup-venv.sh test,aravis
 exec .venv/bin/python -m pytest -n 2 "$@"
