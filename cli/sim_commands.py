@@ -37,5 +37,50 @@ def render(
     typer.echo(f"wrote {manifest}")
 
 
+def sim(
+    scenario: str = typer.Option("paper", help=f"scenario: {', '.join(SCENARIO_FILES)} or random"),
+    seed: int = typer.Option(1, help="seed of the station's noise (and of the station, for random)"),
+    station_file: Path = typer.Option(Path("var/sim-station.toml"), "--station-file",
+                                      help="where to write the station file that points the drivers here"),
+    modbus_port: int = typer.Option(5020, help="Modbus TCP port on 127.0.0.1 (0: any free port)"),
+    control_port: int = typer.Option(8765, help="the simulator's HTTP port on 127.0.0.1 (0: any free port)"),
+    rtu: bool = typer.Option(False, help="also serve the turntable as Modbus RTU on a pseudo-terminal"),
+) -> None:
+    """Run the simulated station (turntable, accelerometer, cameras) on 127.0.0.1 until interrupted."""
+    import asyncio
+    import signal
+
+    from drivers.station_file import dump_station
+    from simulators.station import SimulatedStation
+
+    try:
+        station_truth = load_scenario(scenario, seed)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+    async def serve() -> None:
+        async with SimulatedStation(station_truth, seed, modbus_port=modbus_port, control_port=control_port,
+                                    rtu=rtu) as station:
+            station_file.parent.mkdir(parents=True, exist_ok=True)
+            station_file.write_text(dump_station(station.station_file()), encoding="utf-8")
+            typer.echo(f"simulated station {station_truth.name!r} running")
+            typer.echo(f"turntable (Modbus TCP): {station.modbus_tcp_url}")
+            if station.modbus_rtu_url:
+                typer.echo(f"turntable (Modbus RTU): {station.modbus_rtu_url}")
+            typer.echo(f"accelerometer (serial): {station.accelerometer.url}")
+            typer.echo(f"cameras and controls (HTTP): {station.control_url}")
+            typer.echo(f"station file: {station_file}")
+            stop = asyncio.Event()
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, stop.set)
+            await stop.wait()
+        typer.echo("stopped")
+
+    asyncio.run(serve())
+
+
 def register(app: typer.Typer) -> None:
     app.command("render")(render)
+    app.command("sim")(sim)

@@ -17,7 +17,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 
 from drivers.urls import parse_device_url
 from solver.camera import PinholeCamera
-from solver.dataset import CheckerboardSpec, Intrinsics
+from solver.dataset import BoardSpec, CharucoSpec, CheckerboardSpec, Intrinsics
 from solver.frames import Kinematics, euler213_to_matrix
 from solver.planning import MountedCamera, StationGeometry
 
@@ -102,7 +102,7 @@ class StationFile(_Strict):
     turntable: TurntableConfig
     accelerometer: AccelerometerConfig | None = None
     cameras: Annotated[dict[str, CameraConfig], Field(min_length=1)]
-    board: CheckerboardSpec
+    board: BoardSpec
     board_placement: BoardPlacement
     tolerances: Tolerances = Field(default_factory=Tolerances)
     simulator: str | None = None
@@ -124,9 +124,12 @@ class StationFile(_Strict):
         )
 
 
-def _board_outline(board: CheckerboardSpec) -> np.ndarray:
+def _board_outline(board: CheckerboardSpec | CharucoSpec) -> np.ndarray:
+    """The squares' outer outline in the board frame (DATASET.md): a checkerboard's squares start one
+    square before inner corner (0, 0); a ChArUco board's at OpenCV's origin."""
     s, (cols, rows) = board.square_mm, board.inner_corners
-    return np.array([[-s, -s, 0], [cols * s, -s, 0], [cols * s, rows * s, 0], [-s, rows * s, 0]], dtype=float)
+    x0, x1, y0, y1 = (-s, cols * s, -s, rows * s) if board.type == "checkerboard" else (0.0, (cols + 1) * s, 0.0, (rows + 1) * s)
+    return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=float)
 
 
 def parse_station(data: dict, source: str = "station file") -> StationFile:

@@ -1,0 +1,150 @@
+"""The simulated station's local HTTP API: its cameras, and the simulator-only controls.
+
+Cameras (the contract drivers/cameras/sim_backend.py speaks):
+    GET  /cameras/{id}               -> info JSON
+    POST /cameras/{id}/capture       -> image/png with X-Frame-Counter, X-Timestamp, X-Exposure-Us;
+                                        504 when a frame stalls past its timeout, 503 when one is dropped
+    GET  /cameras/{id}/temperature   -> {"celsius": ...}
+Simulator-only (what a technician's hands or a fault would do; never used by drivers):
+    GET  /state                      -> board placement, true turntable angles, laser, accelerometer
+    POST /board/turn                 -> turn the fixed board by a small rotation
+    POST /laser/turn                 -> turn the laser's mount
+    POST /accelerometer/place        -> put the accelerometer on the turntable, the board, or away
+    POST /held-board/{id}            -> hold a board in front of camera {id} (rvec, tvec_mm); DELETE releases
+    POST /faults                     -> inject a fault (see FaultRequest)
+Served on 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import TYPE_CHECKING, Literal
+
+from fastapi import FastAPI, HTTPException, Response
+from pydantic import BaseModel, Field
+
+from solver.frames import matrix_to_euler213
+
+if TYPE_CHECKING:  # pragma: no cover
+    from simulators.station import SimulatedStation
+
+
+class CaptureRequest(BaseModel):
+    exposure_us: float | None = Field(default=None, gt=0, le=10_000_000)
+    gain_db: float | None = Field(default=None, ge=-48, le=48)
+    timeout_s: float = Field(default=2.0, gt=0, le=3600)
+
+
+class Rotation(BaseModel):
+    rotation_deg: tuple[float, float, float]
+    about: Literal["board", "turntable"] = "board"
+
+
+class LaserTurn(BaseModel):
+    rotation_deg: tuple[float, float, float]
+
+
+class Placement(BaseModel):
+    on: Literal["turntable", "board", "none"]
+
+
+class HeldBoardPose(BaseModel):
+    rvec: tuple[float, float, float]
+    tvec_mm: tuple[float, float, float]
+
+
+class FaultRequest(BaseModel):
+    fault: Literal[
+        "modbus_drop", "modbus_exception", "modbus_silent", "modbus_ok", "estop", "following_error", "drive_fault",
+        "serial_garble", "serial_silence", "serial_error", "camera_drop", "camera_stall",
+    ]
+    camera: str | None = None
+    count: int = Field(default=1, ge=1, le=100)
+    code: int | None = None
+
+
+def create_app(station: "SimulatedStation") -> FastAPI:
+    app = FastAPI(title="MFNS simulated station (simulator-only API)", docs_url="/docs")
+
+    def camera_or_404(camera_id: str):  # noqa: ANN202
+        if camera_id not in station.scenario.camera_ids:
+            raise HTTPException(404, f"no camera {camera_id!r}; this station has {station.scenario.camera_ids}")
+        return station.scenario.camera(camera_id)
+
+    @app.get("/cameras/{camera_id}")
+    def camera_info(camera_id: str) -> dict:
+        cam = camera_or_404(camera_id)
+        return {"id": cam.id, "serial": station.camera_serial(cam.id), "vendor": "MFNS simulator",
+                "model": "SimCam-1310", "width": cam.width, "height": cam.height,
+                "pixel_formats": ["Mono8"] if station.scenario.render.bit_depth == 8 else ["Mono16"],
+                "features": {"exposure": True, "gain": True, "pixel_format": False, "software_trigger": True,
+                             "temperature": True, "frame_counter": True}}
+
+    @app.post("/cameras/{camera_id}/capture")
+    async def capture(camera_id: str, request: CaptureRequest) -> Response:
+        camera_or_404(camera_id)
+        outcome = station.camera_fault(camera_id)
+        if outcome == "drop":
+            raise HTTPException(503, f"camera {camera_id}: frame dropped")
+        if outcome == "stall":
+            await asyncio.sleep(request.timeout_s)
+            raise HTTPException(504, f"camera {camera_id}: no frame within {request.timeout_s} s")
+        shot = await asyncio.to_thread(station.capture, camera_id, request.exposure_us, request.gain_db)
+        return Response(shot.png, media_type="image/png", headers={
+            "X-Frame-Counter": str(shot.counter), "X-Timestamp": f"{shot.timestamp_s:.6f}",
+            "X-Exposure-Us": f"{shot.exposure_us:.1f}"})
+
+    @app.get("/cameras/{camera_id}/temperature")
+    def temperature(camera_id: str) -> dict:
+        camera_or_404(camera_id)
+        return {"celsius": station.camera_temperature(camera_id)}
+
+    @app.get("/state")
+    def state() -> dict:
+        C_t_w, r_wt_w = station.lab.board_placement()
+        main, aux = station.true_angles()
+        return {"scenario": station.scenario.name,
+                "board": {"euler_213_deg": matrix_to_euler213(C_t_w).tolist(), "r_wt_w_mm": r_wt_w.tolist()},
+                "turntable_true_deg": {"main": main, "aux": aux},
+                "laser_on": station.laser_on(),
+                "laser_direction_b": station.lab.laser_direction_b.tolist(),
+                "accelerometer_on": station.lab.accelerometer_on,
+                "held_boards": sorted(station.lab.held)}
+
+    @app.post("/board/turn")
+    def turn_board(r: Rotation) -> dict:
+        station.lab.turn_board(r.rotation_deg, r.about)
+        return state()
+
+    @app.post("/laser/turn")
+    def turn_laser(r: LaserTurn) -> dict:
+        station.lab.turn_laser(r.rotation_deg)
+        return state()
+
+    @app.post("/accelerometer/place")
+    def place(p: Placement) -> dict:
+        station.lab.place_accelerometer(p.on)
+        return state()
+
+    @app.post("/held-board/{camera_id}")
+    def hold(camera_id: str, pose: HeldBoardPose) -> dict:
+        camera_or_404(camera_id)
+        station.lab.hold_board(camera_id, pose.rvec, pose.tvec_mm)
+        return state()
+
+    @app.delete("/held-board/{camera_id}")
+    def release(camera_id: str) -> dict:
+        camera_or_404(camera_id)
+        station.lab.release_board(camera_id)
+        return state()
+
+    @app.post("/faults")
+    async def fault(f: FaultRequest) -> dict:
+        if f.fault.startswith("camera_"):
+            if f.camera is None:
+                raise HTTPException(422, "a camera fault names the camera")
+            camera_or_404(f.camera)
+        await station.inject_fault(f.fault, camera=f.camera, count=f.count, code=f.code)
+        return {"injected": f.fault}
+
+    return app

@@ -1,0 +1,246 @@
+"""One process that stands in for the whole station, over the devices' own wire protocols.
+
+- the turntable: a Modbus server on TCP 127.0.0.1 (and, when asked, RTU on a pseudo-terminal),
+  per HARDWARE.md's register map (simulators/turntable_server.py around turntable_model.py);
+- the accelerometer: its ASCII protocol on a pseudo-terminal (simulators/accelerometer_sim.py),
+  reading where the simulated technician put it;
+- the cameras: rendered from the lab's truth at the turntable's true angles, served with the
+  simulator-only controls over local HTTP (simulators/control_api.py).
+All state that a technician can change lives in :class:`simulators.lab.Lab`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import uvicorn
+
+from drivers.station_file import (
+    AccelerometerConfig, BoardPlacement, CameraConfig, StationFile, TurntableConfig,
+)
+from drivers.turntable_protocol import SIMULATOR_MODEL_ID
+from simulators.accelerometer_sim import SimulatedAccelerometer
+from simulators.control_api import create_app
+from simulators.lab import Lab
+from simulators.render import Renderer
+from simulators.scene import Scenario
+from simulators.turntable_model import TurntableModel
+from simulators.turntable_server import TurntableServer
+from solver.dataset import Intrinsics, encode_png
+
+log = logging.getLogger(__name__)
+
+NOMINAL_EXPOSURE_US = 10_000.0
+"""The exposure at which the renderer's settings give their nominal grey levels."""
+
+
+@dataclass(frozen=True)
+class Shot:
+    png: bytes
+    counter: int
+    timestamp_s: float
+    exposure_us: float
+
+
+class SimulatedStation:
+    """The simulated station; use as ``async with SimulatedStation(scenario) as station: ...``."""
+
+    def __init__(self, scenario: Scenario, seed: int = 1, *, host: str = "127.0.0.1", modbus_port: int = 0,
+                 control_port: int = 0, rtu: bool = False) -> None:
+        if host != "127.0.0.1":
+            raise ValueError("the simulated station serves on 127.0.0.1 only")
+        self.scenario, self.host = scenario, host
+        self.lab = Lab(scenario)
+        self.renderer = Renderer(scenario)
+        self._rng = np.random.default_rng(seed)
+        self._rng_lock = threading.Lock()
+        tt = scenario.turntable
+        self.turntable = TurntableModel(
+            main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg, max_speed_deg_s=tt.max_speed_deg_s,
+            accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s, reading_sigma_arcsec=tt.accuracy_arcsec, seed=seed)
+        self.turntable_server = TurntableServer(self.turntable, host=host, tcp_port=modbus_port, rtu=rtu)
+        self.accelerometer = SimulatedAccelerometer(seed=seed)
+        self.accelerometer.set_gravity_source(lambda: self.lab.specific_force(*self.true_angles()))
+        self._control_port = control_port
+        self._http: uvicorn.Server | None = None
+        self._http_task: asyncio.Task | None = None
+        self._counters = {c: 0 for c in scenario.camera_ids}
+        self._camera_faults: dict[str, deque[str]] = {c: deque() for c in scenario.camera_ids}
+        self._t0 = time.monotonic()
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    async def __aenter__(self) -> "SimulatedStation":
+        await self.turntable_server.__aenter__()
+        self.accelerometer.__enter__()
+        config = uvicorn.Config(create_app(self), host=self.host, port=self._control_port, log_level="warning",
+                                lifespan="off", access_log=False)
+        self._http = uvicorn.Server(config)
+        self._http_task = asyncio.create_task(self._http.serve())
+        for _ in range(500):
+            if self._http.started:
+                break
+            if self._http_task.done():
+                self._http_task.result()
+            await asyncio.sleep(0.01)
+        else:
+            raise RuntimeError("the control API did not start within 5 s")
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self._http is not None:
+            self._http.should_exit = True
+            if self._http_task is not None:
+                await asyncio.wait_for(self._http_task, 10)
+        self.accelerometer.__exit__(None, None, None)
+        await self.turntable_server.__aexit__(None, None, None)
+
+    # --- addresses ---------------------------------------------------------------------------
+    @property
+    def control_url(self) -> str:
+        assert self._http is not None and self._http.servers, "station not started"
+        port = self._http.servers[0].sockets[0].getsockname()[1]
+        return f"http://{self.host}:{port}"
+
+    @property
+    def modbus_tcp_url(self) -> str:
+        return f"modbus-tcp://{self.host}:{self.turntable_server.tcp_port}?unit=1"
+
+    @property
+    def modbus_rtu_url(self) -> str | None:
+        path = self.turntable_server.rtu_device
+        return None if path is None else f"modbus-rtu://{path}?baud=115200&unit=1"
+
+    def camera_serial(self, camera_id: str) -> str:
+        return f"SIM-{self.scenario.name.upper()}-{camera_id.upper()}"
+
+    # --- the truth the devices read ----------------------------------------------------------
+    def true_angles(self) -> tuple[float, float]:
+        main, aux = self.turntable.true_angles()
+        return float(main), float(aux)
+
+    def laser_on(self) -> bool:
+        return bool(self.turntable.laser_on)
+
+    def capture(self, camera_id: str, exposure_us: float | None, gain_db: float | None) -> Shot:
+        """Render camera ``camera_id``'s view now: the board it sees, at the table's true angles, with
+        the laser's spot when the laser is on."""
+        main, aux = self.true_angles()
+        C_k_w, r_wk_w = self.lab.camera_pose(camera_id, main, aux)
+        spot = self.lab.laser_spot_w(main, aux) if self.laser_on() and camera_id not in self.lab.held else None
+        exposure = exposure_us or NOMINAL_EXPOSURE_US
+        gain = 10.0 ** ((gain_db or 0.0) / 20.0)
+        with self._rng_lock:
+            rng = np.random.default_rng(self._rng.integers(2**63))
+            self._counters[camera_id] += 1
+            counter = self._counters[camera_id]
+        image = self.renderer.render(camera_id, C_k_w, r_wk_w, rng, exposure=exposure / NOMINAL_EXPOSURE_US * gain,
+                                     laser_spot_w=spot)
+        return Shot(encode_png(image), counter, time.monotonic() - self._t0, exposure)
+
+    def camera_temperature(self, camera_id: str) -> float:
+        return 35.0 + 0.5 * self.scenario.camera_ids.index(camera_id)
+
+    def camera_fault(self, camera_id: str) -> str | None:
+        queue = self._camera_faults[camera_id]
+        return queue.popleft() if queue else None
+
+    async def inject_fault(self, fault: str, *, camera: str | None = None, count: int = 1, code: int | None = None) -> None:
+        """Inject a fault (simulator-only): Modbus, turntable, serial line or camera."""
+        server, acc = self.turntable_server, self.accelerometer
+        actions = {
+            "modbus_drop": lambda: server.drop_connections(),
+            "modbus_exception": lambda: server.set_exception_reply(code or 4),
+            "modbus_silent": lambda: server.set_silent(True),
+            "modbus_ok": lambda: (server.set_exception_reply(None), server.set_silent(False)),
+            "estop": lambda: server.latch_estop(),
+            "following_error": lambda: server.inject_following_error(),
+            "drive_fault": lambda: server.inject_drive_fault(),
+            "serial_garble": lambda: acc.garble_next(count),
+            "serial_silence": lambda: acc.silence_next(count),
+            "serial_error": lambda: acc.error_next(count, "simulated fault"),
+            "camera_drop": lambda: self._camera_faults[camera].extend(["drop"] * count),
+            "camera_stall": lambda: self._camera_faults[camera].extend(["stall"] * count),
+        }
+        result = actions[fault]()
+        if asyncio.iscoroutine(result):
+            await result
+        log.info("injected %s", fault)
+
+    # --- the station file that points the drivers here ------------------------------------------
+    def station_file(self) -> StationFile:
+        """A station file for this station: device URLs, limits, and the nominal (design) geometry:
+        intrinsics and installation rounded as a designer would state them, never the truth."""
+        sc, tt = self.scenario, self.scenario.turntable
+        cameras = {}
+        for c in sc.cameras:
+            f = round(c.fx, -1)
+            cameras[c.id] = CameraConfig(
+                url=f"sim://{self.control_url.removeprefix('http://')}/{c.id}", serial=self.camera_serial(c.id),
+                width=c.width, height=c.height, exposure_us=NOMINAL_EXPOSURE_US,
+                nominal_intrinsics=Intrinsics(fx=f, fy=f, cx=c.width / 2 - 0.5, cy=c.height / 2 - 0.5),
+                nominal_euler_213_deg=tuple(float(90.0 * round(a / 90.0)) for a in c.euler_213_deg),
+                nominal_position_mm=tuple(float(round(v)) for v in c.r_bk_b_mm))
+        return StationFile(
+            name=f"sim-{sc.name}",
+            simulator=self.control_url,
+            turntable=TurntableConfig(
+                url=self.modbus_tcp_url, kinematics=tt.kinematics, mount_height_mm=tt.mount_height_mm,
+                accuracy_arcsec=tt.accuracy_arcsec, main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg,
+                max_speed_deg_s=tt.max_speed_deg_s, accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s,
+                expected_models=[SIMULATOR_MODEL_ID]),
+            accelerometer=AccelerometerConfig(url=self.accelerometer.url),
+            cameras=cameras,
+            board=sc.board.spec,
+            board_placement=BoardPlacement(r_wt_w_mm=tuple(float(round(v, -1)) for v in tt.r_wt_w_mm)),
+        )
+
+
+class StationThread:
+    """A :class:`SimulatedStation` on its own event loop in a background thread, for synchronous callers
+    (tests, a notebook): ``with StationThread(scenario) as station: ...``."""
+
+    def __init__(self, scenario: Scenario, seed: int = 1, **options: object) -> None:
+        self._args = (scenario, seed, options)
+        self._ready = threading.Event()
+        self._stop: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._error: BaseException | None = None
+        self.station: SimulatedStation | None = None
+        self._thread = threading.Thread(target=self._run, name="simulated-station", daemon=True)
+
+    def _run(self) -> None:
+        scenario, seed, options = self._args
+
+        async def main() -> None:
+            self._loop = asyncio.get_running_loop()
+            self._stop = asyncio.Event()
+            async with SimulatedStation(scenario, seed, **options) as station:  # type: ignore[arg-type]
+                self.station = station
+                self._ready.set()
+                await self._stop.wait()
+
+        try:
+            asyncio.run(main())
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            self._error = exc
+        finally:
+            self._ready.set()
+
+    def __enter__(self) -> SimulatedStation:
+        self._thread.start()
+        if not self._ready.wait(30) or self.station is None:
+            raise RuntimeError(f"the simulated station did not start: {self._error!r}")
+        return self.station
+
+    def __exit__(self, *exc: object) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(30)
+        if self._thread.is_alive():
+            raise RuntimeError("the simulated station did not stop within 30 s")
