@@ -1,4 +1,4 @@
-"""The renderer: what camera k sees of the fixed checkerboard, LED beacons and the laser spot.
+"""The renderer: what camera k sees of the fixed board (checkerboard or ChArUco), LED beacons and the laser spot.
 
 Each pixel takes the exact mean of the board's (piecewise constant) reflectance over its
 footprint in the board plane: a box filter, not point or supersampled samples, so rendered
@@ -6,7 +6,8 @@ inner corners sit where the truth projection (``cv2.projectPoints``) puts them. 
 Gaussian blur, the exposure gain, beacons and the laser spot, read noise and quantisation.
 
 Frames and units as ../shared/design/CONVENTIONS.md: the board (world) frame w has inner
-corner (i, j) at (i·s, j·s, 0) mm (DATASET.md's physical board frame); a camera pose is
+corner (i, j) at (i·s, j·s, 0) mm (DATASET.md's physical board frame; for a ChArUco board,
+OpenCV's board frame: squares over [0, cols·s] x [0, rows·s]); a camera pose is
 (C_k^w, r_wk^w) with r_wk^w in mm; pixels follow OpenCV (centre of the top-left pixel at
 (0, 0)). Intensities are digital numbers (DN) on the 8-bit scale 0..255, as in
 :class:`simulators.scene.RenderSettings`; a 16-bit image is the same picture scaled by 257.
@@ -14,15 +15,18 @@ corner (i, j) at (i·s, j·s, 0) mm (DATASET.md's physical board frame); a camer
 Method (per frame, after a per-camera cache of the undistorted rays of every pixel corner):
 each corner ray is intersected with the plane Z_w = 0, which gives every pixel's footprint
 as a quad (straight edges in the board plane: exact to second order in the pixel size).
-Pixels whose quad lies in one cell of the colour grid take that cell's colour. For the
-others, Green's theorem turns the area integral of the colour f into the contour integral
-of G(x, y) dy, G(x, y) = ∫ f(x', y) dx' from the grid's left edge; each quad edge is split
+Pixels whose quad lies in one cell of the colour grid, or in a block of cells of one colour,
+take that colour. For the others, Green's theorem turns the area integral of the colour f
+into the contour integral of G(x, y) dy, G(x, y) = ∫ f(x', y) dx' from the grid's left edge; each quad edge is split
 at the grid lines it crosses, G is linear along each piece, and the midpoint rule is exact.
+A ChArUco board is the same machinery on a finer, non-uniform grid: the squares' edges plus
+the bit-cell edges of the markers (:func:`colour_grid`), laid out as OpenCV's CharucoBoard.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 
 import cv2
 import numpy as np
@@ -38,7 +42,10 @@ FloatImage = NDArray[np.float64]
 MAX_CROSSINGS = 8
 """Grid lines per axis that one pixel edge may cross and still be integrated exactly;
 beyond that (far-away or grazing views, aliasing territory) a pixel takes the mean colour
-of its four corners."""
+of its four corners. The finest grid is a ChArUco board's (bit cells of marker_mm / 7 for
+DICT_5X5: 1.6 mm on 11 mm markers): the fallback starts where a pixel edge spans more than
+8 cells on the board, some 13 mm, i.e. about 20 m away at f = 1600 px (nearer at grazing
+angles); every pose the station plans or the free captures draw is far inside that."""
 
 BEACON_SIGMA_PX = 2.0
 LASER_SIGMA_PX = 3.0
@@ -78,16 +85,40 @@ class ColourGrid:
         i, j = self.cell(x, y)
         return self.cum[j, i] + self.colour[j, i] * (x - self.x_left[i])
 
+    @cached_property
+    def _label_sums(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Summed-area tables (ny + 2, nx + 2) of the cells' colour labels and their squares."""
+        labels = np.unique(self.colour, return_inverse=True)[1].reshape(self.colour.shape).astype(np.int64)
+        pad = ((1, 0), (1, 0))
+        return (np.pad(labels.cumsum(0).cumsum(1), pad), np.pad((labels ** 2).cumsum(0).cumsum(1), pad))
+
+    def uniform(self, i0: NDArray[np.intp], i1: NDArray[np.intp], j0: NDArray[np.intp],
+                j1: NDArray[np.intp]) -> NDArray[np.bool_]:
+        """Whether every cell of the blocks [i0, i1] x [j0, j1] (inclusive) has one colour.
+
+        Exact in integers: n Σl² = (Σl)² over a block of n colour labels l only if all are equal.
+        """
+        s1, s2 = self._label_sums
+
+        def block(s: NDArray[np.int64]) -> NDArray[np.int64]:
+            return s[j1 + 1, i1 + 1] - s[j0, i1 + 1] - s[j1 + 1, i0] + s[j0, i0]
+
+        n = (i1 - i0 + 1).astype(np.int64) * (j1 - j0 + 1)
+        return n * block(s2) == block(s1) ** 2
+
 
 def board_colour(board: BoardTruth, settings: RenderSettings, x: NDArray[np.float64],
                  y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Reflectance in DN at board points (x, y) mm: squares, white margin, background.
+    """Reflectance in DN at board points (x, y) mm: squares (and markers), white margin, background.
 
-    Squares cover X in [-s, cols·s), Y in [-s, rows·s); square [i s, (i+1) s) x [j s, (j+1) s)
-    has the colour ``origin_square`` when i + j is even (the square at i = j = -1 is the one
-    diagonal to inner corner (0, 0)), the other colour when odd. A white margin of
-    ``border_squares``·s surrounds them; beyond it, ``background_dn``.
+    Checkerboard: squares cover X in [-s, cols·s), Y in [-s, rows·s); square [i s, (i+1) s) x
+    [j s, (j+1) s) has the colour ``origin_square`` when i + j is even (the square at i = j = -1
+    is the one diagonal to inner corner (0, 0)), the other colour when odd. ChArUco: see
+    :func:`charuco_colour`. A white margin of ``border_squares``·s surrounds the squares;
+    beyond it, ``background_dn``.
     """
+    if board.type == "charuco":
+        return charuco_colour(board, settings, x, y)
     s = board.square_mm
     cols, rows = board.inner_corners
     m = board.border_squares * s
@@ -109,14 +140,12 @@ def _breakpoints(square_mm: float, inner: int, border_mm: float) -> NDArray[np.f
     return lines
 
 
-def colour_grid(board: BoardTruth, settings: RenderSettings) -> ColourGrid:
-    """The board's :class:`ColourGrid`; a fractional ``border_squares`` is exact too."""
-    if board.border_squares < 0:
-        raise ValueError(f"border_squares must be >= 0, got {board.border_squares}")
+def _grid_from(board: BoardTruth, settings: RenderSettings, xb: NDArray[np.float64],
+               yb: NDArray[np.float64]) -> ColourGrid:
+    """The ColourGrid over breakpoints (xb, yb): each cell's colour is the board's at its centre."""
+    if not (np.all(np.diff(xb) > 0) and np.all(np.diff(yb) > 0)):
+        raise ValueError("colour grid breakpoints must increase strictly")
     s = board.square_mm
-    cols, rows = board.inner_corners
-    xb = _breakpoints(s, cols, board.border_squares * s)
-    yb = _breakpoints(s, rows, board.border_squares * s)
 
     def centres(b: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.concatenate([[b[0] - s], 0.5 * (b[:-1] + b[1:]), [b[-1] + s]])
@@ -127,6 +156,130 @@ def colour_grid(board: BoardTruth, settings: RenderSettings) -> ColourGrid:
     cum = np.concatenate([np.zeros((colour.shape[0], 1)), np.cumsum(colour * widths, axis=1)[:, :-1]], axis=1)
     x_left = np.concatenate([[xb[0]], xb])
     return ColourGrid(xb, yb, colour, cum, x_left)
+
+
+def colour_grid(board: BoardTruth, settings: RenderSettings) -> ColourGrid:
+    """The board's :class:`ColourGrid`; a fractional ``border_squares`` is exact too.
+
+    Checkerboard: the squares' edges and the margin's. ChArUco: the squares' edges, in every
+    square the edges of its marker's bit cells (all markers of a column, or a row, share them:
+    each marker is centred in its square), and the margin's; a non-uniform rectilinear grid.
+    """
+    if board.border_squares < 0:
+        raise ValueError(f"border_squares must be >= 0, got {board.border_squares}")
+    s = board.square_mm
+    if board.type == "charuco":
+        cols, rows = board.squares
+        border = board.border_squares * s
+        xb = _charuco_breakpoints(s, board.marker_mm, _charuco_layout(board).cells, cols, border)
+        yb = _charuco_breakpoints(s, board.marker_mm, _charuco_layout(board).cells, rows, border)
+        return _grid_from(board, settings, xb, yb)
+    cols, rows = board.inner_corners
+    xb = _breakpoints(s, cols, board.border_squares * s)
+    yb = _breakpoints(s, rows, board.border_squares * s)
+    return _grid_from(board, settings, xb, yb)
+
+
+# --- ChArUco ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CharucoLayout:
+    """OpenCV's layout of a ChArUco board: which squares are black, which hold which marker.
+
+    ``black`` (rows, cols) bool, indexed [j, i] for the square [i s, (i+1) s) x [j s, (j+1) s);
+    ``marker`` (rows, cols) int: the index into ``ids`` / ``bits`` of the marker in that
+    square, -1 for none; ``ids`` (M,) the markers' dictionary ids; ``bits`` (M, n, n) bool,
+    True = white, indexed [row, column] of bit cells from the marker's first corner (row along
+    +Y, column along +X), border cells included (n = markerSize + 2).
+    """
+
+    black: NDArray[np.bool_]
+    marker: NDArray[np.intp]
+    ids: NDArray[np.intp]
+    bits: NDArray[np.bool_]
+
+    @property
+    def cells(self) -> int:
+        return int(self.bits.shape[1])
+
+
+def _charuco_layout(board: BoardTruth) -> CharucoLayout:
+    return _charuco_layout_cached(tuple(board.squares), float(board.square_mm), float(board.marker_mm),
+                                  str(board.dictionary))
+
+
+@lru_cache(maxsize=16)
+def _charuco_layout_cached(squares: tuple[int, int], square_mm: float, marker_mm: float,
+                           dictionary: str) -> CharucoLayout:
+    """Read the layout off OpenCV's CharucoBoard (marker object points and ids, marker images)."""
+    cols, rows = squares
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    cv_board = cv2.aruco.CharucoBoard(squares, square_mm, marker_mm, d)
+    if cv_board.getLegacyPattern():
+        raise ValueError("legacy ChArUco pattern not supported")
+    n = d.markerSize + 2
+    offset = 0.5 * (square_mm - marker_mm)
+    ids = np.asarray(cv_board.getIds(), dtype=np.intp).ravel()
+    marker = np.full((rows, cols), -1, dtype=np.intp)
+    tol = 1e-4 * square_mm
+    for k, corners in enumerate(cv_board.getObjPoints()):
+        c = np.asarray(corners, dtype=float).reshape(4, 3)
+        i, j = (int(v) for v in np.floor(c[:, :2].mean(axis=0) / square_mm))
+        x0, y0 = i * square_mm + offset, j * square_mm + offset
+        want = np.array([[x0, y0], [x0 + marker_mm, y0], [x0 + marker_mm, y0 + marker_mm], [x0, y0 + marker_mm]])
+        if not (0 <= i < cols and 0 <= j < rows) or np.abs(c[:, :2] - want).max() > tol or marker[j, i] >= 0:
+            raise ValueError(f"unexpected ChArUco marker placement for id {ids[k]}: {c[:, :2].tolist()}")
+        marker[j, i] = k
+    px = 8  # pixels per bit cell of the marker image; sampled at cell centres
+    bits = np.stack([d.generateImageMarker(int(m), n * px, borderBits=1)[px // 2::px, px // 2::px] > 127
+                     for m in ids]).reshape(-1, n, n)
+    jj, ii = np.indices((rows, cols))
+    black = (ii + jj) % 2 == 0  # OpenCV's (non-legacy) layout: the square at the origin is black
+    if np.any(black & (marker >= 0)) or np.any(~black & (marker < 0)):
+        raise ValueError("ChArUco layout: markers are not exactly in the white squares")
+    return CharucoLayout(black, marker, ids, bits)
+
+
+def _charuco_breakpoints(square_mm: float, marker_mm: float, cells: int, count: int,
+                         border_mm: float) -> NDArray[np.float64]:
+    """Grid lines along one axis of a ChArUco board, mm: margin, squares, bit-cell edges."""
+    offset = 0.5 * (square_mm - marker_mm)
+    within = np.concatenate([[0.0], offset + marker_mm * np.arange(cells + 1) / cells])
+    lines = (square_mm * np.arange(count)[:, None] + within[None, :]).ravel()
+    lines = np.concatenate([lines, [count * square_mm]])
+    if border_mm > 0:
+        lines = np.concatenate([[-border_mm], lines, [count * square_mm + border_mm]])
+    return lines
+
+
+def charuco_colour(board: BoardTruth, settings: RenderSettings, x: NDArray[np.float64],
+                   y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Reflectance in DN at board points (x, y) mm of a ChArUco board, OpenCV's board frame.
+
+    Squares cover [0, cols·s) x [0, rows·s); the square at the origin is black and the colours
+    alternate; each white square holds its marker (side ``marker_mm``, centred), whose bit
+    cells are white (1) or black (0). White margin and background as for checkerboards.
+    """
+    layout = _charuco_layout(board)
+    s, mk = board.square_mm, board.marker_mm
+    cols, rows = board.squares
+    n = layout.cells
+    m = board.border_squares * s
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    in_squares = (x >= 0) & (x < cols * s) & (y >= 0) & (y < rows * s)
+    in_board = (x >= -m) & (x < cols * s + m) & (y >= -m) & (y < rows * s + m)
+    i = np.clip(np.floor(x / s), 0, cols - 1).astype(np.intp)
+    j = np.clip(np.floor(y / s), 0, rows - 1).astype(np.intp)
+    white = ~layout.black[j, i]
+    k = layout.marker[j, i]
+    offset = 0.5 * (s - mk)
+    u = np.floor((x - i * s - offset) * (n / mk))
+    v = np.floor((y - j * s - offset) * (n / mk))
+    in_marker = (k >= 0) & (u >= 0) & (u < n) & (v >= 0) & (v < n)
+    bit = layout.bits[np.maximum(k, 0), np.clip(v, 0, n - 1).astype(np.intp), np.clip(u, 0, n - 1).astype(np.intp)]
+    white = np.where(in_marker, bit, white)
+    square = np.where(white, settings.white_dn, settings.black_dn)
+    return np.where(in_squares, square, np.where(in_board, settings.white_dn, settings.background_dn))
 
 
 # --- per-camera cache -------------------------------------------------------------------
@@ -218,15 +371,27 @@ def board_image(grid: ColourGrid, X: NDArray[np.float64], Y: NDArray[np.float64]
     """Pixel-area means (H, W) DN of the board's colour, from the pixel corners' board points
     (X, Y) mm (H+1, W+1) and their validity mask. Pixels with an invalid corner show background."""
     ci, cj = grid.cell(X, Y)
-    tl_i, tl_j = ci[:-1, :-1], cj[:-1, :-1]
-    same = ((tl_i == ci[:-1, 1:]) & (tl_i == ci[1:, 1:]) & (tl_i == ci[1:, :-1])
-            & (tl_j == cj[:-1, 1:]) & (tl_j == cj[1:, 1:]) & (tl_j == cj[1:, :-1]))
+    code = cj * grid.colour.shape[1] + ci  # one number per cell: index into the flat colour table
+    tl = code[:-1, :-1]
+    same = (tl == code[:-1, 1:]) & (tl == code[1:, 1:]) & (tl == code[1:, :-1])
     ok = valid[:-1, :-1] & valid[:-1, 1:] & valid[1:, 1:] & valid[1:, :-1]
-    image = np.where(ok, grid.colour[tl_j, tl_i], background_dn)
+    image = np.where(ok, grid.colour.ravel()[tl], background_dn)
     rows, cols = np.nonzero(ok & ~same)
     if rows.size == 0:
         return image
-    qi, qj = _quad_corners(ci, rows, cols), _quad_corners(cj, rows, cols)
+    # A quad lies inside the block of cells spanned by its corners' cells: one colour there, no integral.
+    flat_index = rows * X.shape[1] + cols
+    corners = (flat_index, flat_index + 1, flat_index + X.shape[1] + 1, flat_index + X.shape[1])
+    ki = [ci.ravel().take(k) for k in corners]
+    kj = [cj.ravel().take(k) for k in corners]
+    lo_i, hi_i = np.minimum(np.minimum(ki[0], ki[1]), np.minimum(ki[2], ki[3])), np.maximum(np.maximum(ki[0], ki[1]), np.maximum(ki[2], ki[3]))
+    lo_j, hi_j = np.minimum(np.minimum(kj[0], kj[1]), np.minimum(kj[2], kj[3])), np.maximum(np.maximum(kj[0], kj[1]), np.maximum(kj[2], kj[3]))
+    keep = ~grid.uniform(lo_i, hi_i, lo_j, hi_j)
+    rows, cols = rows[keep], cols[keep]
+    if rows.size == 0:
+        return image
+    qi = np.stack([k[keep] for k in ki], axis=1)
+    qj = np.stack([k[keep] for k in kj], axis=1)
     span = np.maximum(np.abs(qi - np.roll(qi, -1, axis=1)).max(axis=1), np.abs(qj - np.roll(qj, -1, axis=1)).max(axis=1))
     exact = span <= MAX_CROSSINGS
     if not exact.all():  # fallback: the mean colour of the four corners
@@ -269,10 +434,10 @@ def occluded_by_board(board: BoardTruth, points_w: NDArray[np.float64], r_wk_w: 
     with np.errstate(divide="ignore", invalid="ignore"):
         f = r[2] / (r[2] - p[:, 2])
     hit = r[None, :2] + f[:, None] * (p[:, :2] - r[None, :2])
-    s, m = board.square_mm, board.border_squares * board.square_mm
-    cols, rows = board.inner_corners
-    inside = ((hit[:, 0] >= -s - m) & (hit[:, 0] <= cols * s + m)
-              & (hit[:, 1] >= -s - m) & (hit[:, 1] <= rows * s + m))
+    m = board.border_squares * board.square_mm
+    outline = board.outline_w()
+    (x0, y0), (x1, y1) = outline[:, :2].min(axis=0) - m, outline[:, :2].max(axis=0) + m
+    inside = (hit[:, 0] >= x0) & (hit[:, 0] <= x1) & (hit[:, 1] >= y0) & (hit[:, 1] <= y1)
     return crosses & inside
 
 

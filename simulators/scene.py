@@ -88,23 +88,80 @@ class TurntableTruth(_Strict):
 
 
 class BoardTruth(_Strict):
-    type: Literal["checkerboard"] = "checkerboard"
+    """The calibration board: a checkerboard or a ChArUco board, with a white margin around its squares.
+
+    Checkerboard: ``inner_corners`` (columns, rows), frame of DATASET.md (inner corner (i, j) at
+    (i·s, j·s, 0); squares over [-s, cols·s] x [-s, rows·s]; the square diagonal to (0, 0) is
+    ``origin_square``). ChArUco (``type="charuco"``): ``squares`` (columns, rows of squares),
+    ``marker_mm`` and ``dictionary``; the frame is OpenCV's for that board (squares over
+    [0, cols·s] x [0, rows·s], the square at the origin black, chessboard corner id k at
+    ((k % (cols-1) + 1)·s, (k // (cols-1) + 1)·s, 0)); ``inner_corners`` is then squares - 1,
+    filled in when not given (set ``squares`` through the constructor, not ``model_copy``).
+    """
+
+    type: Literal["checkerboard", "charuco"] = "checkerboard"
     inner_corners: tuple[int, int] = (11, 8)
     square_mm: float = 15.0
     origin_square: Literal["black", "white"] = "black"
     border_squares: float = 1.0
     """White margin around the outer squares, in squares."""
+    squares: tuple[int, int] | None = None
+    """ChArUco only: columns, rows of squares."""
+    marker_mm: float | None = None
+    """ChArUco only: side of a marker (black border included), centred in its white square."""
+    dictionary: str | None = None
+    """ChArUco only: OpenCV predefined dictionary name; DICT_5X5_100 when not given."""
+
+    def model_post_init(self, __context) -> None:  # checks and fills (no decorator imports needed)
+        if self.square_mm <= 0:
+            raise ValueError(f"square_mm must be > 0, got {self.square_mm}")
+        if self.type == "checkerboard":
+            extra = [k for k in ("squares", "marker_mm", "dictionary") if getattr(self, k) is not None]
+            if extra:
+                raise ValueError(f"{', '.join(extra)}: ChArUco fields, not for a checkerboard (type='charuco')")
+            return
+        import cv2  # local: keeps this class self-contained
+        if self.squares is None or self.marker_mm is None:
+            raise ValueError("a ChArUco board needs squares (columns, rows) and marker_mm")
+        cols, rows = self.squares
+        if cols < 3 or rows < 3:
+            raise ValueError(f"a ChArUco board needs at least 3 x 3 squares, got {cols} x {rows}")
+        if not 0 < self.marker_mm < self.square_mm:
+            raise ValueError(f"marker_mm must lie in (0, square_mm = {self.square_mm}), got {self.marker_mm}")
+        if self.dictionary is None:
+            self.dictionary = "DICT_5X5_100"
+        code = getattr(cv2.aruco, self.dictionary, None) if self.dictionary.startswith("DICT_") else None
+        if not isinstance(code, int):
+            raise ValueError(f"unknown ArUco dictionary {self.dictionary!r}; use a predefined one such as DICT_5X5_100")
+        available = cv2.aruco.getPredefinedDictionary(code).bytesList.shape[0]
+        needed = cols * rows // 2
+        if needed > available:
+            raise ValueError(f"{cols} x {rows} squares need {needed} markers; {self.dictionary} has {available}")
+        if self.origin_square != "black":
+            raise ValueError("a ChArUco board's origin square is black (OpenCV's layout); origin_square must be 'black'")
+        if "inner_corners" not in self.model_fields_set:
+            self.inner_corners = (cols - 1, rows - 1)
+        elif tuple(self.inner_corners) != (cols - 1, rows - 1):
+            raise ValueError(f"inner_corners {tuple(self.inner_corners)} disagree with squares {cols} x {rows}")
 
     @property
-    def spec(self) -> CheckerboardSpec:
+    def spec(self) -> "CheckerboardSpec | CharucoSpec":
+        if self.type == "charuco":
+            from solver.dataset import CharucoSpec
+            return CharucoSpec(type="charuco", squares=self.squares, square_mm=self.square_mm,
+                               marker_mm=self.marker_mm, dictionary=self.dictionary)
         return CheckerboardSpec(inner_corners=self.inner_corners, square_mm=self.square_mm,
                                 origin_square=self.origin_square)
 
     def outline_w(self) -> np.ndarray:
         """The four outer corners of the squares (not the white margin), (4, 3) mm in the board frame."""
         s = self.square_mm
-        cols, rows = self.inner_corners
-        x0, x1, y0, y1 = -s, cols * s, -s, rows * s
+        if self.type == "charuco":
+            cols, rows = self.squares
+            x0, x1, y0, y1 = 0.0, cols * s, 0.0, rows * s
+        else:
+            cols, rows = self.inner_corners
+            x0, x1, y0, y1 = -s, cols * s, -s, rows * s
         return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=float)
 
 

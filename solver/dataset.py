@@ -76,6 +76,11 @@ class CharucoSpec(_Model):
             raise ValueError("marker_mm must be smaller than square_mm")
         if not (self.dictionary.startswith("DICT_") and isinstance(getattr(cv2.aruco, self.dictionary, None), int)):
             raise ValueError(f"unknown ArUco dictionary {self.dictionary!r}; use a predefined one such as DICT_5X5_100")
+        available = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary)).bytesList.shape[0]
+        needed = self.squares[0] * self.squares[1] // 2
+        if needed > available:
+            raise ValueError(f"a {self.squares[0]} x {self.squares[1]} ChArUco board needs {needed} markers; "
+                             f"{self.dictionary} has {available}")
         return self
 
     @property
