@@ -4,5 +4,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup-venv.sh
 mkdir -p var
-if [ $# -eq 0 ]; then set -- --help; fi
+# Without arguments: the simulated paper station on 127.0.0.1, its station file under ./var/.
+if [ $# -eq 0 ]; then set -- sim --scenario paper --station-file var/sim-station.toml; fi
 exec .venv/bin/mfns "$@"
