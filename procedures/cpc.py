@@ -1,0 +1,427 @@
+"""The CPC sequence (paper Figure 8 and Appendix A.3, made measurable), as engine steps.
+
+preparation -> levelling -> laser alignment -> free-board frames -> turntable capture ->
+solve -> verify -> report. Every frame is written, fsync'd and hashed, then recorded in the
+run store, so a crash loses nothing and a resumed run continues from the last recorded frame.
+A device fault pauses the run with the device's own reason; the solver's refusal fails it with
+the solver's message. Degrees and millimetres; frames per CONVENTIONS.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.accelerometer import SpecificForce, tilt
+from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout
+from drivers.station_file import StationFile
+from procedures.devices import StationDevices
+from procedures.engine import PauseRequested, Step, StepContext, StepFailed
+from procedures.guidance import (
+    Coverage, fit_trace, frame_parameters, is_novel, is_still, laser_guidance, levelling_guidance,
+    locate_spot_on_board, reprojection_errors,
+)
+from procedures.store import FrameRecord
+from solver.camera import PinholeCamera
+from solver.dataset import (
+    DATASET_FORMAT, CameraSpec, Frame, Gauge, Manifest, TurntableReading, TurntableSpec, encode_png, frame_file,
+    load_dataset, to_json, write_atomic,
+)
+from solver.detection import detect_board
+from solver.exports import kalibr_camchain, opencv_yaml
+from solver.model import FrameObservation
+from solver.pipeline import solve_dataset
+from solver.planning import order_for_travel, plan_camera
+
+MAX_ADJUSTMENTS = 12
+LEVELLING_READINGS = 3
+LASER_SWEEP_POINTS = 5
+FREE_FRAMES = 10
+VERIFY_PER_CAMERA = 1
+
+
+# --- shared helpers -------------------------------------------------------------------------
+
+def station_of(ctx: StepContext) -> StationFile:
+    return ctx.devices.station
+
+
+def save_frame(ctx: StepContext, frame_id: str, camera: str, kind: str, image: np.ndarray,
+               reading: tuple[float, float] | None = None, **extra: Any) -> FrameRecord:
+    """Write the frame's PNG (fsync'd, atomically), hash it, then record it in the run store."""
+    data = encode_png(image)
+    rel = frame_file(camera, frame_id) if kind != "verify" else f"verify/{camera}/{frame_id}.png"
+    write_atomic(ctx.folder / "dataset" / rel, data)
+    record = FrameRecord(frame_id=frame_id, camera=camera, kind=kind, file=rel,
+                         sha256=hashlib.sha256(data).hexdigest(),
+                         reading_main_deg=None if reading is None else reading[0],
+                         reading_aux_deg=None if reading is None else reading[1],
+                         extra=extra)
+    ctx.store.add_frame(ctx.run_id, record)
+    ctx.emit("frame_captured", frame_id=frame_id, camera=camera, kind=kind,
+             reading_deg=None if reading is None else {"main": reading[0], "aux": reading[1]})
+    return record
+
+
+def jsonable(obj: Any) -> Any:
+    """A guidance result (dataclasses, tuples, numpy numbers) as plain JSON values for events and outputs."""
+    if dataclasses.is_dataclass(obj):
+        obj = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def levelling_payload(g: Any) -> dict:
+    return {**jsonable(g), "instruction": g.instruction, "turn_board_deg": list(g.turn_deg)}
+
+
+def coverage_payload(c: Coverage) -> dict:
+    return {"progress": jsonable(c.progress), "covered_fraction": float(c.covered_fraction),
+            "coverage_map": c.coverage_map.astype(int).tolist(), "good_enough": bool(c.good_enough)}
+
+
+async def guarded(what: str, coro):  # noqa: ANN001, ANN201
+    """Run a device operation; a fault or a lost line pauses the run with the device's own reason."""
+    try:
+        return await coro
+    except (DeviceFault, ConnectionLost, DeviceTimeout) as exc:
+        raise PauseRequested(f"{what}: {exc}") from exc
+
+
+async def averaged_force(devices: StationDevices, n: int = LEVELLING_READINGS) -> SpecificForce:
+    forces = [await devices.measure() for _ in range(n)]
+    return SpecificForce(*np.mean([[f.ax, f.ay, f.az] for f in forces], axis=0).tolist())
+
+
+def reference_camera(station: StationFile) -> str:
+    """The camera that faces the board at the zero pose (camera Z in the paper), else the first planned."""
+    geometry = station.geometry()
+    for cid in station.cameras:
+        if plan_camera(geometry, cid, 3).facing_deg == (0.0, 0.0):
+            return cid
+    return next(iter(station.cameras))
+
+
+# --- the steps ------------------------------------------------------------------------------
+
+class Preparation(Step):
+    name, title, operator = "preparation", "Preparation", True
+
+    async def run(self, ctx: StepContext) -> dict:
+        station = station_of(ctx)
+        await ctx.operator(
+            f"Fix the calibration board ({station.board.type}, {station.board.square_mm:g} mm squares) where the "
+            "cameras see it as the body turns; mount the body on the turntable with its locating pins; check that "
+            f"the station file '{station.name}' names these devices. Confirm when ready.")
+        status = await guarded("turntable", ctx.devices.turntable.home())
+        return {"identities": ctx.devices.identities, "homed": bool(status.homed)}
+
+
+class Levelling(Step):
+    name, title, operator = "levelling", "Levelling the board (f_tz = f_wz)", True
+
+    async def run(self, ctx: StepContext) -> dict:
+        station, dev = station_of(ctx), ctx.devices
+        tolerance = station.tolerances.levelling_arcsec
+        await ctx.operator("Place the accelerometer on the turntable's mounting surface, its X axis along the "
+                           "turntable's X axis. Confirm when it rests.")
+        surface = tilt(await averaged_force(dev))
+        await ctx.operator("Place the accelerometer on the back of the board, its X axis along the board's X axis "
+                           "(its columns). Confirm when it rests.")
+
+        async def live() -> dict:
+            return levelling_payload(levelling_guidance(surface, tilt(await averaged_force(dev, 1)), tolerance))
+
+        override = None
+        for iteration in range(1, MAX_ADJUSTMENTS + 1):
+            await ctx.checkpoint()
+            g = levelling_guidance(surface, tilt(await averaged_force(dev)), tolerance)
+            ctx.emit("guidance", step=self.name, **levelling_payload(g))
+            if g.within_tolerance:
+                break
+            inputs = await ctx.operator(f"Level the board: {g.instruction}. Confirm when adjusted, or accept it as "
+                                        "it is with a reason.", guidance=live, schema=ACCEPT_SCHEMA)
+            if inputs.get("accept"):
+                override = str(inputs.get("reason") or "accepted without a reason")
+                break
+        else:
+            raise StepFailed(f"the board is still {g.instruction} after {MAX_ADJUSTMENTS} adjustments")
+        return {"surface_tilt_deg": [surface.about_x_deg, surface.about_y_deg], **levelling_payload(g),
+                "iterations": iteration, "override": override}
+
+
+ACCEPT_SCHEMA = {"type": "object", "properties": {"accept": {"type": "boolean"}, "reason": {"type": "string"}}}
+
+
+class LaserAlignment(Step):
+    name, title, operator = "laser_alignment", "Aligning the board's heading with the laser trace", True
+
+    async def run(self, ctx: StepContext) -> dict:
+        station, dev = station_of(ctx), ctx.devices
+        ref = reference_camera(station)
+        plan = plan_camera(station.geometry(), ref, 11, station.tolerances.capture_margin_px)
+        auxes = sorted(a for m, a in plan.readings_deg if m == plan.facing_deg[0])
+        sweep = [auxes[i] for i in np.round(np.linspace(0, len(auxes) - 1, LASER_SWEEP_POINTS)).astype(int)]
+        cam = station.cameras[ref]
+        pinhole = PinholeCamera.from_intrinsics(cam.nominal_intrinsics, cam.width, cam.height)
+        override, g, points, used = None, None, [], []
+        await guarded("turntable", dev.turntable.set_laser(True))
+        try:
+            for iteration in range(1, MAX_ADJUSTMENTS + 1):
+                points, used = [], []
+                for n, aux in enumerate(sweep):
+                    await ctx.checkpoint()
+                    await guarded("turntable", dev.turntable.move_to(plan.facing_deg[0], aux))
+                    frame = await guarded(f"camera {ref}", dev.capture(ref))
+                    det = detect_board(frame.image, station.board)
+                    found = locate_spot_on_board(frame.image, det, station.board, pinhole.K, pinhole.dist) if det.ok else None
+                    if found is not None:
+                        points.append(found[1])
+                        used.append(aux)
+                    ctx.progress(n + 1, len(sweep), f"laser sweep {iteration}: aux {aux:.2f}°")
+                if len(points) < 3:
+                    raise StepFailed(f"camera {ref} saw the laser spot on the board in {len(points)} of "
+                                     f"{len(sweep)} sweep positions; check the laser and the exposure")
+                g = laser_guidance(fit_trace(np.array(points), aux_deg=used), station.tolerances.laser_trace_deg)
+                payload = {**jsonable(g), "instruction": g.instruction, "turn_board_deg": [0.0, 0.0, g.turn_about_z_deg],
+                           "trace_mm": np.array(points).tolist()}
+                ctx.emit("guidance", step=self.name, **payload)
+                if g.within_tolerance:
+                    break
+                inputs = await ctx.operator(f"Align the board: {g.instruction}. Confirm when turned, or accept it "
+                                            "as it is with a reason.", schema=ACCEPT_SCHEMA)
+                if inputs.get("accept"):
+                    override = str(inputs.get("reason") or "accepted without a reason")
+                    break
+            else:
+                raise StepFailed(f"the laser trace is still off after {MAX_ADJUSTMENTS} adjustments")
+        finally:
+            await dev.turntable.set_laser(False)
+        return {**payload, "camera": ref, "sweep_aux_deg": used, "iterations": iteration, "override": override}
+
+
+class FreeFrames(Step):
+    name, title, operator = "free_frames", "Free-board frames for the intrinsics", True
+
+    async def run(self, ctx: StepContext) -> dict:
+        station, dev = station_of(ctx), ctx.devices
+        out = {}
+        for cid, cam in station.cameras.items():
+            taken = [f for f in ctx.store.frames(ctx.run_id) if f.camera == cid and f.kind == "free"]
+            coverage = Coverage(image_size=(cam.width, cam.height))
+            previous_params = []
+            for f in taken:  # a resumed run keeps what it had
+                det = detect_board(load_png(ctx.folder / "dataset" / f.file), station.board)
+                if det.ok:
+                    p = frame_parameters(det, (cam.width, cam.height))
+                    coverage.add(p, det.image_points)
+                    previous_params.append(p)
+            state = {"last": None, "count": len(taken)}
+
+            async def work(cid: str = cid, cam=cam, coverage=coverage, previous_params=previous_params,  # noqa: ANN001
+                           state=state) -> dict:
+                if state["count"] < FREE_FRAMES:
+                    frame = await dev.capture(cid)
+                    det = detect_board(frame.image, station.board)
+                    if det.ok:
+                        params = frame_parameters(det, (cam.width, cam.height))
+                        still = state["last"] is not None and is_still(state["last"], det.image_points)
+                        state["last"] = det.image_points
+                        if still and is_novel(params, previous_params):
+                            state["count"] += 1
+                            save_frame(ctx, f"{cid}-free-{state['count']:02d}", cid, "free", frame.image,
+                                       frame_counter=frame.frame_counter)
+                            coverage.add(params, det.image_points)
+                            previous_params.append(params)
+                    else:
+                        state["last"] = None
+                done = state["count"] >= FREE_FRAMES or coverage.good_enough
+                return {"camera": cid, "frames": state["count"], "target": FREE_FRAMES, "done": done,
+                        **coverage_payload(coverage)}
+
+            await ctx.operator(f"Hold a board in front of camera {cid} at varied distances, positions and tilts; "
+                               "hold it still at each pose: the station takes a frame when the board is still "
+                               "and in a new pose. Confirm when the coverage is good.", guidance=work, interval_s=0.3)
+            if state["count"] < 4:
+                raise StepFailed(f"camera {cid}: only {state['count']} free frames; Zhang's method needs at least 4")
+            out[cid] = {"frames": state["count"], **coverage_payload(coverage)}
+        return out
+
+
+def load_png(path: Path) -> np.ndarray:
+    import cv2
+    return cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def planned_turntable_frames(station: StationFile) -> list[tuple[str, str, float, float]]:
+    """(frame id, camera, main, aux) of every turntable frame, in the order that keeps travel short.
+    Frame ids follow each camera's plan, so a resumed run finds the same ids."""
+    geometry = station.geometry()
+    frames = []
+    for cid in station.cameras:
+        plan = plan_camera(geometry, cid, 11, station.tolerances.capture_margin_px)
+        frames += [(f"{cid}-tt-{n:02d}", cid, m, a) for n, (m, a) in enumerate(plan.readings_deg, start=1)]
+    order = order_for_travel([(m, a) for _, _, m, a in frames],
+                             speed_deg_s=(station.turntable.max_speed_deg_s,) * 2)
+    by_reading: dict[tuple[float, float], list] = {}
+    for f in frames:
+        by_reading.setdefault((f[2], f[3]), []).append(f)
+    return [by_reading[r].pop(0) for r in order]
+
+
+class TurntableCapture(Step):
+    name, title = "turntable_capture", "Turntable capture"
+
+    async def run(self, ctx: StepContext) -> dict:
+        station, dev = station_of(ctx), ctx.devices
+        planned = planned_turntable_frames(station)
+        done = {f.frame_id for f in ctx.store.frames(ctx.run_id)}
+        retaken = []
+        for n, (fid, cid, main, aux) in enumerate(planned, start=1):
+            if fid in done:
+                continue
+            await ctx.checkpoint()
+            await guarded("turntable", dev.turntable.move_to(main, aux))
+            reading = await guarded("turntable", dev.turntable.read_position())
+            for attempt in (1, 2):
+                frame = await guarded(f"camera {cid}", dev.capture(cid))
+                det = detect_board(frame.image, station.board)
+                if det.ok:
+                    break
+                if attempt == 1:
+                    retaken.append(fid)
+            else:
+                raise StepFailed(f"camera {cid}: {det.reason} at main {main:.3f}°, aux {aux:.3f}° (retaken once)")
+            save_frame(ctx, fid, cid, "turntable", frame.image, reading, frame_counter=frame.frame_counter,
+                       planned_deg=[main, aux])
+            ctx.progress(n, len(planned), f"{fid} at main {reading[0]:.4f}°, aux {reading[1]:.4f}°")
+        return {"frames": len(planned), "retaken": retaken}
+
+
+def write_manifest(ctx: StepContext, truth: dict | None) -> Path:
+    """The run's capture folder per DATASET.md, from the frames in the store (truth added when simulated)."""
+    station = station_of(ctx)
+    frames = []
+    for f in ctx.store.frames(ctx.run_id):
+        if f.kind not in ("turntable", "free"):
+            continue
+        reading = None if f.reading_main_deg is None else TurntableReading(main=f.reading_main_deg, aux=f.reading_aux_deg)
+        frames.append(Frame(id=f.frame_id, camera=f.camera, file=f.file, kind=f.kind, turntable_deg=reading,
+                            sha256=f.sha256, timestamp=f.recorded_at.isoformat()))
+    manifest = Manifest(
+        format=DATASET_FORMAT, station={"name": station.name, "run": ctx.run_id},
+        board=station.board,
+        cameras=[CameraSpec(id=cid, width=c.width, height=c.height, nominal_euler_213_deg=list(c.nominal_euler_213_deg))
+                 for cid, c in station.cameras.items()],
+        turntable=TurntableSpec(kinematics=station.turntable.kinematics, accuracy_arcsec=station.turntable.accuracy_arcsec),
+        gauge=Gauge(mount_height_mm=station.turntable.mount_height_mm),
+        frames=frames, truth=truth)
+    path = ctx.folder / "dataset" / "manifest.json"
+    write_atomic(path, to_json(manifest))
+    return path
+
+
+async def simulated_truth(ctx: StepContext) -> dict | None:
+    """DATASET.md's truth key from the simulator: its result document and each recorded frame's truth."""
+    raw = await ctx.devices.simulator_truth()
+    if raw is None:
+        return None
+    truth = dict(raw["result"])
+    truth["frames"] = {}
+    for f in ctx.store.frames(ctx.run_id):
+        t = raw["captures"].get(f.camera, {}).get(str(f.extra.get("frame_counter")))
+        if t is not None and f.kind in ("turntable", "free"):
+            truth["frames"][f.frame_id] = {k: v for k, v in t.items() if k != "held_board" and v is not None}
+    return truth
+
+
+class Solve(Step):
+    name, title = "solve", "Solve (method=joint, and method=paper for the record)"
+
+    async def run(self, ctx: StepContext) -> dict:
+        truth = await simulated_truth(ctx)
+        write_manifest(ctx, truth)
+        dataset = load_dataset(ctx.folder / "dataset")
+        try:  # in a worker thread, so pause, abort and the event stream stay live during the solve
+            result = await asyncio.to_thread(solve_dataset, dataset, "joint",
+                                             progress=lambda m: ctx.emit("log", message=m))
+        except ValueError as exc:
+            raise StepFailed(f"the solver refused: {exc}") from exc
+        write_atomic(ctx.folder / "result.json", to_json(result))
+        sizes = {c.id: (c.width, c.height) for c in dataset.manifest.cameras}
+        for cid, (w, h) in sizes.items():
+            write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
+        write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
+        paper_note = None
+        try:
+            paper = await asyncio.to_thread(solve_dataset, dataset, "paper")
+            write_atomic(ctx.folder / "result-paper.json", to_json(paper))
+        except ValueError as exc:
+            paper_note = f"method=paper refused: {exc}"
+        return {"result": "result.json", "rms_px": result.residuals.rms_px, "paper": paper_note or "result-paper.json",
+                "rejected_frames": result.rejected_frames, "warnings": result.warnings}
+
+
+class Verify(Step):
+    name, title = "verify", "Verify on held-back poses"
+
+    async def run(self, ctx: StepContext) -> dict:
+        from solver.dataset import load_result
+        station, dev = station_of(ctx), ctx.devices
+        result = load_result(ctx.folder / "result.json")
+        planned = planned_turntable_frames(station)
+        done = {f.frame_id: f for f in ctx.store.frames(ctx.run_id)}
+        observations, readings = [], {}
+        for cid in station.cameras:
+            mine = [p for p in planned if p[1] == cid]
+            for k in range(VERIFY_PER_CAMERA):
+                a, b = mine[k], mine[k + 1]
+                fid = f"{cid}-verify-{k + 1:02d}"
+                if fid not in done:
+                    await ctx.checkpoint()
+                    await guarded("turntable", dev.turntable.move_to((a[2] + b[2]) / 2, (a[3] + b[3]) / 2))
+                    reading = await guarded("turntable", dev.turntable.read_position())
+                    frame = await guarded(f"camera {cid}", dev.capture(cid))
+                    done[fid] = save_frame(ctx, fid, cid, "verify", frame.image, reading)
+                record = done[fid]
+                det = detect_board(load_png(ctx.folder / "dataset" / record.file), station.board)
+                if not det.ok:
+                    raise StepFailed(f"camera {cid}: {det.reason} in held-back frame {fid}")
+                reading = (record.reading_main_deg, record.reading_aux_deg)
+                observations.append(FrameObservation(fid, cid, "turntable", reading, det.object_points, det.image_points))
+                readings[fid] = reading
+        errors = reprojection_errors(result, observations, readings)
+        return {"held_back_rms_px": errors, "max_rms_px": max(errors.values())}
+
+
+class Report(Step):
+    name, title = "report", "Report"
+
+    async def run(self, ctx: StepContext) -> dict:
+        result = json.loads((ctx.folder / "result.json").read_text())
+        summary = {cid: {"euler_213_deg": c["euler_213_deg"], "position_in_body_mm": c["position_in_body_mm"],
+                         "sigma": {k: c["sigma"][k] for k in ("euler_213_deg", "rotation_body_deg", "position_in_body_mm")}}
+                   for cid, c in result["cameras"].items()}
+        return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
+                "verify": ctx.outputs.get("verify", {})}
+
+
+def cpc_sequence(config: dict) -> list[Step]:
+    """The full CPC sequence; ``config["skip"]`` may name steps to leave out (e.g. for a re-capture)."""
+    steps = [Preparation(), Levelling(), LaserAlignment(), FreeFrames(), TurntableCapture(), Solve(), Verify(), Report()]
+    skip = set(config.get("skip", []))
+    return [s for s in steps if s.name not in skip]
+
+
+__all__ = ["cpc_sequence", "planned_turntable_frames", "reference_camera", "DeviceError"]

@@ -1,0 +1,124 @@
+"""The devices of one station for one run, opened from its station file, and their cleanup.
+
+The turntable driver is async; the accelerometer and camera drivers are blocking and run in
+worker threads, so a slow device never blocks the engine's event loop. Identities are checked
+on opening (model and firmware, camera serials), and cleanup always stops the table and turns
+the laser off.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import urllib.request
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from typing import AsyncIterator
+
+from drivers.accelerometer import Accelerometer, SpecificForce
+from drivers.cameras import camera_from_url
+from drivers.cameras.base import Camera, Frame
+from drivers.errors import DeviceError, IdentityError
+from drivers.station_file import StationFile
+from drivers.turntable import Turntable, TurntableLimits
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StationDevices:
+    """Open devices of a station. Blocking drivers are called through the async helpers below."""
+
+    station: StationFile
+    turntable: Turntable
+    cameras: dict[str, Camera]
+    accelerometer: Accelerometer | None = None
+    identities: dict[str, dict] = field(default_factory=dict)
+    _locks: dict[str, asyncio.Lock] = field(default_factory=dict)
+
+    def _lock(self, device: str) -> asyncio.Lock:
+        """One operation at a time per blocking device: a live-guidance task and its step may both
+        want the accelerometer or a camera, and their drivers are not made for two threads at once."""
+        return self._locks.setdefault(device, asyncio.Lock())
+
+    @property
+    def limits(self) -> TurntableLimits:
+        return self.turntable.limits
+
+    async def capture(self, camera_id: str, timeout_s: float = 5.0) -> Frame:
+        async with self._lock(f"camera {camera_id}"):
+            return await asyncio.to_thread(self.cameras[camera_id].capture, timeout_s)
+
+    async def measure(self) -> SpecificForce:
+        if self.accelerometer is None:
+            raise DeviceError("accelerometer", "this station file names no accelerometer")
+        async with self._lock("accelerometer"):
+            return await asyncio.to_thread(self.accelerometer.measure)
+
+    async def simulator_truth(self) -> dict | None:
+        """The simulated station's truth (simulator-only API), or None for a real station.
+
+        In a worker thread: the simulator may be serving from this very event loop."""
+        if not self.station.simulator:
+            return None
+
+        def fetch() -> dict:
+            with urllib.request.urlopen(self.station.simulator + "/truth", timeout=30) as r:
+                return json.loads(r.read())
+
+        return await asyncio.to_thread(fetch)
+
+
+def turntable_limits(station: StationFile) -> TurntableLimits:
+    t = station.turntable
+    return TurntableLimits(main_deg=t.main_limits_deg, aux_deg=t.aux_limits_deg, max_speed_deg_s=t.max_speed_deg_s,
+                           accel_deg_s2=t.accel_deg_s2, settle_s=t.settle_s)
+
+
+@asynccontextmanager
+async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
+    """Open and identify every device of the station; close them all on the way out, whatever happened."""
+    turntable = Turntable.from_url(station.turntable.url, turntable_limits(station),
+                                   expected_models=tuple(station.turntable.expected_models))
+    cameras: dict[str, Camera] = {}
+    accelerometer = None
+    identities: dict[str, dict] = {}
+    try:
+        ident = await turntable.connect()
+        identities["turntable"] = {"model_id": ident.model_id, "firmware": ident.firmware}
+        for cid, cfg in station.cameras.items():
+            cam = camera_from_url(cfg.url, name=cid)
+            await asyncio.to_thread(cam.open)
+            cameras[cid] = cam
+            info = cam.info
+            if cfg.serial and info.serial != cfg.serial:
+                raise IdentityError(f"camera {cid}", f"serial {info.serial!r}, the station file says {cfg.serial!r}")
+            skipped = await asyncio.to_thread(cam.configure, cfg.exposure_us, cfg.gain_db, None, strict=False)
+            identities[f"camera {cid}"] = {"serial": info.serial, "model": info.model, "skipped_settings": skipped}
+        if station.accelerometer is not None:
+            accelerometer = Accelerometer.from_url(station.accelerometer.url)
+            await asyncio.to_thread(accelerometer.open)
+            acc = await asyncio.to_thread(accelerometer.identify)
+            await asyncio.to_thread(accelerometer.set_averaging, station.accelerometer.averaging)
+            identities["accelerometer"] = {"vendor": acc.vendor, "model": acc.model, "serial": acc.serial,
+                                           "firmware": acc.firmware}
+        yield StationDevices(station, turntable, cameras, accelerometer, identities)
+    finally:
+        for cid, cam in cameras.items():
+            try:
+                await asyncio.to_thread(cam.close)
+            except Exception:  # noqa: BLE001 - closing the rest matters more
+                log.exception("closing camera %s", cid)
+        if accelerometer is not None:
+            await asyncio.to_thread(accelerometer.close)
+        await turntable.close()
+
+
+async def make_safe(devices: StationDevices) -> None:
+    """The cleanup contract: stop the turntable and turn the laser off; never raises."""
+    for what, action in (("stop", devices.turntable.stop), ("laser off", lambda: devices.turntable.set_laser(False))):
+        try:
+            await asyncio.wait_for(action(), 5.0)
+        except Exception:  # noqa: BLE001 - report and carry on with the rest of the cleanup
+            log.exception("cleanup: %s failed", what)
