@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from contextlib import asynccontextmanager
 from pathlib import Path
 
 import typer
@@ -79,6 +80,35 @@ def sim(
         typer.echo("stopped")
 
     asyncio.run(serve())
+
+
+@asynccontextmanager
+async def simulated_run_context(station: str, scenario: str, seed: int, auto: bool):  # noqa: ANN201
+    """For ``mfns run``: the station file to run on, and (with ``auto``) a factory of the simulated
+    technician. ``station == "sim"`` starts the simulated station in this process; otherwise
+    ``station`` is a station file, and ``auto`` needs it to be a simulated one (its ``simulator`` key)."""
+    import json
+    import urllib.request
+
+    from drivers.station_file import load_station
+    from simulators.station import SimulatedStation
+    from simulators.technician import SimulatedTechnician
+
+    if station == "sim":
+        async with SimulatedStation(load_scenario(scenario, seed), seed) as st:
+            factory = (lambda confirm: SimulatedTechnician(st.control_url, st.scenario, confirm, seed)) if auto else None
+            yield st.station_file(), factory
+        return
+    station_file = load_station(station)
+    factory = None
+    if auto:
+        if not station_file.simulator:
+            raise typer.BadParameter("--auto needs a simulated station: its station file has no 'simulator' key")
+        with urllib.request.urlopen(station_file.simulator + "/state", timeout=10) as r:
+            name = json.loads(r.read())["scenario"]
+        truth = load_scenario("random", int(name.split("-")[1])) if name.startswith("random-") else load_scenario(name)
+        factory = lambda confirm: SimulatedTechnician(station_file.simulator, truth, confirm, seed)  # noqa: E731
+    yield station_file, factory
 
 
 def register(app: typer.Typer) -> None:

@@ -7,6 +7,7 @@ Cameras (the contract drivers/cameras/sim_backend.py speaks):
     GET  /cameras/{id}/temperature   -> {"celsius": ...}
 Simulator-only (what a technician's hands or a fault would do; never used by drivers):
     GET  /state                      -> board placement, true turntable angles, laser, accelerometer
+    GET  /truth                      -> the truth as a result document, and each capture's true angles and pose
     POST /board/turn                 -> turn the fixed board by a small rotation
     POST /laser/turn                 -> turn the laser's mount
     POST /accelerometer/place        -> put the accelerometer on the turntable, the board, or away
@@ -110,6 +111,12 @@ def create_app(station: "SimulatedStation") -> FastAPI:
                 "laser_direction_b": station.lab.laser_direction_b.tolist(),
                 "accelerometer_on": station.lab.accelerometer_on,
                 "held_boards": sorted(station.lab.held)}
+
+    @app.get("/truth")
+    def truth() -> dict:
+        """The station's truth now (result document) and, per camera and frame counter, each capture's truth."""
+        return {"result": station.truth_result(),
+                "captures": {cam: {str(n): t for n, t in log.items()} for cam, log in station.capture_truth.items()}}
 
     @app.post("/board/turn")
     def turn_board(r: Rotation) -> dict:

@@ -33,6 +33,7 @@ from simulators.scene import Scenario
 from simulators.turntable_model import TurntableModel
 from simulators.turntable_server import TurntableServer
 from solver.dataset import Intrinsics, encode_png
+from solver.frames import matrix_to_euler213, pose_to_rvec_tvec
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +72,8 @@ class SimulatedStation:
         self._http: uvicorn.Server | None = None
         self._http_task: asyncio.Task | None = None
         self._counters = {c: 0 for c in scenario.camera_ids}
+        self.capture_truth: dict[str, dict[int, dict]] = {c: {} for c in scenario.camera_ids}
+        """Per camera and frame counter: the true turntable angles and the camera's true pose (simulator-only)."""
         self._camera_faults: dict[str, deque[str]] = {c: deque() for c in scenario.camera_ids}
         self._t0 = time.monotonic()
 
@@ -141,7 +144,19 @@ class SimulatedStation:
             counter = self._counters[camera_id]
         image = self.renderer.render(camera_id, C_k_w, r_wk_w, rng, exposure=exposure / NOMINAL_EXPOSURE_US * gain,
                                      laser_spot_w=spot)
+        rvec, tvec = pose_to_rvec_tvec(C_k_w, r_wk_w)
+        held = camera_id in self.lab.held
+        self.capture_truth[camera_id][counter] = {
+            "turntable_deg": None if held else {"main": main, "aux": aux},
+            "rvec": rvec.tolist(), "tvec_mm": tvec.tolist(), "held_board": held}
         return Shot(encode_png(image), counter, time.monotonic() - self._t0, exposure)
+
+    def truth_result(self) -> dict:
+        """The scenario's truth as a result document, with the board where the technician has put it now."""
+        C_t_w, r_wt_w = self.lab.board_placement()
+        truth = self.scenario.model_copy(update={"turntable": self.scenario.turntable.model_copy(update={
+            "euler_213_deg": tuple(matrix_to_euler213(C_t_w).tolist()), "r_wt_w_mm": tuple(r_wt_w.tolist())})})
+        return truth.truth_result().model_dump(mode="json", exclude_none=True)
 
     def camera_temperature(self, camera_id: str) -> float:
         return 35.0 + 0.5 * self.scenario.camera_ids.index(camera_id)

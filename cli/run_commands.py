@@ -1,0 +1,98 @@
+"""``mfns run``: the CPC sequence on a station, real or simulated, from the command line."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import sys
+from pathlib import Path
+
+import typer
+
+from drivers.station_file import StationFile, StationFileError, load_station
+from procedures.cpc import cpc_sequence
+from procedures.devices import make_safe, open_devices
+from procedures.engine import Engine
+from procedures.store import SqliteRunStore
+
+
+def _echo_event(ev) -> None:  # noqa: ANN001
+    p = ev.payload
+    if ev.type in ("step_started", "step_finished", "step_failed"):
+        typer.echo(f"[{ev.type}] {p.get('step')}" + (f": {p.get('message')}" if p.get("message") else ""), err=True)
+    elif ev.type == "operator_prompt":
+        typer.echo(f"[operator] {p.get('prompt')}", err=True)
+    elif ev.type == "progress":
+        sys.stderr.write(f"\r[{p.get('done')}/{p.get('total')}] {p.get('message', '')[:70]:70}")
+        if p.get("done") == p.get("total"):
+            sys.stderr.write("\n")
+    elif ev.type == "state":
+        typer.echo(f"[state] {p.get('state')}" + (f": {p.get('message')}" if p.get("message") else ""), err=True)
+
+
+async def run_sequence(station: StationFile, store: SqliteRunStore, runs_root: Path, run_id: str,
+                       technician_factory=None) -> str:  # noqa: ANN001
+    """Run (or resume) run ``run_id`` on ``station``; returns its final state."""
+    engine = Engine(store, cpc_sequence, devices=lambda _config: open_devices(station), runs_root=runs_root,
+                    cleanup=make_safe)
+
+    async def log_events() -> None:
+        async for ev in engine.subscribe(run_id):
+            _echo_event(ev)
+
+    tasks = [asyncio.create_task(log_events())]
+    if technician_factory is not None:
+        technician = technician_factory(lambda step, inputs: engine.confirm(run_id, step, inputs))
+        tasks.append(asyncio.create_task(technician.follow(engine.subscribe(run_id))))
+    try:
+        state = await engine.run(run_id)
+    finally:
+        for t in tasks:
+            t.cancel()
+        for t in tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+    return str(getattr(state, "value", state))
+
+
+def run(
+    station: str = typer.Option("sim", help="a station file, or 'sim' to start the simulated station in-process"),
+    scenario: str = typer.Option("paper", help="scenario of the in-process simulated station"),
+    seed: int = typer.Option(1, help="seed of the in-process simulated station"),
+    auto: bool = typer.Option(False, help="a simulated technician answers the operator steps (simulated stations)"),
+    out: Path = typer.Option(Path("var/runs"), help="folder that holds the runs' folders"),
+    db: Path = typer.Option(Path("var/runs.sqlite"), help="the run store (SQLite)"),
+    resume: str = typer.Option(None, help="resume an interrupted or paused run by its id"),
+) -> None:
+    """Run the CPC sequence; prints the run id first, and the result's path at the end."""
+    from cli.sim_commands import simulated_run_context
+
+    db.parent.mkdir(parents=True, exist_ok=True)
+    store = SqliteRunStore(db)
+
+    async def main() -> str:
+        async with simulated_run_context(station, scenario, seed, auto) as (station_file, technician_factory):
+            # Only this station's unfinished runs: another process may own other stations' runs.
+            store.mark_interrupted(station=station_file.name)
+            run_id = resume
+            if run_id is None:
+                run_id = store.create_run({"station": station_file.name, "scenario": scenario if station == "sim" else None},
+                                          station=station_file.name, requested_by="mfns run")
+            typer.echo(run_id)
+            state = await run_sequence(station_file, store, out, run_id, technician_factory)
+            typer.echo(f"run {run_id}: {state}; folder {out / run_id}")
+            return state
+
+    try:
+        state = asyncio.run(main())
+    except StationFileError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    raise typer.Exit(0 if state == "done" else 1)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("run")(run)
+
+
+__all__ = ["register", "run_sequence", "load_station"]
