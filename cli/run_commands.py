@@ -63,6 +63,7 @@ def run(
     out: Path = typer.Option(Path("var/runs"), help="folder that holds the runs' folders"),
     db: Path = typer.Option(Path("var/runs.sqlite"), help="the run store (SQLite)"),
     resume: str = typer.Option(None, help="resume an interrupted or paused run by its id"),
+    skip: str = typer.Option("", help="steps to leave out, comma-separated (e.g. levelling,laser_alignment)"),
 ) -> None:
     """Run the CPC sequence; prints the run id first, and the result's path at the end."""
     from cli.sim_commands import simulated_run_context
@@ -76,8 +77,9 @@ def run(
             store.mark_interrupted(station=station_file.name)
             run_id = resume
             if run_id is None:
-                run_id = store.create_run({"station": station_file.name, "scenario": scenario if station == "sim" else None},
-                                          station=station_file.name, requested_by="mfns run")
+                config = {"station": station_file.name, "scenario": scenario if station == "sim" else None,
+                          "skip": [s for s in skip.split(",") if s]}
+                run_id = store.create_run(config, station=station_file.name, requested_by="mfns run")
             typer.echo(run_id)
             state = await run_sequence(station_file, store, out, run_id, technician_factory)
             typer.echo(f"run {run_id}: {state}; folder {out / run_id}")

@@ -264,13 +264,17 @@ def load_png(path: Path) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
 
 
-def planned_turntable_frames(station: StationFile) -> list[tuple[str, str, float, float]]:
+TURNTABLE_FRAMES = 11
+"""Per camera, as the paper's Section 4.2."""
+
+
+def planned_turntable_frames(station: StationFile, per_camera: int = TURNTABLE_FRAMES) -> list[tuple[str, str, float, float]]:
     """(frame id, camera, main, aux) of every turntable frame, in the order that keeps travel short.
     Frame ids follow each camera's plan, so a resumed run finds the same ids."""
     geometry = station.geometry()
     frames = []
     for cid in station.cameras:
-        plan = plan_camera(geometry, cid, 11, station.tolerances.capture_margin_px)
+        plan = plan_camera(geometry, cid, per_camera, station.tolerances.capture_margin_px)
         frames += [(f"{cid}-tt-{n:02d}", cid, m, a) for n, (m, a) in enumerate(plan.readings_deg, start=1)]
     order = order_for_travel([(m, a) for _, _, m, a in frames],
                              speed_deg_s=(station.turntable.max_speed_deg_s,) * 2)
@@ -285,9 +289,11 @@ class TurntableCapture(Step):
 
     async def run(self, ctx: StepContext) -> dict:
         station, dev = station_of(ctx), ctx.devices
-        planned = planned_turntable_frames(station)
+        planned = planned_turntable_frames(station, ctx.config.get("turntable_frames_per_camera", TURNTABLE_FRAMES))
         done = {f.frame_id for f in ctx.store.frames(ctx.run_id)}
         retaken = []
+        # A resumed run may find the table anywhere (a crash mid-move): home it again before going on.
+        await guarded("turntable", dev.turntable.home())
         for n, (fid, cid, main, aux) in enumerate(planned, start=1):
             if fid in done:
                 continue
@@ -380,7 +386,7 @@ class Verify(Step):
         from solver.dataset import load_result
         station, dev = station_of(ctx), ctx.devices
         result = load_result(ctx.folder / "result.json")
-        planned = planned_turntable_frames(station)
+        planned = planned_turntable_frames(station, ctx.config.get("turntable_frames_per_camera", TURNTABLE_FRAMES))
         done = {f.frame_id: f for f in ctx.store.frames(ctx.run_id)}
         observations, readings = [], {}
         for cid in station.cameras:

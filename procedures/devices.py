@@ -11,10 +11,11 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import threading
 import urllib.request
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
-from typing import AsyncIterator
+from typing import AsyncIterator, Callable, TypeVar
 
 from drivers.accelerometer import Accelerometer, SpecificForce
 from drivers.cameras import camera_from_url
@@ -24,6 +25,7 @@ from drivers.station_file import StationFile
 from drivers.turntable import Turntable, TurntableLimits
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 @dataclass
@@ -35,26 +37,34 @@ class StationDevices:
     cameras: dict[str, Camera]
     accelerometer: Accelerometer | None = None
     identities: dict[str, dict] = field(default_factory=dict)
-    _locks: dict[str, asyncio.Lock] = field(default_factory=dict)
+    _locks: dict[str, threading.Lock] = field(default_factory=dict)
 
-    def _lock(self, device: str) -> asyncio.Lock:
-        """One operation at a time per blocking device: a live-guidance task and its step may both
-        want the accelerometer or a camera, and their drivers are not made for two threads at once."""
-        return self._locks.setdefault(device, asyncio.Lock())
+    async def _blocking(self, device: str, fn: Callable[..., T], *args: object) -> T:
+        """Run a blocking driver call in a worker thread, one at a time per device.
+
+        The lock is taken inside the worker thread, not in the event loop: a live-guidance task
+        cancelled mid-call leaves its thread running until the driver returns, and an asyncio lock
+        would already be free then, letting a second thread onto the same serial line.
+        """
+        lock = self._locks.setdefault(device, threading.Lock())
+
+        def locked() -> T:
+            with lock:
+                return fn(*args)
+
+        return await asyncio.to_thread(locked)
 
     @property
     def limits(self) -> TurntableLimits:
         return self.turntable.limits
 
     async def capture(self, camera_id: str, timeout_s: float = 5.0) -> Frame:
-        async with self._lock(f"camera {camera_id}"):
-            return await asyncio.to_thread(self.cameras[camera_id].capture, timeout_s)
+        return await self._blocking(f"camera {camera_id}", self.cameras[camera_id].capture, timeout_s)
 
     async def measure(self) -> SpecificForce:
         if self.accelerometer is None:
             raise DeviceError("accelerometer", "this station file names no accelerometer")
-        async with self._lock("accelerometer"):
-            return await asyncio.to_thread(self.accelerometer.measure)
+        return await self._blocking("accelerometer", self.accelerometer.measure)
 
     async def simulator_truth(self) -> dict | None:
         """The simulated station's truth (simulator-only API), or None for a real station.
