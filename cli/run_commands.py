@@ -60,7 +60,7 @@ def run(
     scenario: str = typer.Option("paper", help="scenario of the in-process simulated station"),
     seed: int = typer.Option(1, help="seed of the in-process simulated station"),
     auto: bool = typer.Option(False, help="a simulated technician answers the operator steps (simulated stations)"),
-    out: Path = typer.Option(Path("var/runs"), help="folder that holds the runs' folders"),
+    out: Path = typer.Option(None, help="the run's folder (default: var/runs/<run id>); it gets dataset/, result.json, exports, run.log"),
     db: Path = typer.Option(Path("var/runs.sqlite"), help="the run store (SQLite)"),
     resume: str = typer.Option(None, help="resume an interrupted or paused run by its id"),
     skip: str = typer.Option("", help="steps to leave out, comma-separated (e.g. levelling,laser_alignment)"),
@@ -79,10 +79,14 @@ def run(
             if run_id is None:
                 config = {"station": station_file.name, "scenario": scenario if station == "sim" else None,
                           "skip": [s for s in skip.split(",") if s]}
+                if out is not None:
+                    config["folder"] = str(out.resolve())
                 run_id = store.create_run(config, station=station_file.name, requested_by="mfns run")
             typer.echo(run_id)
-            state = await run_sequence(station_file, store, out, run_id, technician_factory)
-            typer.echo(f"run {run_id}: {state}; folder {out / run_id}")
+            engine_root = Path("var/runs")
+            state = await run_sequence(station_file, store, engine_root, run_id, technician_factory)
+            config = store.get_run(run_id).config
+            typer.echo(f"run {run_id}: {state}; folder {config.get('folder') or engine_root / run_id}")
             return state
 
     try:

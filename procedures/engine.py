@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
-from .store import ALLOWED, TERMINAL, EventRecord, RunState, RunStore, TransitionError, dumps, utcnow
+from .store import ALLOWED, TERMINAL, EventRecord, RunRecord, RunState, RunStore, TransitionError, dumps, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -546,6 +546,11 @@ class Engine:
 
     # running
 
+    def folder_of(self, record: RunRecord) -> Path:
+        """A run's folder: the one its config names (``folder``), else ``<runs_root>/<run id>``."""
+        named = (record.config or {}).get("folder")
+        return Path(named) if named else self.runs_root / record.id
+
     async def run(self, run_id: str) -> RunState:
         """Run or resume a run (queued, interrupted or paused) to its end; returns the final state.
 
@@ -557,7 +562,7 @@ class Engine:
         if record.state in TERMINAL:
             log.info("run %s is %s already: nothing to do", run_id, record.state.value)
             return record.state
-        folder = self.runs_root / run_id
+        folder = self.folder_of(record)
         folder.mkdir(parents=True, exist_ok=True)
         runlog = _RunLog(run_id, folder)
         c = _Control(run_id, asyncio.get_running_loop(), runlog)

@@ -180,7 +180,7 @@ def test_a_refused_solve_fails_the_run_with_the_solvers_message(tmp_path, statio
 def test_kill_9_mid_capture_then_resume_loses_and_repeats_nothing(tmp_path, station):
     sf_path = tmp_path / "station.toml"
     sf_path.write_text(dump_station(station.station_file()))
-    db, out = tmp_path / "runs.sqlite", tmp_path / "runs"
+    db, out = tmp_path / "runs.sqlite", tmp_path / "run-folder"
     args = [str(ROOT / ".venv/bin/mfns"), "run", "--station", str(sf_path), "--auto", "--out", str(out), "--db", str(db),
             "--skip", ",".join(CAPTURE_ONLY)]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -202,6 +202,6 @@ def test_kill_9_mid_capture_then_resume_loses_and_repeats_nothing(tmp_path, stat
     planned = planned_turntable_frames(station.station_file())
     assert sorted(f.frame_id for f in frames) == sorted(p[0] for p in planned)
     for f in frames:  # every recorded frame is the file it says it is
-        assert hashlib.sha256((out / run_id / "dataset" / f.file).read_bytes()).hexdigest() == f.sha256
+        assert hashlib.sha256((out / "dataset" / f.file).read_bytes()).hexdigest() == f.sha256
     events = store.events(run_id, limit=100000)
     assert any(e.type == "state" and e.payload.get("state") == "interrupted" for e in events)

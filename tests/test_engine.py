@@ -643,3 +643,15 @@ def test_a_run_killed_mid_capture_resumes_without_losing_or_repeating_a_frame(tm
     assert states(store.events(run_id)) == ["running", "interrupted", "running", "done"]
     assert (runs_root / "cleanups").read_text() == "cleanup\n"  # the killed process could not clean up
     store.close()
+
+
+def test_a_run_may_name_its_own_folder(tmp_path):
+    """``mfns run --out DIR``: the run's config names the folder; resume finds it again from the store."""
+    from procedures.engine import Engine
+    from procedures.store import SqliteRunStore
+    store = SqliteRunStore(tmp_path / "runs.sqlite")
+    run_id = store.create_run({"folder": str(tmp_path / "mine")}, station="s", requested_by="t")
+    engine = Engine(store, lambda c: [], devices=None, runs_root=tmp_path / "root")
+    assert engine.folder_of(store.get_run(run_id)) == tmp_path / "mine"
+    other = store.create_run({}, station="s", requested_by="t")
+    assert engine.folder_of(store.get_run(other)) == tmp_path / "root" / other
