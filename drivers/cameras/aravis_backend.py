@@ -25,6 +25,7 @@ import weakref
 from typing import Any
 
 from drivers.cameras.base import (
+    setting_writes,
     EXPOSURE_NODES,
     GAIN_NODES,
     PFNC_CODES,
@@ -243,15 +244,8 @@ class AravisCamera(Camera):
     def _apply_settings(self, *, exposure_us: float | None, gain_db: float | None,
                         pixel_format: str | None) -> None:
         dev = self._camera.get_device()
-        writes: list[tuple[str, float | int, str]] = []  # every range is checked before anything is written
-        if exposure_us is not None:
-            writes.append((self._nodes["exposure"], float(exposure_us), "µs"))
-        if gain_db is not None:
-            node = self._nodes["gain"]
-            if node == "GainRaw":
-                writes.append((node, int(round(gain_db * self.gain_raw_per_db)), f"raw steps ({gain_db} dB)"))
-            else:
-                writes.append((node, float(gain_db), "dB"))
+        # every range is checked before anything is written
+        writes = setting_writes(self._nodes, self.gain_raw_per_db, exposure_us, gain_db)
         for node, value, unit in writes:
             bounds = dev.get_integer_feature_bounds if isinstance(value, int) else dev.get_float_feature_bounds
             low, high = self._call(bounds, node)

@@ -362,3 +362,22 @@ class FrameCounter:
         self._last_raw = raw
         self._last = self._base + raw + self._wraps * 0xFFFF
         return self._last, "device"
+
+
+def setting_writes(nodes: dict[str, str], gain_raw_per_db: float, exposure_us: float | None,
+                   gain_db: float | None) -> list[tuple[str, float | int, str]]:
+    """The GenICam feature writes (node, value, unit) for the requested exposure (µs) and gain (dB).
+
+    ``nodes`` maps ``exposure``/``gain`` to the device's node names; a ``GainRaw`` node takes whole
+    raw steps, ``gain_raw_per_db`` of them per dB.
+    """
+    writes: list[tuple[str, float | int, str]] = []
+    if exposure_us is not None:
+        writes.append((nodes["exposure"], float(exposure_us), "µs"))
+    if gain_db is not None:
+        node = nodes["gain"]
+        if node == "GainRaw":
+            writes.append((node, int(round(gain_db * gain_raw_per_db)), f"raw steps ({gain_db} dB)"))
+        else:
+            writes.append((node, float(gain_db), "dB"))
+    return writes

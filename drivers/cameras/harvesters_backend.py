@@ -33,6 +33,7 @@ from genicam.gentl import ResourceInUseException
 from harvesters.core import Callback, Harvester, ImageAcquirer
 
 from drivers.cameras.base import (
+    setting_writes,
     EXPOSURE_NODES,
     GAIN_NODES,
     SUPPORTED_PIXEL_FORMATS,
@@ -356,15 +357,8 @@ class HarvestersCamera(Camera):
 
     def _apply_settings(self, *, exposure_us: float | None, gain_db: float | None,
                         pixel_format: str | None) -> None:
-        writes: list[tuple[str, float | int, str]] = []  # every range is checked before anything is written
-        if exposure_us is not None:
-            writes.append((self._nodes["exposure"], float(exposure_us), "µs"))
-        if gain_db is not None:
-            node = self._nodes["gain"]
-            if node == "GainRaw":
-                writes.append((node, int(round(gain_db * self.gain_raw_per_db)), f"raw steps ({gain_db} dB)"))
-            else:
-                writes.append((node, float(gain_db), "dB"))
+        # every range is checked before anything is written
+        writes = setting_writes(self._nodes, self.gain_raw_per_db, exposure_us, gain_db)
         for node, value, unit in writes:
             self._check_range(node, value, unit)
         if pixel_format is not None:
