@@ -28,6 +28,9 @@ def _echo_event(ev) -> None:  # noqa: ANN001
             sys.stderr.write("\n")
     elif ev.type == "state":
         typer.echo(f"[state] {p.get('state')}" + (f": {p.get('message')}" if p.get("message") else ""), err=True)
+        if p.get("state") == "paused":
+            typer.echo(f"[paused] fix the cause, then Ctrl-C and `mfns run --station FILE --resume {ev.run_id}`",
+                       err=True)
 
 
 async def run_sequence(station: StationFile, store: SqliteRunStore, runs_root: Path, run_id: str,
@@ -43,7 +46,17 @@ async def run_sequence(station: StationFile, store: SqliteRunStore, runs_root: P
     tasks = [asyncio.create_task(log_events())]
     if technician_factory is not None:
         technician = technician_factory(lambda step, inputs: engine.confirm(run_id, step, inputs))
-        tasks.append(asyncio.create_task(technician.follow(engine.subscribe(run_id))))
+        follow = asyncio.create_task(technician.follow(engine.subscribe(run_id)))
+
+        def technician_gone(task: asyncio.Task) -> None:
+            # Nobody would answer the next prompt: end the run rather than wait forever.
+            if not task.cancelled() and task.exception() is not None:
+                typer.echo(f"the simulated technician stopped: {task.exception()!r}; aborting the run", err=True)
+                with contextlib.suppress(ValueError):
+                    engine.abort(run_id)
+
+        follow.add_done_callback(technician_gone)
+        tasks.append(follow)
     try:
         state = await engine.run(run_id)
     finally:
@@ -68,6 +81,10 @@ def run(
     """Run the CPC sequence; prints the run id first, and the result's path at the end."""
     from cli.sim_commands import simulated_run_context
 
+    if resume and station == "sim":
+        typer.echo("error: an in-process simulated station starts afresh (its board back where the scenario "
+                   "puts it); resume on a persistent one: `mfns sim --station-file F` and `--station F`", err=True)
+        raise typer.Exit(2)
     db.parent.mkdir(parents=True, exist_ok=True)
     store = SqliteRunStore(db)
 

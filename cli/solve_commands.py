@@ -32,7 +32,7 @@ def summary_table(result: ResultDocument) -> str:
             return "  ".join(f"{v:10.4f}" for v in values)
         return "  ".join(f"{v:10.4f} ±{s:7.4f}" for v, s in zip(values, sigmas))
 
-    lines = [f"method={result.method}   corner RMS {result.residuals.rms_px:.4f} px"]
+    lines = [f"method={result.method}   corner RMS {result.residuals.rms_px:.4f} px per coordinate"]
     lines.append(f"{'':10}{'Euler 2-1-3 phi, theta, psi (deg)':^62}   {'position in body (mm)':^62}")
     for cid, cam in result.cameras.items():
         s = cam.sigma

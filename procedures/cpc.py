@@ -10,6 +10,7 @@ the solver's message. Degrees and millimetres; frames per CONVENTIONS.md.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -19,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from drivers.accelerometer import SpecificForce, tilt
-from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout
+from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, ProtocolError
 from drivers.station_file import StationFile
 from procedures.devices import StationDevices
 from procedures.engine import PauseRequested, Step, StepContext, StepFailed
@@ -30,10 +31,13 @@ from procedures.guidance import (
 from procedures.store import FrameRecord
 from solver.camera import PinholeCamera
 from solver.dataset import (
-    DATASET_FORMAT, CameraSpec, Frame, Gauge, Manifest, TurntableReading, TurntableSpec, encode_png, frame_file,
-    load_dataset, to_json, write_atomic,
+    DATASET_FORMAT, CameraSpec, DatasetError, Frame, Gauge, Manifest, TurntableReading, TurntableSpec, decode_png,
+    encode_png, frame_file, load_dataset, to_json, write_atomic,
 )
 from solver.detection import detect_board
+from solver.initial import ObservabilityError
+from solver.intrinsics import CalibrationError
+from solver.paper_method import PaperMethodError
 from solver.exports import kalibr_camchain, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
@@ -92,10 +96,11 @@ def coverage_payload(c: Coverage) -> dict:
 
 
 async def guarded(what: str, coro):  # noqa: ANN001, ANN201
-    """Run a device operation; a fault or a lost line pauses the run with the device's own reason."""
+    """Run a device operation; a fault, a lost line or a garbled answer pauses the run with the
+    device's own reason."""
     try:
         return await coro
-    except (DeviceFault, ConnectionLost, DeviceTimeout) as exc:
+    except (DeviceFault, ConnectionLost, DeviceTimeout, ProtocolError) as exc:
         raise PauseRequested(f"{what}: {exc}") from exc
 
 
@@ -136,7 +141,7 @@ class Levelling(Step):
         tolerance = station.tolerances.levelling_arcsec
         await ctx.operator("Place the accelerometer on the turntable's mounting surface, its X axis along the "
                            "turntable's X axis. Confirm when it rests.")
-        surface = tilt(await averaged_force(dev))
+        surface = tilt(await guarded("accelerometer", averaged_force(dev)))
         await ctx.operator("Place the accelerometer on the back of the board, its X axis along the board's X axis "
                            "(its columns). Confirm when it rests.")
 
@@ -146,7 +151,7 @@ class Levelling(Step):
         override = None
         for iteration in range(1, MAX_ADJUSTMENTS + 1):
             await ctx.checkpoint()
-            g = levelling_guidance(surface, tilt(await averaged_force(dev)), tolerance)
+            g = levelling_guidance(surface, tilt(await guarded("accelerometer", averaged_force(dev))), tolerance)
             ctx.emit("guidance", step=self.name, **levelling_payload(g))
             if g.within_tolerance:
                 break
@@ -206,8 +211,9 @@ class LaserAlignment(Step):
                     break
             else:
                 raise StepFailed(f"the laser trace is still off after {MAX_ADJUSTMENTS} adjustments")
-        finally:
-            await dev.turntable.set_laser(False)
+        finally:  # the link may be what failed: never let this hide the pause (make_safe retries it)
+            with contextlib.suppress(DeviceError):
+                await dev.turntable.set_laser(False)
         return {**payload, "camera": ref, "sweep_aux_deg": used, "iterations": iteration, "override": override}
 
 
@@ -250,6 +256,7 @@ class FreeFrames(Step):
                 return {"camera": cid, "frames": state["count"], "target": FREE_FRAMES, "done": done,
                         **coverage_payload(coverage)}
 
+            ctx.emit("guidance", step=self.name, camera=cid, frames=state["count"], target=FREE_FRAMES, done=False)
             await ctx.operator(f"Hold a board in front of camera {cid} at varied distances, positions and tilts; "
                                "hold it still at each pose: the station takes a frame when the board is still "
                                "and in a new pose. Confirm when the coverage is good.", guidance=work, interval_s=0.3)
@@ -260,8 +267,7 @@ class FreeFrames(Step):
 
 
 def load_png(path: Path) -> np.ndarray:
-    import cv2
-    return cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+    return decode_png(path.read_bytes())
 
 
 TURNTABLE_FRAMES = 11
@@ -292,7 +298,9 @@ class TurntableCapture(Step):
         planned = planned_turntable_frames(station, ctx.config.get("turntable_frames_per_camera", TURNTABLE_FRAMES))
         done = {f.frame_id for f in ctx.store.frames(ctx.run_id)}
         retaken = []
-        # A resumed run may find the table anywhere (a crash mid-move): home it again before going on.
+        # A resumed run may find the table still moving (a crash mid-move): wait until it is at rest,
+        # and home it if the controller has lost its reference (home() sends nothing when homed).
+        await guarded("turntable", dev.turntable.wait_idle())
         await guarded("turntable", dev.turntable.home())
         for n, (fid, cid, main, aux) in enumerate(planned, start=1):
             if fid in done:
@@ -352,6 +360,10 @@ async def simulated_truth(ctx: StepContext) -> dict | None:
     return truth
 
 
+SOLVER_REFUSALS = (ObservabilityError, DatasetError, PaperMethodError, CalibrationError)
+"""What the solver says when it will not calibrate; anything else is a bug and fails loudly."""
+
+
 class Solve(Step):
     name, title = "solve", "Solve (method=joint, and method=paper for the record)"
 
@@ -362,7 +374,7 @@ class Solve(Step):
         try:  # in a worker thread, so pause, abort and the event stream stay live during the solve
             result = await asyncio.to_thread(solve_dataset, dataset, "joint",
                                              progress=lambda m: ctx.emit("log", message=m))
-        except ValueError as exc:
+        except SOLVER_REFUSALS as exc:
             raise StepFailed(f"the solver refused: {exc}") from exc
         write_atomic(ctx.folder / "result.json", to_json(result))
         sizes = {c.id: (c.width, c.height) for c in dataset.manifest.cameras}
@@ -370,11 +382,12 @@ class Solve(Step):
             write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
         write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
         paper_note = None
-        try:
+        try:  # the baseline is for the record: whatever it does, it cannot fail the run
             paper = await asyncio.to_thread(solve_dataset, dataset, "paper")
             write_atomic(ctx.folder / "result-paper.json", to_json(paper))
-        except ValueError as exc:
-            paper_note = f"method=paper refused: {exc}"
+        except Exception as exc:  # noqa: BLE001
+            paper_note = f"method=paper did not give a result: {type(exc).__name__}: {exc}"
+            ctx.emit("warning", message=paper_note)
         return {"result": "result.json", "rms_px": result.residuals.rms_px, "paper": paper_note or "result-paper.json",
                 "rejected_frames": result.rejected_frames, "warnings": result.warnings}
 
@@ -390,9 +403,9 @@ class Verify(Step):
         done = {f.frame_id: f for f in ctx.store.frames(ctx.run_id)}
         observations, readings = [], {}
         for cid in station.cameras:
-            mine = [p for p in planned if p[1] == cid]
+            mine = sorted(p for p in planned if p[1] == cid)  # plan order: the main sweep comes first
             for k in range(VERIFY_PER_CAMERA):
-                a, b = mine[k], mine[k + 1]
+                a, b = mine[k], mine[k + 1]  # neighbours of one sweep: their midpoint keeps the board in view
                 fid = f"{cid}-verify-{k + 1:02d}"
                 if fid not in done:
                     await ctx.checkpoint()
@@ -407,7 +420,7 @@ class Verify(Step):
                 reading = (record.reading_main_deg, record.reading_aux_deg)
                 observations.append(FrameObservation(fid, cid, "turntable", reading, det.object_points, det.image_points))
                 readings[fid] = reading
-        errors = reprojection_errors(result, observations, readings)
+        errors = reprojection_errors(result, observations, readings, kinematics=station.turntable.kinematics)
         return {"held_back_rms_px": errors, "max_rms_px": max(errors.values())}
 
 

@@ -99,8 +99,8 @@ async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
         identities["turntable"] = {"model_id": ident.model_id, "firmware": ident.firmware}
         for cid, cfg in station.cameras.items():
             cam = camera_from_url(cfg.url, name=cid)
+            cameras[cid] = cam  # before open(): a half-opened camera is closed too
             await asyncio.to_thread(cam.open)
-            cameras[cid] = cam
             info = cam.info
             if cfg.serial and info.serial != cfg.serial:
                 raise IdentityError(f"camera {cid}", f"serial {info.serial!r}, the station file says {cfg.serial!r}")
@@ -120,9 +120,11 @@ async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
                 await asyncio.to_thread(cam.close)
             except Exception:  # noqa: BLE001 - closing the rest matters more
                 log.exception("closing camera %s", cid)
-        if accelerometer is not None:
-            await asyncio.to_thread(accelerometer.close)
-        await turntable.close()
+        try:
+            if accelerometer is not None:
+                await asyncio.to_thread(accelerometer.close)
+        finally:
+            await turntable.close()
 
 
 async def make_safe(devices: StationDevices) -> None:

@@ -201,8 +201,9 @@ class SimulatedStation:
                 nominal_intrinsics=Intrinsics(fx=f, fy=f, cx=c.width / 2 - 0.5, cy=c.height / 2 - 0.5),
                 nominal_euler_213_deg=tuple(float(90.0 * round(a / 90.0)) for a in c.euler_213_deg),
                 nominal_position_mm=tuple(float(round(v)) for v in c.r_bk_b_mm))
+        port = self.control_url.rsplit(":", 1)[1]
         return StationFile(
-            name=f"sim-{sc.name}",
+            name=f"sim-{sc.name}-{port}",  # unique per running simulator: runs of two never mix in a store
             simulator=self.control_url,
             turntable=TurntableConfig(
                 url=self.modbus_tcp_url, kinematics=tt.kinematics, mount_height_mm=tt.mount_height_mm,

@@ -108,6 +108,12 @@ class SimulatedTechnician:
     async def hold_next(self, camera: str) -> None:
         self._updates_at_pose = 0
         poses = self._poses.get(camera)
+        if poses is not None and not poses:  # out of ideas: let the step decide with what it has
+            if self._free_camera == camera:
+                self._free_camera = None
+                await self.act(f"put the board down (camera {camera})", "DELETE", f"/held-board/{camera}")
+                self._confirm("free_frames", {"camera": camera})
+            return
         if not poses:
             return
         C_k_w, r_wk_w = poses.pop(0)

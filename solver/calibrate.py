@@ -112,7 +112,7 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
         euler = matrix_to_euler213(C, nominal)
         rot_cov = cov[o + 9:o + 12, o + 9:o + 12]
         cam_frames = [f.frame_id for f in lay.frames if f.camera_id == c]
-        rms = np.sqrt(np.mean([solution.per_frame_rms_px[f] ** 2 for f in cam_frames]) * 2.0)
+        rms = np.sqrt(np.mean([solution.per_frame_rms_px[f] ** 2 for f in cam_frames]))  # per coordinate
         cameras[c] = CameraResult(
             intrinsics=Intrinsics(fx=v[0], fy=v[1], cx=v[2], cy=v[3], dist=tuple(v[4:9]), rms_px=float(rms)),
             rotation_cam_to_body=_matrix(C),
@@ -134,7 +134,7 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
     if lay.options.estimate_nonorthogonality:
         turntable_extra = {"axis_nonorthogonality_deg": float(x[lay.o_nonorth]),
                            "axis_nonorthogonality_sigma_deg": float(sig[lay.o_nonorth])}
-    total = np.sqrt(np.mean(np.square(list(per_frame.values()))) * 2.0)
+    total = np.sqrt(np.mean(np.square(list(per_frame.values()))))  # per coordinate, as the paper's 0.11 px
     gauge = lay.gauge
     return ResultDocument(
         method="joint",

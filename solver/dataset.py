@@ -401,6 +401,14 @@ def encode_png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def decode_png(data: bytes) -> np.ndarray:
+    """The grey image (uint8 or uint16) of PNG bytes; ValueError if they are not a PNG."""
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ValueError("not a decodable image")
+    return image
+
+
 def to_json(model: BaseModel) -> bytes:
     return (model.model_dump_json(indent=2, exclude_none=True) + "\n").encode()
 

@@ -2,7 +2,8 @@
 
 Intrinsics of all cameras, C_k^b and r_bk^b, C_t^w and r_wt^w, a reading correction per
 turntable frame under the turntable's accuracy prior, and a free pose per free frame
-(solver/model.py). Sparse Jacobian by grouped central differences, Levenberg-Marquardt on the normal
+(solver/model.py). Sparse Jacobian by grouped finite differences (forward for the steps, central for the
+covariance), Levenberg-Marquardt on the normal
 equations with a Huber loss (as iteratively reweighted least squares), outlier corners reported, σ of the corners estimated from the residuals, 1σ of every parameter
 from the covariance at the optimum, and an observability check at the start point that
 names what the frames leave undetermined.

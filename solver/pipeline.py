@@ -129,16 +129,19 @@ def solve_paper_dataset(dataset: Dataset, detected: Detected, progress: Progress
     for c in camera_ids:
         z = zhang[c]
         s = z.sigma or {}
+        intrinsics = z.to_intrinsics()
+        intrinsics.rms_px = z.rms_px / np.sqrt(2.0)  # OpenCV's RMS is per point; results are per coordinate
         cameras[c] = CameraResult(
-            intrinsics=z.to_intrinsics(),
+            intrinsics=intrinsics,
             rotation_cam_to_body=tuple(map(tuple, sol.C_k_b[c].tolist())),
             euler_213_deg=tuple(matrix_to_euler213(sol.C_k_b[c], nominal[c]).tolist()),
             position_in_body_mm=tuple(sol.r_bk_b[c].tolist()),
             sigma=CameraSigma(fx=s.get("fx", 0.0), fy=s.get("fy", 0.0), cx=s.get("cx", 0.0), cy=s.get("cy", 0.0),
                               dist=tuple(s.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3"))),
         )
-    per_frame = {name: err for z in zhang.values() for name, err in z.per_view_rms_px.items()}
-    rms = float(np.sqrt(np.mean([z.rms_px**2 for z in zhang.values()])))
+    # Residuals per coordinate, as method=joint reports them (OpenCV's are per point).
+    per_frame = {name: err / np.sqrt(2.0) for z in zhang.values() for name, err in z.per_view_rms_px.items()}
+    rms = float(np.sqrt(np.mean([z.rms_px**2 for z in zhang.values()]) / 2.0))
     warnings = list(sol.warnings) + ["method=paper gives no σ for the extrinsics; their sigma blocks hold only Zhang's intrinsic σ"]
     return ResultDocument(
         method="paper",
