@@ -85,6 +85,10 @@ def test_a_full_auto_run_on_the_misaligned_station_agrees_with_the_truth(tmp_pat
     truth, result = ds.truth_result(), load_result(folder / "result.json")
     # The board was levelled and aligned: its true C_t^w is now close to the identity.
     assert np.all(np.abs(truth.turntable.euler_213_deg) < 0.05)
+    # The levelling figure agrees with the truth: the angle between Z_w and Z_t, from C_t^w's third column.
+    C_t_w = np.array(truth.turntable.rotation_tt_to_world)
+    true_tilt_arcsec = np.degrees(np.arccos(np.clip(C_t_w[2, 2], -1, 1))) * 3600
+    assert abs(outputs["levelling"]["tilt_arcsec"] - true_tilt_arcsec) < 20, (outputs["levelling"], true_tilt_arcsec)
     for cid, cam in result.cameras.items():
         t = truth.cameras[cid]
         rot = rotation_error_body_deg(np.array(cam.rotation_cam_to_body), np.array(t.rotation_cam_to_body))
