@@ -17,7 +17,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 
 from drivers.urls import parse_device_url
 from solver.camera import PinholeCamera
-from solver.dataset import BoardSpec, CharucoSpec, CheckerboardSpec, Intrinsics
+from solver.dataset import BoardSpec, Intrinsics
 from solver.frames import Kinematics, euler213_to_matrix
 from solver.planning import MountedCamera, StationGeometry
 
@@ -119,17 +119,9 @@ class StationFile(_Strict):
             C_t_w=euler213_to_matrix(self.board_placement.euler_213_deg),
             r_wt_w=np.asarray(self.board_placement.r_wt_w_mm, dtype=float),
             mount_height_mm=tt.mount_height_mm,
-            board_outline_w=_board_outline(self.board),
+            board_outline_w=self.board.outline_w(),
             kinematics=tt.kinematics, main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg,
         )
-
-
-def _board_outline(board: CheckerboardSpec | CharucoSpec) -> np.ndarray:
-    """The squares' outer outline in the board frame (DATASET.md): a checkerboard's squares start one
-    square before inner corner (0, 0); a ChArUco board's at OpenCV's origin."""
-    s, (cols, rows) = board.square_mm, board.inner_corners
-    x0, x1, y0, y1 = (-s, cols * s, -s, rows * s) if board.type == "checkerboard" else (0.0, (cols + 1) * s, 0.0, (rows + 1) * s)
-    return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=float)
 
 
 def parse_station(data: dict, source: str = "station file") -> StationFile:

@@ -155,14 +155,7 @@ class BoardTruth(_Strict):
 
     def outline_w(self) -> np.ndarray:
         """The four outer corners of the squares (not the white margin), (4, 3) mm in the board frame."""
-        s = self.square_mm
-        if self.type == "charuco":
-            cols, rows = self.squares
-            x0, x1, y0, y1 = 0.0, cols * s, 0.0, rows * s
-        else:
-            cols, rows = self.inner_corners
-            x0, x1, y0, y1 = -s, cols * s, -s, rows * s
-        return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=float)
+        return self.spec.outline_w()
 
 
 class LaserTruth(_Strict):

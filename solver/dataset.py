@@ -38,6 +38,10 @@ class _Model(BaseModel):
 
 # --- manifest -------------------------------------------------------------------------
 
+def _rectangle(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
+    return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=float)
+
+
 class CheckerboardSpec(_Model):
     """Checkerboard: inner corner (i, j) at (i·s, j·s, 0); the square diagonal to (0, 0) has ``origin_square``."""
 
@@ -53,6 +57,12 @@ class CheckerboardSpec(_Model):
     @property
     def rows(self) -> int:
         return self.inner_corners[1]
+
+    def outline_w(self) -> np.ndarray:
+        """The squares' four outer corners (not the white margin), (4, 3) mm: they start one square
+        before inner corner (0, 0)."""
+        s, (cols, rows) = self.square_mm, self.inner_corners
+        return _rectangle(-s, cols * s, -s, rows * s)
 
     def object_points(self) -> np.ndarray:
         """Inner corners in the physical board frame, (N, 3) mm, row-major: index j·columns + i."""
@@ -86,6 +96,11 @@ class CharucoSpec(_Model):
     @property
     def inner_corners(self) -> tuple[int, int]:
         return self.squares[0] - 1, self.squares[1] - 1
+
+    def outline_w(self) -> np.ndarray:
+        """The squares' four outer corners, (4, 3) mm, in OpenCV's ChArUco board frame."""
+        s, (cols, rows) = self.square_mm, self.squares
+        return _rectangle(0.0, cols * s, 0.0, rows * s)
 
     def object_points(self) -> np.ndarray:
         """ChArUco corner ids 0..N-1 in OpenCV's board frame, (N, 3) mm."""
