@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from drivers.station_file import StationFile, StationFileError, load_station
+from drivers.station_file import StationFile, StationFileError
 from procedures.cpc import cpc_sequence
 from procedures.devices import make_safe, open_devices
 from procedures.engine import Engine
@@ -118,4 +118,4 @@ def register(app: typer.Typer) -> None:
     app.command("run")(run)
 
 
-__all__ = ["register", "run_sequence", "load_station"]
+__all__ = ["register", "run_sequence"]

@@ -12,6 +12,15 @@ from simulators.capture import write_capture
 from simulators.scene import SCENARIO_FILES, load_scenario
 
 
+def scenario_or_exit(name: str, seed: int):  # noqa: ANN201
+    """The scenario, or exit 2 with the reason (an unknown name lists the known ones)."""
+    try:
+        return load_scenario(name, seed)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
 def render(
     out: Path = typer.Argument(..., help="folder to write the capture into (DATASET.md)"),
     scenario: str = typer.Option("paper", help=f"scenario: {', '.join(SCENARIO_FILES)} or random"),
@@ -19,11 +28,7 @@ def render(
     workers: int = typer.Option(0, help="render processes (0: one per core)"),
 ) -> None:
     """Render a complete simulated CPC capture with the truth in the manifest."""
-    try:
-        station = load_scenario(scenario, seed)
-    except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    station = scenario_or_exit(scenario, seed)
     if out.exists() and any(out.iterdir()):
         typer.echo(f"error: {out} exists and is not empty; choose a new folder", err=True)
         raise typer.Exit(2)
@@ -54,11 +59,7 @@ def sim(
     from drivers.station_file import dump_station
     from simulators.station import SimulatedStation
 
-    try:
-        station_truth = load_scenario(scenario, seed)
-    except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    station_truth = scenario_or_exit(scenario, seed)
 
     async def serve() -> None:
         async with SimulatedStation(station_truth, seed, modbus_port=modbus_port, control_port=control_port,

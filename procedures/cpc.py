@@ -443,4 +443,4 @@ def cpc_sequence(config: dict) -> list[Step]:
     return [s for s in steps if s.name not in skip]
 
 
-__all__ = ["cpc_sequence", "planned_turntable_frames", "reference_camera", "DeviceError"]
+__all__ = ["cpc_sequence", "planned_turntable_frames", "reference_camera"]

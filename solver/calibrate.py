@@ -20,7 +20,7 @@ from solver.frames import (
 from solver.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from solver.initial import InitialRig, ObservabilityError, PoseView, initial_rig
 from solver.joint import JointSolution, solve_joint
-from solver.model import INTRINSIC_NAMES, FrameObservation, ModelOptions, ParameterLayout, rodrigues
+from solver.model import FrameObservation, ModelOptions, ParameterLayout, rodrigues
 
 MIN_FRAMES_PER_CAMERA = 4
 
@@ -185,4 +185,4 @@ def calibrate_joint(frames: list[FrameObservation], image_sizes: dict[str, tuple
     return joint_result(solution, nominal_euler), solution
 
 
-__all__ = ["calibrate_joint", "check_frames", "joint_result", "INTRINSIC_NAMES"]
+__all__ = ["calibrate_joint", "check_frames", "joint_result"]

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from solver.dataset import Dataset
-from solver.frames import rvec_tvec_to_pose
 from solver.joint import SparseJacobian, column_groups, finite_difference_steps
 from solver.model import ARCSEC, FrameObservation, ModelOptions, ParameterLayout
 
@@ -91,4 +90,4 @@ def cramer_rao(dataset: Dataset, corner_noise_px: float = 0.1,
     return CramerRao(layout=layout, sigma=np.sqrt(np.clip(np.diag(cov), 0, None)), covariance=cov)
 
 
-__all__ = ["CramerRao", "cramer_rao", "truth_layout", "rvec_tvec_to_pose"]
+__all__ = ["CramerRao", "cramer_rao", "truth_layout"]

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 
 from solver.initial import ObservabilityError
-from solver.model import ARCSEC, CAMERA_BLOCK, INTRINSIC_NAMES, Array, ParameterLayout
+from solver.model import ARCSEC, CAMERA_BLOCK, Array, ParameterLayout
 
 OUTLIER_SIGMA = 5.0
 """A corner whose misfit exceeds this many σ is reported as an outlier and left out of the covariance."""
@@ -247,4 +247,4 @@ def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float
     return {lay.frames[i].frame_id: (float(d[n, 0]), float(d[n, 1])) for n, i in enumerate(lay.tt_frames)}
 
 
-__all__ = ["JointSolution", "solve_joint", "check_observability", "reading_corrections_arcsec", "INTRINSIC_NAMES"]
+__all__ = ["JointSolution", "solve_joint", "check_observability", "reading_corrections_arcsec"]

@@ -12,13 +12,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import os
-import threading
 import time
-from pathlib import Path
 
 import pytest
 
+from leakcheck import run
 from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, IdentityError, LimitError
 from drivers.turntable import (
     ModbusExceptionReply,
@@ -77,39 +75,6 @@ class FakeClock:
         self.t += dt
 
 
-def _children() -> list[int]:
-    """Live child processes of this process (zombies excluded)."""
-    me, found = os.getpid(), []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        with contextlib.suppress(OSError):
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-            if int(fields[1]) == me and fields[0] != "Z":
-                found.append(int(stat.parent.name))
-    return found
-
-
-def run(scenario, timeout_s: float = 20.0):
-    """Run an async scenario in a fresh loop; fail if it leaves a task, a thread or a child process."""
-    threads_before = threading.active_count()
-
-    async def main():
-        try:
-            return await asyncio.wait_for(scenario(), timeout_s)
-        finally:
-            me = asyncio.current_task()
-            deadline = time.monotonic() + 2.0
-            while (left := [t for t in asyncio.all_tasks() if t is not me and not t.done()]) and \
-                    time.monotonic() < deadline:
-                await asyncio.sleep(0.01)
-            assert not left, f"tasks left running: {left}"
-
-    result = asyncio.run(main())
-    deadline = time.monotonic() + 2.0
-    while (threading.active_count() > threads_before or _children()) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert threading.active_count() <= threads_before, threading.enumerate()
-    assert not _children(), f"child processes left: {_children()}"
-    return result
 
 
 @contextlib.asynccontextmanager

@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import os
 import re
 import shutil
 import subprocess
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -23,6 +21,7 @@ import pytest
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
+from leakcheck import run
 from drivers.errors import DeviceFault
 from drivers.turntable import Turntable, TurntableLimits
 from drivers.turntable_protocol import (
@@ -43,37 +42,6 @@ LIMITS = TurntableLimits(main_deg=(-360.0, 360.0), aux_deg=(-95.0, 95.0), max_sp
 TRANSPORTS = ["tcp", "rtu"]
 
 
-def _children() -> list[int]:
-    me, found = os.getpid(), []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        with contextlib.suppress(OSError):
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-            if int(fields[1]) == me and fields[0] != "Z":
-                found.append(int(stat.parent.name))
-    return found
-
-
-def run(scenario, timeout_s: float):
-    """Run an async scenario in a fresh loop; fail if it leaves a task, a thread or a child process."""
-    threads_before = threading.active_count()
-
-    async def main():
-        try:
-            return await asyncio.wait_for(scenario(), timeout_s)
-        finally:
-            me = asyncio.current_task()
-            deadline = time.monotonic() + 2.0
-            while (left := [t for t in asyncio.all_tasks() if t is not me and not t.done()]) and \
-                    time.monotonic() < deadline:
-                await asyncio.sleep(0.01)
-            assert not left, f"tasks left running: {left}"
-
-    asyncio.run(main())
-    deadline = time.monotonic() + 2.0
-    while (threading.active_count() > threads_before or _children()) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert threading.active_count() <= threads_before, threading.enumerate()
-    assert not _children(), f"child processes left: {_children()}"
 _VALUE = re.compile(r"^\[(\d+)\]:\s+(-?\d+)", re.MULTILINE)
 
 
