@@ -41,6 +41,10 @@ DeviceUrlText = Annotated[str, AfterValidator(_url)]
 """A device URL, checked by drivers.urls.parse_device_url."""
 
 
+MAIN_LIMIT_DEG = 3600.0
+"""The main axis's limits may span ten turns at most (DATASET.md's readings stop there)."""
+
+
 class TurntableConfig(_Strict):
     url: DeviceUrlText
     kinematics: Kinematics = Kinematics.OUTER_AUX_X
@@ -61,6 +65,9 @@ class TurntableConfig(_Strict):
                 raise ValueError(f"{name}: the lower limit {lo} must be below the upper {hi}")
         if not (-180.0 <= self.aux_limits_deg[0] and self.aux_limits_deg[1] <= 180.0):
             raise ValueError("aux_limits_deg must lie within -180..180")
+        if not (-MAIN_LIMIT_DEG <= self.main_limits_deg[0] and self.main_limits_deg[1] <= MAIN_LIMIT_DEG):
+            raise ValueError(f"main_limits_deg must lie within -{MAIN_LIMIT_DEG:g}..{MAIN_LIMIT_DEG:g} "
+                             "(ten turns; a reading beyond is no dataset's)")
         return self
 
 
@@ -76,6 +83,8 @@ class CameraConfig(_Strict):
     height: Annotated[int, Field(gt=0)] = 1024
     exposure_us: Annotated[float, Field(gt=0)] | None = None
     gain_db: float | None = None
+    frame_timeout_s: Annotated[float, Field(gt=0, le=600)] = 5.0
+    """How long one frame may take to arrive (HARDWARE.md: frame acquisition has a timeout)."""
     # Nominal geometry, for capture planning and the Euler branch (design values, not results).
     nominal_intrinsics: Intrinsics
     nominal_euler_213_deg: Triple

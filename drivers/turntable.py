@@ -718,6 +718,9 @@ class Turntable:
                     raise DeviceTimeout(self.name, f"{what} to ({motion.target[0]:g}, {motion.target[1]:g}) did not "
                                                    f"complete within {timeout:.2f} s ({status.describe()})")
                 await asyncio.sleep(min(self.poll_interval_s, max(0.0, deadline - loop.time())))
+        except ModbusExceptionReply:
+            await self._stop_after_failure(what)  # an answer refused, not a fault: the axes may still move
+            raise
         except DeviceFault:
             raise  # the controller has stopped the axes itself
         except BaseException:

@@ -12,15 +12,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from drivers.accelerometer import SpecificForce, tilt
-from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, ProtocolError
+from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, LimitError, ProtocolError
 from drivers.station_file import StationFile
 from procedures.devices import StationDevices
 from procedures.engine import PauseRequested, Step, StepContext, StepFailed
@@ -56,12 +58,45 @@ def station_of(ctx: StepContext) -> StationFile:
     return ctx.devices.station
 
 
+DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+def disk_full_message(path: Path, exc: OSError) -> str:
+    try:
+        free = f"{shutil.disk_usage(path.parent if path.parent.exists() else path.anchor).free / 1e6:.1f} MB free"
+    except OSError:
+        free = "free space unknown"
+    return (f"disk full: cannot write {path} ({exc.strerror or exc}; {free}); nothing was recorded for it. "
+            "Free some space, then resume")
+
+
+@contextlib.contextmanager
+def disk_full_pauses(folder: Path):  # noqa: ANN201
+    """A full disk while writing the run's documents in ``folder`` pauses the run with that reason
+    (the step re-runs on resume)."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno in DISK_FULL_ERRNOS:
+            raise PauseRequested(disk_full_message(Path(exc.filename) if exc.filename else folder / "...", exc)) from exc
+        raise
+
+
 def save_frame(ctx: StepContext, frame_id: str, camera: str, kind: str, image: np.ndarray,
                reading: tuple[float, float] | None = None, **extra: Any) -> FrameRecord:
-    """Write the frame's PNG (fsync'd, atomically), hash it, then record it in the run store."""
+    """Write the frame's PNG (fsync'd, atomically), hash it, then record it in the run store.
+
+    A full disk (or a file size limit) pauses the run with that reason: the half-written temporary
+    file is removed by write_atomic and nothing is recorded, so a resume takes the frame again."""
     data = encode_png(image)
     rel = frame_file(camera, frame_id) if kind != "verify" else f"verify/{camera}/{frame_id}.png"
-    write_atomic(ctx.folder / "dataset" / rel, data)
+    path = ctx.folder / "dataset" / rel
+    try:
+        write_atomic(path, data)
+    except OSError as exc:
+        if exc.errno in DISK_FULL_ERRNOS:
+            raise PauseRequested(disk_full_message(path, exc)) from exc
+        raise
     record = FrameRecord(frame_id=frame_id, camera=camera, kind=kind, file=rel,
                          sha256=hashlib.sha256(data).hexdigest(),
                          reading_main_deg=None if reading is None else reading[0],
@@ -101,7 +136,26 @@ async def guarded(what: str, coro):  # noqa: ANN001, ANN201
     try:
         return await coro
     except (DeviceFault, ConnectionLost, DeviceTimeout, ProtocolError) as exc:
-        raise PauseRequested(f"{what}: {exc}") from exc
+        raise PauseRequested(str(exc) if str(exc).startswith(f"{what}:") else f"{what}: {exc}") from exc
+
+
+async def capture_frame(ctx: StepContext, camera_id: str):  # noqa: ANN201 - a drivers.cameras.base.Frame
+    """One frame of ``camera_id``. A frame that does not come in time or comes incomplete is retried
+    once (a dropped frame is retried once by the driver itself); then the step fails naming the
+    camera. A lost link pauses the run, as any device's; any other camera error fails the step."""
+    for attempt in (1, 2):
+        try:
+            return await ctx.devices.capture(camera_id)
+        except (DeviceTimeout, ProtocolError) as exc:
+            if attempt == 2:
+                raise StepFailed(f"camera {camera_id}: {exc.text} (retried once)") from exc
+            ctx.log.warning("camera %s: %s; retrying once", camera_id, exc)
+            ctx.emit("warning", message=f"camera {camera_id}: {exc.text}; retrying once")
+        except ConnectionLost as exc:
+            raise PauseRequested(f"camera {camera_id}: {exc.text}") from exc
+        except DeviceError as exc:
+            raise StepFailed(f"camera {camera_id}: {exc.text}") from exc
+    raise AssertionError("unreachable")
 
 
 async def averaged_force(devices: StationDevices, n: int = LEVELLING_READINGS) -> SpecificForce:
@@ -188,7 +242,7 @@ class LaserAlignment(Step):
                 for n, aux in enumerate(sweep):
                     await ctx.checkpoint()
                     await guarded("turntable", dev.turntable.move_to(plan.facing_deg[0], aux))
-                    frame = await guarded(f"camera {ref}", dev.capture(ref))
+                    frame = await capture_frame(ctx, ref)
                     det = detect_board(frame.image, station.board)
                     found = locate_spot_on_board(frame.image, det, station.board, pinhole.K, pinhole.dist) if det.ok else None
                     if found is not None:
@@ -290,12 +344,42 @@ def planned_turntable_frames(station: StationFile, per_camera: int = TURNTABLE_F
     return [by_reading[r].pop(0) for r in order]
 
 
+def frames_per_camera(config: dict) -> int:
+    """The run config's ``turntable_frames_per_camera`` (default 11), checked: StepFailed says what is wrong."""
+    n = config.get("turntable_frames_per_camera", TURNTABLE_FRAMES)
+    if isinstance(n, bool) or not isinstance(n, int) or not MIN_FRAMES_PER_CAMERA <= n <= MAX_FRAMES_PER_CAMERA:
+        raise StepFailed(f"run config: turntable_frames_per_camera must be a whole number from {MIN_FRAMES_PER_CAMERA} "
+                         f"to {MAX_FRAMES_PER_CAMERA}, not {n!r}")
+    return n
+
+
+MIN_FRAMES_PER_CAMERA, MAX_FRAMES_PER_CAMERA = 3, 100
+
+
+def checked_plan(ctx: StepContext) -> list[tuple[str, str, float, float]]:
+    """The planned turntable frames of this run, every target checked against the station's limits
+    before anything moves: a run never starts a capture it would have to break off at a limit."""
+    station = station_of(ctx)
+    n = frames_per_camera(ctx.config)
+    try:
+        planned = planned_turntable_frames(station, n)
+    except ValueError as exc:  # the planner: no pose within the limits shows a camera the whole board
+        raise StepFailed(f"capture plan: {exc}") from exc
+    limits = ctx.devices.limits
+    for fid, _cid, main, aux in planned:
+        try:
+            limits.check(ctx.devices.turntable.name, main, aux, limits.max_speed_deg_s)
+        except LimitError as exc:
+            raise StepFailed(f"capture plan: frame {fid}: {exc.text}; check the station file's turntable limits") from exc
+    return planned
+
+
 class TurntableCapture(Step):
     name, title = "turntable_capture", "Turntable capture"
 
     async def run(self, ctx: StepContext) -> dict:
         station, dev = station_of(ctx), ctx.devices
-        planned = planned_turntable_frames(station, ctx.config.get("turntable_frames_per_camera", TURNTABLE_FRAMES))
+        planned = checked_plan(ctx)
         done = {f.frame_id for f in ctx.store.frames(ctx.run_id)}
         retaken = []
         # A resumed run may find the table still moving (a crash mid-move): wait until it is at rest,
@@ -309,7 +393,7 @@ class TurntableCapture(Step):
             await guarded("turntable", dev.turntable.move_to(main, aux))
             reading = await guarded("turntable", dev.turntable.read_position())
             for attempt in (1, 2):
-                frame = await guarded(f"camera {cid}", dev.capture(cid))
+                frame = await capture_frame(ctx, cid)
                 det = detect_board(frame.image, station.board)
                 if det.ok:
                     break
@@ -369,18 +453,20 @@ class Solve(Step):
 
     async def run(self, ctx: StepContext) -> dict:
         truth = await simulated_truth(ctx)
-        write_manifest(ctx, truth)
+        with disk_full_pauses(ctx.folder):
+            write_manifest(ctx, truth)
         dataset = load_dataset(ctx.folder / "dataset")
         try:  # in a worker thread, so pause, abort and the event stream stay live during the solve
             result = await asyncio.to_thread(solve_dataset, dataset, "joint",
                                              progress=lambda m: ctx.emit("log", message=m))
         except SOLVER_REFUSALS as exc:
             raise StepFailed(f"the solver refused: {exc}") from exc
-        write_atomic(ctx.folder / "result.json", to_json(result))
         sizes = {c.id: (c.width, c.height) for c in dataset.manifest.cameras}
-        for cid, (w, h) in sizes.items():
-            write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
-        write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
+        with disk_full_pauses(ctx.folder):
+            write_atomic(ctx.folder / "result.json", to_json(result))
+            for cid, (w, h) in sizes.items():
+                write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
+            write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
         paper_note = None
         try:  # the baseline is for the record: whatever it does, it cannot fail the run
             paper = await asyncio.to_thread(solve_dataset, dataset, "paper")
@@ -399,7 +485,7 @@ class Verify(Step):
         from solver.dataset import load_result
         station, dev = station_of(ctx), ctx.devices
         result = load_result(ctx.folder / "result.json")
-        planned = planned_turntable_frames(station, ctx.config.get("turntable_frames_per_camera", TURNTABLE_FRAMES))
+        planned = checked_plan(ctx)
         done = {f.frame_id: f for f in ctx.store.frames(ctx.run_id)}
         observations, readings = [], {}
         for cid in station.cameras:
@@ -411,7 +497,7 @@ class Verify(Step):
                     await ctx.checkpoint()
                     await guarded("turntable", dev.turntable.move_to((a[2] + b[2]) / 2, (a[3] + b[3]) / 2))
                     reading = await guarded("turntable", dev.turntable.read_position())
-                    frame = await guarded(f"camera {cid}", dev.capture(cid))
+                    frame = await capture_frame(ctx, cid)
                     done[fid] = save_frame(ctx, fid, cid, "verify", frame.image, reading)
                 record = done[fid]
                 det = detect_board(load_png(ctx.folder / "dataset" / record.file), station.board)

@@ -58,7 +58,10 @@ class StationDevices:
     def limits(self) -> TurntableLimits:
         return self.turntable.limits
 
-    async def capture(self, camera_id: str, timeout_s: float = 5.0) -> Frame:
+    async def capture(self, camera_id: str, timeout_s: float | None = None) -> Frame:
+        """One frame; ``timeout_s`` defaults to the station file's ``frame_timeout_s`` for the camera."""
+        if timeout_s is None:
+            timeout_s = self.station.cameras[camera_id].frame_timeout_s
         return await self._blocking(f"camera {camera_id}", self.cameras[camera_id].capture, timeout_s)
 
     async def measure(self) -> SpecificForce:

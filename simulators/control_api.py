@@ -7,12 +7,16 @@ Cameras (the contract drivers/cameras/sim_backend.py speaks):
     GET  /cameras/{id}/temperature   -> {"celsius": ...}
 Simulator-only (what a technician's hands or a fault would do; never used by drivers):
     GET  /state                      -> board placement, true turntable angles, laser, accelerometer
+    GET  /turntable/log              -> what the controller saw: every target written (refused or not),
+                                        every move asked, every position served, commands, connections
     GET  /truth                      -> the truth as a result document, and each capture's true angles and pose
     POST /board/turn                 -> turn the fixed board by a small rotation
     POST /laser/turn                 -> turn the laser's mount
     POST /accelerometer/place        -> put the accelerometer on the turntable, the board, or away
     POST /held-board/{id}            -> hold a board in front of camera {id} (rvec, tvec_mm); DELETE releases
-    POST /faults                     -> inject a fault (see FaultRequest)
+    POST /held-board/{id}/next       -> hold it at the next of a set of varied poses (free frames)
+    POST /faults                     -> inject a fault (see FaultRequest); when="mid_move" arms a turntable
+                                        fault for halfway through the next accepted move
 Served on 127.0.0.1 only.
 """
 
@@ -21,10 +25,12 @@ from __future__ import annotations
 import asyncio
 from typing import TYPE_CHECKING, Literal
 
+import numpy as np
 from fastapi import FastAPI, HTTPException, Response
 from pydantic import BaseModel, Field
 
-from solver.frames import matrix_to_euler213
+from simulators.capture import free_board_poses
+from solver.frames import matrix_to_euler213, pose_to_rvec_tvec
 
 if TYPE_CHECKING:  # pragma: no cover
     from simulators.station import SimulatedStation
@@ -61,7 +67,8 @@ class FaultRequest(BaseModel):
     ]
     camera: str | None = None
     count: int = Field(default=1, ge=1, le=100)
-    code: int | None = None
+    code: int | None = Field(default=None, ge=1, le=255)
+    when: Literal["now", "mid_move"] = "now"
 
 
 def create_app(station: "SimulatedStation") -> FastAPI:
@@ -112,6 +119,10 @@ def create_app(station: "SimulatedStation") -> FastAPI:
                 "accelerometer_on": station.lab.accelerometer_on,
                 "held_boards": sorted(station.lab.held)}
 
+    @app.get("/turntable/log")
+    def turntable_log() -> dict:
+        return station.turntable_server.log()
+
     @app.get("/truth")
     def truth() -> dict:
         """The station's truth now (result document) and, per camera and frame counter, each capture's truth."""
@@ -139,6 +150,20 @@ def create_app(station: "SimulatedStation") -> FastAPI:
         station.lab.hold_board(camera_id, pose.rvec, pose.tvec_mm)
         return state()
 
+    next_poses: dict[str, list] = {}
+    rng = np.random.default_rng(7919)  # the same sequence of poses at every start
+
+    @app.post("/held-board/{camera_id}/next")
+    def hold_next(camera_id: str) -> dict:
+        """Hold the board at the next of a set of varied poses in front of camera {id} (what a
+        technician's hands do for free frames; the set is drawn again when used up)."""
+        camera_or_404(camera_id)
+        if not next_poses.get(camera_id):
+            next_poses[camera_id] = free_board_poses(station.scenario, camera_id, 40, rng)
+        rvec, tvec = pose_to_rvec_tvec(*next_poses[camera_id].pop(0))
+        station.lab.hold_board(camera_id, rvec.tolist(), tvec.tolist())
+        return state()
+
     @app.delete("/held-board/{camera_id}")
     def release(camera_id: str) -> dict:
         camera_or_404(camera_id)
@@ -151,7 +176,10 @@ def create_app(station: "SimulatedStation") -> FastAPI:
             if f.camera is None:
                 raise HTTPException(422, "a camera fault names the camera")
             camera_or_404(f.camera)
-        await station.inject_fault(f.fault, camera=f.camera, count=f.count, code=f.code)
-        return {"injected": f.fault}
+        try:
+            await station.inject_fault(f.fault, camera=f.camera, count=f.count, code=f.code, when=f.when)
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
+        return {"injected": f.fault, "when": f.when}
 
     return app

@@ -165,14 +165,30 @@ class SimulatedStation:
         queue = self._camera_faults[camera_id]
         return queue.popleft() if queue else None
 
-    async def inject_fault(self, fault: str, *, camera: str | None = None, count: int = 1, code: int | None = None) -> None:
-        """Inject a fault (simulator-only): Modbus, turntable, serial line or camera."""
+    TURNTABLE_FAULTS = ("modbus_drop", "modbus_exception", "modbus_silent", "estop", "following_error", "drive_fault")
+
+    async def inject_fault(self, fault: str, *, camera: str | None = None, count: int = 1, code: int | None = None,
+                           when: str = "now") -> None:
+        """Inject a fault (simulator-only): Modbus, turntable, serial line or camera.
+
+        ``modbus_drop`` closes every Modbus connection now and, with ``count`` > 1, drops the next
+        ``count - 1`` requests unanswered too (each closing its connection), so a client's retries fail
+        as well. ``modbus_ok`` clears every Modbus fault (exception replies, silence, pending drops,
+        armed injections). ``when="mid_move"`` (turntable faults only) arms the fault for halfway
+        through the next move the controller accepts.
+        """
         server, acc = self.turntable_server, self.accelerometer
+
+        def drop() -> None:
+            server.drop_connections()
+            if count > 1:
+                server.drop_connections(during_next_request=True, count=count - 1)
+
         actions = {
-            "modbus_drop": lambda: server.drop_connections(),
+            "modbus_drop": drop,
             "modbus_exception": lambda: server.set_exception_reply(code or 4),
             "modbus_silent": lambda: server.set_silent(True),
-            "modbus_ok": lambda: (server.set_exception_reply(None), server.set_silent(False)),
+            "modbus_ok": lambda: server.clear_faults(),
             "estop": lambda: server.latch_estop(),
             "following_error": lambda: server.inject_following_error(),
             "drive_fault": lambda: server.inject_drive_fault(),
@@ -182,6 +198,14 @@ class SimulatedStation:
             "camera_drop": lambda: self._camera_faults[camera].extend(["drop"] * count),
             "camera_stall": lambda: self._camera_faults[camera].extend(["stall"] * count),
         }
+        if when not in ("now", "mid_move"):
+            raise ValueError(f"when must be 'now' or 'mid_move', not {when!r}")
+        if when == "mid_move":
+            if fault not in self.TURNTABLE_FAULTS:
+                raise ValueError(f"{fault} cannot be armed mid-move; only {', '.join(self.TURNTABLE_FAULTS)}")
+            server.at_mid_move(actions[fault])
+            log.info("armed %s for the next move", fault)
+            return
         result = actions[fault]()
         if asyncio.iscoroutine(result):
             await result

@@ -210,6 +210,15 @@ class TurntableModel:
         t = self._now()
         return tuple(self._axes[n].state(t)[1] for n in AXES)  # type: ignore[return-value]
 
+    def moving(self) -> bool:
+        t = self._now()
+        return any(a.moving(t) for a in self._axes.values())
+
+    def motion_remaining_s(self) -> float:
+        """Seconds until both axes' current plans end (0 at rest)."""
+        t = self._now()
+        return max(0.0, *(a.t_end - t for a in self._axes.values() if a.moving(t)))
+
     def targets(self) -> tuple[float, float]:
         return self._axes["main"].target, self._axes["aux"].target
 

@@ -8,7 +8,10 @@ from the model (input registers, coils) or from this object's holding image, and
 the model; a refused write answers a Modbus exception. TCP and RTU therefore show one controller.
 
 Fault injection: ``drop_connections()``, ``set_exception_reply(code)``, ``set_silent(True)``,
-``latch_estop()``, ``inject_following_error()``, ``inject_drive_fault()``.
+``latch_estop()``, ``inject_following_error()``, ``inject_drive_fault()``; ``at_mid_move(action)`` runs
+an injection halfway through the next accepted move (so a test can hit a motion deterministically).
+What the controller was asked and answered is kept for tests: ``written_targets`` (every target
+register write, refused or not), ``served_positions`` (every position answered), ``log()``.
 
 The RTU line: ``socat pty,raw,echo=0,link=DIR/controller pty,raw,echo=0,link=DIR/client``; the
 server opens DIR/controller, a client opens ``rtu_device`` (DIR/client). A pty ignores baud and parity.
@@ -36,6 +39,7 @@ from drivers.turntable_protocol import (
     HOLDING_COUNT,
     INPUT_COUNT,
     Coil,
+    Command,
     Holding,
     decode_angle,
     decode_speed,
@@ -84,7 +88,9 @@ class TurntableServer:
         self._pty_dir: Path | None = None
         self._exception: ExcCodes | None = None
         self._silent = False
-        self._drop_pending = False
+        self._drop_pending = 0  # requests still to be dropped unanswered (their connection closed)
+        self._mid_move: list = []  # injections armed for the next accepted move
+        self._mid_move_handles: list[asyncio.TimerHandle] = []
         main, aux = model.targets()
         speed = encode_speed(model.config.max_speed_deg_s)
         self._holding = [*encode_angle(main), *encode_angle(aux), *speed, *speed]  # registers 0-7
@@ -137,6 +143,8 @@ class TurntableServer:
         self.rtu_device = str(client)
 
     async def stop(self) -> None:
+        for handle in self._mid_move_handles:
+            handle.cancel()
         for server in (self._rtu, self._tcp):
             if server is not None:
                 await server.shutdown()
@@ -165,17 +173,52 @@ class TurntableServer:
 
     # --- fault injection --------------------------------------------------------------------
 
-    def drop_connections(self, *, during_next_request: bool = False) -> None:
+    def drop_connections(self, *, during_next_request: bool = False, count: int = 1) -> None:
         """Close every open TCP client connection once (the listener stays; clients may reconnect).
 
-        ``during_next_request``: instead, close them while handling the next request, which then goes
-        unanswered (the client sees its connection drop with a request in flight).
+        ``during_next_request``: instead, close them while handling each of the next ``count``
+        requests, which then go unanswered (the client sees its connection drop with a request in
+        flight, and again on each of its next ``count - 1`` attempts).
         """
         if during_next_request:
-            self._drop_pending = True
+            self._drop_pending += max(1, int(count))
         elif self._tcp is not None:
             for handler in list(self._tcp.active_connections.values()):
                 handler.close()
+
+    def clear_faults(self) -> None:
+        """Answer normally again: no exception replies, not silent, no drops pending or armed."""
+        self._exception, self._silent, self._drop_pending = None, False, 0
+        self._mid_move.clear()
+
+    def at_mid_move(self, action) -> None:  # noqa: ANN001 - a callable of no arguments
+        """Run ``action()`` halfway through the next move the controller accepts (on the server's loop)."""
+        self._mid_move.append(action)
+
+    def _arm_mid_move(self) -> None:
+        if not self._mid_move:
+            return
+        actions, self._mid_move = list(self._mid_move), []
+        remaining = self.model.motion_remaining_s()
+        loop = asyncio.get_running_loop()
+
+        def fire() -> None:
+            for action in actions:
+                logger.info("injecting %r mid-move", action)
+                action()
+
+        self._mid_move_handles.append(loop.call_later(max(0.0, remaining / 2), fire))
+
+    def log(self) -> dict:
+        """What the controller saw and answered, for tests: targets written, moves asked, positions
+        served, commands, connections."""
+        return {"written_targets": [list(t) for t in self.written_targets],
+                "move_requests": [list(t) for t in self.model.move_requests],
+                "served_positions": [list(p) for p in self.served_positions],
+                "commands": [list(c) for c in self.model.commands],
+                "connections_made": self.connections_made, "request_count": self.request_count,
+                "moving": any(self.model.velocities()) or self.model.moving(),
+                "fault_code": int(self.model.fault_code), "estop_latched": bool(self.model.estop_latched)}
 
     def set_exception_reply(self, code: int | None) -> None:
         """Answer every request with this Modbus exception code (None: answer normally)."""
@@ -212,7 +255,7 @@ class TurntableServer:
     async def _action(self, function_code: int, _start: int, address: int, _count: int,
                       registers: list[int], values: list[int] | list[bool] | None) -> ExcCodes | None:
         if self._drop_pending:
-            self._drop_pending = False
+            self._drop_pending -= 1
             self.drop_connections()
         if self._exception is not None:
             return self._exception
@@ -262,10 +305,12 @@ class TurntableServer:
         self._holding[0:8] = new[0:8]
         if Holding.COMMAND in span:  # the sequence register (9) is the controller's: writes are ignored
             try:
-                self.model.command(new[Holding.COMMAND],
-                                   target=(decode_angle(new[0:2]), decode_angle(new[2:4])),
-                                   speed=(decode_speed(new[4:6]), decode_speed(new[6:8])))
+                accepted = self.model.command(new[Holding.COMMAND],
+                                              target=(decode_angle(new[0:2]), decode_angle(new[2:4])),
+                                              speed=(decode_speed(new[4:6]), decode_speed(new[6:8])))
             except CommandRefused as exc:
                 logger.info("refused: %s", exc)
                 return ExcCodes.ILLEGAL_VALUE
+            if accepted and new[Holding.COMMAND] == Command.MOVE:
+                self._arm_mid_move()
         return None

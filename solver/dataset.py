@@ -46,8 +46,8 @@ class CheckerboardSpec(_Model):
     """Checkerboard: inner corner (i, j) at (i·s, j·s, 0); the square diagonal to (0, 0) has ``origin_square``."""
 
     type: Literal["checkerboard"] = "checkerboard"
-    inner_corners: tuple[Annotated[int, Field(ge=2)], Annotated[int, Field(ge=2)]]
-    square_mm: Annotated[float, Field(gt=0)]
+    inner_corners: tuple[Annotated[int, Field(ge=2, le=1000)], Annotated[int, Field(ge=2, le=1000)]]
+    square_mm: Annotated[float, Field(gt=0, le=10_000)]
     origin_square: Literal["black", "white"] = "black"
 
     @property
@@ -75,9 +75,9 @@ class CharucoSpec(_Model):
     """ChArUco board; the board frame is OpenCV's for that board."""
 
     type: Literal["charuco"]
-    squares: tuple[Annotated[int, Field(ge=3)], Annotated[int, Field(ge=3)]]
-    square_mm: Annotated[float, Field(gt=0)]
-    marker_mm: Annotated[float, Field(gt=0)]
+    squares: tuple[Annotated[int, Field(ge=3, le=1000)], Annotated[int, Field(ge=3, le=1000)]]
+    square_mm: Annotated[float, Field(gt=0, le=10_000)]
+    marker_mm: Annotated[float, Field(gt=0, le=10_000)]
     dictionary: str = "DICT_5X5_100"
 
     @model_validator(mode="after")
@@ -127,8 +127,8 @@ class TurntableSpec(_Model):
 class Gauge(_Model):
     """The one outside number that splits r_tb^b + r_bk^b (CONVENTIONS.md, Gauge)."""
 
-    mount_height_mm: float | None = None
-    body_origin_world_z_mm: float | None = None
+    mount_height_mm: Annotated[float, Field(ge=-1e5, le=1e5)] | None = None
+    body_origin_world_z_mm: Annotated[float, Field(ge=-1e5, le=1e5)] | None = None
 
     @model_validator(mode="after")
     def _exactly_one(self) -> "Gauge":
@@ -152,8 +152,8 @@ class Frame(_Model):
     file: str
     kind: Literal["free", "turntable"]
     turntable_deg: TurntableReading | None = None
-    exposure_us: float | None = None
-    gain_db: float | None = None
+    exposure_us: Annotated[float, Field(gt=0, le=1e9)] | None = None
+    gain_db: Annotated[float, Field(ge=-100, le=100)] | None = None
     timestamp: str | None = None
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = None
     note: str | None = None
@@ -162,8 +162,10 @@ class Frame(_Model):
     @classmethod
     def _relative_inside(cls, value: str) -> str:
         path = PurePosixPath(value)
-        if path.is_absolute() or ".." in path.parts or "\\" in value or not value:
+        if path.is_absolute() or ".." in path.parts or "\\" in value or not value or not path.parts:
             raise ValueError(f"{value!r} must be a relative path inside the capture folder")
+        if len(value) > 1024 or not value.isprintable() or any(0xD800 <= ord(c) <= 0xDFFF for c in value):
+            raise ValueError(f"{value[:80]!r}: a file name of printable characters, at most 1024 of them")
         return value
 
     @model_validator(mode="after")
@@ -301,6 +303,17 @@ def _describe(error: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+def inside(root: Path, path: Path, what: str) -> Path:
+    """``path`` resolved (symlinks followed); DatasetError naming ``what`` unless it stays inside ``root``."""
+    try:
+        resolved, resolved_root = path.resolve(), root.resolve()
+    except (OSError, RuntimeError, ValueError) as exc:  # a symlink loop, an over-long name, a NUL byte
+        raise DatasetError(f"{root / 'manifest.json'}: {what}: cannot be resolved: {exc}") from None
+    if not resolved.is_relative_to(resolved_root):
+        raise DatasetError(f"{root / 'manifest.json'}: {what} points outside the folder")
+    return resolved
+
+
 @dataclass(frozen=True)
 class Dataset:
     """A validated capture folder: its root and its manifest."""
@@ -314,17 +327,22 @@ class Dataset:
     def load_image(self, frame: Frame, verify_hash: bool = True) -> np.ndarray:
         """The frame's image as a 2-D grey array (uint8 or uint16). Raises DatasetError if unreadable."""
         path = self.image_path(frame)
+        inside(self.root, path, f"frames[{frame.id}].file {frame.file!r}")  # again: the folder may have changed
         try:
             data = path.read_bytes()
         except OSError as exc:
             raise DatasetError(f"{path}: cannot read image of frame {frame.id!r}: {exc.strerror}") from exc
         if verify_hash and frame.sha256 and hashlib.sha256(data).hexdigest() != frame.sha256:
             raise DatasetError(f"{path}: sha256 does not match frames[{frame.id}].sha256 in manifest.json")
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
         if image is None:
-            raise DatasetError(f"{path}: not a decodable image (frame {frame.id!r})")
+            raise DatasetError(f"{path}: not a decodable image (frame {frame.id!r}, {len(data)} bytes)")
         if image.ndim == 3:
             raise DatasetError(f"{path}: image has {image.shape[2]} channels; DATASET.md wants grey")
+        camera = next((c for c in self.manifest.cameras if c.id == frame.camera), None)
+        if camera is not None and image.shape != (camera.height, camera.width):
+            raise DatasetError(f"{path}: image is {image.shape[1]} x {image.shape[0]}, camera {camera.id} is "
+                               f"{camera.width} x {camera.height} (frame {frame.id!r})")
         return image
 
     def truth_frames(self) -> dict[str, TruthFrame]:
@@ -353,6 +371,8 @@ def load_dataset(folder: str | os.PathLike[str], check_images: bool = True) -> D
     """Read and validate a capture folder. With ``check_images`` every listed image must exist inside it."""
     root = Path(folder)
     manifest_path = root / "manifest.json"
+    if manifest_path.is_symlink():
+        inside(root, manifest_path, "manifest.json")  # a link to a file elsewhere is not this folder's
     try:
         text = manifest_path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -366,12 +386,13 @@ def load_dataset(folder: str | os.PathLike[str], check_images: bool = True) -> D
     manifest = parse_manifest(data, str(manifest_path))
     dataset = Dataset(root=root, manifest=manifest)
     if check_images:
-        resolved_root = root.resolve()
         for n, frame in enumerate(manifest.frames):
-            path = dataset.image_path(frame).resolve()
-            if not path.is_relative_to(resolved_root):
-                raise DatasetError(f"{manifest_path}: frames[{n}].file {frame.file!r} points outside the folder")
-            if not path.is_file():
+            path = inside(root, dataset.image_path(frame), f"frames[{n}].file {frame.file!r}")
+            try:
+                is_file = path.is_file()
+            except OSError as exc:  # e.g. a name too long for the file system
+                raise DatasetError(f"{manifest_path}: frames[{n}].file {frame.file!r}: {exc.strerror}") from None
+            if not is_file:
                 raise DatasetError(f"{manifest_path}: frames[{n}].file: missing image {frame.file!r} (frame {frame.id!r})")
     return dataset
 
