@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, contextmanager
 from pathlib import Path
 
 import typer
@@ -110,6 +110,28 @@ async def simulated_run_context(station: str, scenario: str, seed: int, auto: bo
         truth = load_scenario("random", int(name.split("-")[1])) if name.startswith("random-") else load_scenario(name)
         factory = lambda confirm: SimulatedTechnician(station_file.simulator, truth, confirm, seed)  # noqa: E731
     yield station_file, factory
+
+
+@contextmanager
+def simulated_station(scenario: str, seed: int, station_file: Path, *, modbus_port: int = 5020,
+                      control_port: int = 8765, brisk: bool = False):  # noqa: ANN201
+    """For ``mfns serve``: a simulated station on 127.0.0.1 in a background thread; yields its
+    station file (also written to ``station_file``). Fixed default ports keep its name, and so
+    its runs' history, the same from one start to the next. ``brisk``: a turntable at 90 deg/s
+    that settles in 0.05 s instead of the scenario's (for tests and demonstrations)."""
+    from drivers.station_file import dump_station
+    from simulators.station import StationThread
+
+    truth = scenario_or_exit(scenario, seed)
+    if brisk:
+        truth = truth.model_copy(update={"turntable": truth.turntable.model_copy(
+            update={"max_speed_deg_s": 90.0, "accel_deg_s2": 400.0, "settle_s": 0.05})})
+    with StationThread(truth, seed, modbus_port=modbus_port,
+                       control_port=control_port) as st:
+        sf = st.station_file()
+        station_file.parent.mkdir(parents=True, exist_ok=True)
+        station_file.write_text(dump_station(sf), encoding="utf-8")
+        yield sf
 
 
 def register(app: typer.Typer) -> None:

@@ -1012,15 +1012,25 @@ def reprojection_errors(result: ResultDocument, observations: Sequence[FrameObse
                         kinematics: Kinematics | str | None = None) -> dict[str, float]:
     """RMS reprojection error (px, per coordinate: sqrt(Σ|Δ|² / 2N), the solver's per-frame
     convention) of each turntable frame in ``readings_deg`` {frame_id: (main, aux) degrees},
-    re-predicted from a calibration ``result`` alone.
+    re-predicted from a calibration ``result`` alone (:func:`residual_vectors`). Frames held
+    back from the solve test the result honestly."""
+    vectors = residual_vectors(result, observations, readings_deg, kinematics=kinematics)
+    return {fid: float(np.sqrt(np.sum(d ** 2) / (2 * len(d)))) for fid, d in vectors.items()}
+
+
+def residual_vectors(result: ResultDocument, observations: Sequence[FrameObservation],
+                     readings_deg: Mapping[str, tuple[float, float]], *,
+                     kinematics: Kinematics | str | None = None) -> dict[str, NDArray[np.float64]]:
+    """Predicted minus observed corner positions (N, 2) px of each turntable frame in
+    ``readings_deg`` {frame_id: (main, aux) degrees}, predicted from a calibration ``result``
+    alone, in the order of the frame's observed corners.
 
     For frame i of camera k: C_b^t from the readings and the turntable kinematics
     (``kinematics``, else the result's ``turntable.kinematics`` if it carries one, else the
     default outer-aux-x; with the result's ``turntable.axis_nonorthogonality_deg`` if any),
     then C_k^w = C_t^w C_b^t C_k^b and r_wk^w = r_wt^w + C_t^w C_b^t ((0, 0, h) + r_bk^b)
     (CONVENTIONS.md), h from the gauge (:func:`_mount_height`); the board corners are
-    projected with the camera's intrinsics and distortion (cv2.projectPoints) and compared
-    with the observed ones. Frames held back from the solve test the result honestly.
+    projected with the camera's intrinsics and distortion (cv2.projectPoints).
     ValueError for a frame id without observations or a camera the result does not hold.
     """
     tt = result.turntable
@@ -1031,7 +1041,7 @@ def reprojection_errors(result: ResultDocument, observations: Sequence[FrameObse
     kin = Kinematics(kinematics if kinematics is not None else extra.get("kinematics", Kinematics.OUTER_AUX_X))
     eps = float(extra.get("axis_nonorthogonality_deg", 0.0) or 0.0)
     by_id = {o.frame_id: o for o in observations}
-    errors: dict[str, float] = {}
+    vectors: dict[str, NDArray[np.float64]] = {}
     for frame_id, reading in readings_deg.items():
         obs = by_id.get(frame_id)
         if obs is None:
@@ -1046,6 +1056,5 @@ def reprojection_errors(result: ResultDocument, observations: Sequence[FrameObse
         rvec, tvec = pose_to_rvec_tvec(C_k_w, r_wk_w)
         uv, _ = cv2.projectPoints(np.asarray(obs.object_points, dtype=np.float64).reshape(-1, 3), rvec, tvec,
                                   cam.intrinsics.camera_matrix(), cam.intrinsics.dist_coeffs())
-        d = uv.reshape(-1, 2) - np.asarray(obs.image_points, dtype=np.float64).reshape(-1, 2)
-        errors[frame_id] = float(np.sqrt(np.sum(d ** 2) / (2 * len(d))))
-    return errors
+        vectors[frame_id] = uv.reshape(-1, 2) - np.asarray(obs.image_points, dtype=np.float64).reshape(-1, 2)
+    return vectors

@@ -157,7 +157,7 @@ class RunRecord(_Record):
     updated: datetime
     scheduled_for: datetime | None = None
     message: str | None = None
-    #: 1-based place among the station's queued runs in creation order (FIFO); None unless queued.
+    #: 1-based place among the station's queued runs (creation order unless reordered); None unless queued.
     queue_position: int | None = None
 
 
@@ -238,6 +238,8 @@ class RunStore(ABC):
     def mark_interrupted(self, *, station: str | None = None) -> list[str]: ...
     @abstractmethod
     def next_queued(self, station: str, now: datetime | None = None) -> RunRecord | None: ...
+    @abstractmethod
+    def reorder_queue(self, station: str, order: list[str]) -> list[RunRecord]: ...
 
     # steps
     @abstractmethod
@@ -325,6 +327,10 @@ MIGRATIONS: dict[int, str] = {
         UPDATE steps SET attempts = 1 WHERE started IS NOT NULL;
         CREATE INDEX runs_station_state ON runs (station, state, created);
     """,
+    3: """
+        ALTER TABLE runs ADD COLUMN queue_rank REAL;
+        UPDATE runs SET queue_rank = n;
+    """,
 }
 SCHEMA_VERSION = max(MIGRATIONS)
 
@@ -332,7 +338,7 @@ _RUN_COLUMNS = """
     r.id, r.state, r.config, r.station, r.requested_by, r.created, r.updated, r.scheduled_for, r.message,
     CASE WHEN r.state = 'queued' THEN (
         SELECT COUNT(*) FROM runs q WHERE q.state = 'queued' AND q.station = r.station
-          AND (q.created < r.created OR (q.created = r.created AND q.n <= r.n))
+          AND (q.queue_rank < r.queue_rank OR (q.queue_rank = r.queue_rank AND q.n <= r.n))
     ) END AS queue_position
 """
 
@@ -449,6 +455,7 @@ class SqliteRunStore(RunStore):
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                 (run_id, RunState.queued.value, dumps(config), station, requested_by, _iso(now), _iso(now),
                  None if scheduled_for is None else _iso(scheduled_for)))
+            c.execute("UPDATE runs SET queue_rank = n WHERE id = ?", (run_id,))
         return run_id
 
     def get_run(self, run_id: str) -> RunRecord:
@@ -479,14 +486,31 @@ class SqliteRunStore(RunStore):
             return [_run(row) for row in c.execute(sql, (*args, int(limit)))]
 
     def next_queued(self, station: str, now: datetime | None = None) -> RunRecord | None:
-        """The first queued run of the station (FIFO) whose ``scheduled_for`` is not in the future."""
+        """The station's first queued run in queue order whose ``scheduled_for`` is not in the future."""
         now_text = _iso(now or utcnow())
         with self._read() as c:
             row = c.execute(
                 f"SELECT {_RUN_COLUMNS} FROM runs r WHERE r.state = 'queued' AND r.station = ?"
-                " AND (r.scheduled_for IS NULL OR r.scheduled_for <= ?) ORDER BY r.created, r.n LIMIT 1",
+                " AND (r.scheduled_for IS NULL OR r.scheduled_for <= ?) ORDER BY r.queue_rank, r.n LIMIT 1",
                 (station, now_text)).fetchone()
         return None if row is None else _run(row)
+
+    def reorder_queue(self, station: str, order: list[str]) -> list[RunRecord]:
+        """Put the station's queued runs in ``order`` (run ids); returns the queue in its new order.
+
+        ``order`` must name every queued run of the station exactly once (ValueError otherwise),
+        so that a reorder based on a stale list is refused rather than half applied.
+        """
+        with self._write() as c:
+            queued = [row["id"] for row in c.execute(
+                "SELECT id FROM runs WHERE state = 'queued' AND station = ? ORDER BY queue_rank, n", (station,))]
+            if sorted(order) != sorted(queued) or len(set(order)) != len(order):
+                raise ValueError(f"the new order must name each queued run of station {station!r} once; "
+                                 f"queued now: {queued}")
+            for rank, run_id in enumerate(order, start=1):
+                c.execute("UPDATE runs SET queue_rank = ? WHERE id = ?", (-len(order) + rank, run_id))
+            # ranks stay below every later run's (their rank is their row number, >= 1)
+            return [self._get_run(c, run_id) for run_id in order]
 
     def set_state(self, run_id: str, state: RunState | str, message: str | None = None) -> RunRecord:
         """Move a run to ``state`` (its message becomes ``message``); TransitionError if ALLOWED says no."""

@@ -4,6 +4,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup-venv.sh
 mkdir -p var
-# Without arguments: the simulated paper station on 127.0.0.1, its station file under ./var/.
-if [ $# -eq 0 ]; then set -- sim --scenario paper --station-file var/sim-station.toml; fi
+# Without arguments: the service and its UI on http://127.0.0.1:8000/ with the simulated paper
+# station in-process; runs in ./var/runs.sqlite and ./var/runs/. It prints the tokens to log in with.
+if [ $# -eq 0 ]; then set -- serve; fi
 exec .venv/bin/mfns "$@"

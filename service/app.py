@@ -1,0 +1,162 @@
+"""The FastAPI application: the REST API under /api, live events as Server-Sent Events, the UI at /.
+
+``create_app(settings, stations)`` builds it around one SQLite run store and one
+:class:`~service.worker.StationWorker` per station; the workers start with the app and stop
+with it. Everything but /api/health, the OpenAPI document and the static UI needs a bearer
+token (service.auth); every error is JSON ``{"error", "message"}`` (service.errors).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sqlite3
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import AsyncIterator
+
+from fastapi import FastAPI, Request
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from drivers.station_file import StationFile
+from procedures.store import SqliteRunStore, StoreError
+from service import errors
+from service.auth import TokenTable
+from service.routes_runs import router as runs_router
+from service.routes_stations import router as stations_router
+from service.settings import ServiceSettings, Token
+from service.worker import StationWorker
+
+log = logging.getLogger(__name__)
+WEB_ROOT = Path(__file__).resolve().parents[1] / "web"
+
+
+class Hub:
+    """What the routes share: the settings, the run store and the station workers."""
+
+    def __init__(self, settings: ServiceSettings, stations: list[StationFile], tokens: list[Token], *,
+                 worker_options: dict | None = None) -> None:
+        if not stations:
+            raise ValueError("the service needs at least one station")
+        names = [s.name for s in stations]
+        if len(set(names)) != len(names):
+            raise ValueError(f"station names must be unique, got {names}")
+        self.settings = settings
+        settings.db.parent.mkdir(parents=True, exist_ok=True)
+        self.store = SqliteRunStore(settings.db, busy_timeout_ms=3000)
+        self.workers = {s.name: StationWorker(s, self.store, settings.runs_root, **(worker_options or {}))
+                        for s in stations}
+        self.tokens = TokenTable(tokens)
+
+    def start(self) -> None:
+        for w in self.workers.values():
+            w.start()
+
+    def stop(self) -> None:
+        for w in self.workers.values():
+            w.stop()
+        self.store.close()
+
+
+class BodyLimit:
+    """Refuse request bodies over ``max_bytes`` with 413, whether or not they declare a length."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
+            await self._too_large(send)
+            return
+        seen = 0
+
+        async def counting() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge()
+            return message
+
+        try:
+            await self.app(scope, counting, send)
+        except _TooLarge:
+            await self._too_large(send)
+
+    async def _too_large(self, send: Send) -> None:
+        response = JSONResponse({"error": "too_large", "message": f"the request body is over {self.max_bytes} "
+                                 "bytes, the service's limit"}, status_code=413)
+        await response({"type": "http"}, _no_receive, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _no_receive() -> Message:  # pragma: no cover - a JSONResponse never reads
+    return {"type": "http.disconnect"}
+
+
+def create_app(settings: ServiceSettings, stations: list[StationFile], tokens: list[Token] | None = None, *,
+               worker_options: dict | None = None) -> FastAPI:
+    hub = Hub(settings, stations, tokens if tokens is not None else settings.tokens, worker_options=worker_options)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        hub.start()
+        try:
+            yield
+        finally:
+            hub.stop()
+
+    app = FastAPI(title="MFNS calibration station", version="1",
+                  description="Runs of the CPC calibration (Sensors 2017, 17, 655) on this lab's stations. "
+                              "Send `Authorization: Bearer <token>`; roles: viewer < technician < scheduler < admin.",
+                  lifespan=lifespan)
+    app.state.hub = hub
+    app.state.tokens = hub.tokens
+    errors.install(app)
+
+    @app.exception_handler(sqlite3.OperationalError)
+    async def database_busy(_request: Request, exc: sqlite3.OperationalError) -> JSONResponse:
+        if "locked" in str(exc) or "busy" in str(exc):
+            return JSONResponse({"error": "unavailable", "message": "the run database is locked by another "
+                                 "process; nothing was changed; try again in a few seconds"}, status_code=503,
+                                headers={"Retry-After": "5"})
+        log.exception("database error")
+        return JSONResponse({"error": "internal", "message": f"database error: {exc}"}, status_code=500)
+
+    @app.exception_handler(StoreError)
+    async def store_error(_request: Request, exc: StoreError) -> JSONResponse:
+        return JSONResponse({"error": "conflict", "message": str(exc)}, status_code=409)
+
+    app.include_router(runs_router, prefix="/api")
+    app.include_router(stations_router, prefix="/api")
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    if settings.cors_origins:  # closed unless configured: no CORS headers at all
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_credentials=False,
+                           allow_methods=["GET", "POST", "PUT", "DELETE"],
+                           allow_headers=["Authorization", "Content-Type", "Last-Event-ID"])
+
+    @app.middleware("http")
+    async def security_headers(request: Request, call_next):  # noqa: ANN001, ANN202
+        response = await call_next(request)
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+        if not request.url.path.startswith(("/docs", "/redoc")):
+            response.headers.setdefault("Content-Security-Policy",
+                                        "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; "
+                                        "frame-ancestors 'none'")
+        return response
+
+    if WEB_ROOT.is_dir():
+        with contextlib.suppress(RuntimeError):
+            app.mount("/", StaticFiles(directory=WEB_ROOT, html=True), name="web")
+    return app

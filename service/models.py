@@ -1,0 +1,133 @@
+"""The API's request and response bodies (pydantic). Angles in degrees, lengths in mm, times UTC ISO 8601."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from procedures.cpc import MAX_FRAMES_PER_CAMERA, MIN_FRAMES_PER_CAMERA, TURNTABLE_FRAMES, cpc_sequence
+from procedures.store import EventRecord, FrameRecord, RunRecord, RunState, StepRecord
+
+STEP_NAMES: tuple[str, ...] = tuple(step.name for step in cpc_sequence({}))
+StepName = Literal[STEP_NAMES]  # type: ignore[valid-type] - the CPC sequence's step names
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class RunConfig(_Request):
+    """What a run does. Unknown keys are refused (a misspelt option must not be ignored)."""
+
+    skip: list[StepName] = Field(default_factory=list, max_length=len(STEP_NAMES),
+                                 description="steps to leave out, e.g. levelling and laser_alignment on a re-capture")
+    turntable_frames_per_camera: int | None = Field(
+        default=None, ge=MIN_FRAMES_PER_CAMERA, le=MAX_FRAMES_PER_CAMERA,
+        description=f"turntable frames per camera (default {TURNTABLE_FRAMES})")
+    note: str | None = Field(default=None, max_length=2000, description="free text kept with the run")
+
+
+class RunCreate(_Request):
+    station: str | None = Field(default=None, max_length=200,
+                                description="the station's name; may be left out when the service has one station")
+    config: RunConfig = Field(default_factory=RunConfig)
+    scheduled_for: datetime | None = Field(default=None, description="not before this time (UTC if no zone given); "
+                                           "needs the scheduler role")
+
+
+class ConfirmRequest(_Request):
+    step: StepName
+    inputs: dict[str, Any] = Field(default_factory=dict, description="the prompt's inputs, as its schema says "
+                                   "(e.g. {'accept': true, 'reason': '...'} to accept out of tolerance)")
+
+
+class JogRequest(_Request):
+    main_deg: float = Field(ge=-3600, le=3600, allow_inf_nan=False)
+    aux_deg: float = Field(ge=-3600, le=3600, allow_inf_nan=False)
+    speed_deg_s: float | None = Field(default=None, gt=0, le=1000, allow_inf_nan=False)
+
+
+class QueueOrder(_Request):
+    order: list[str] = Field(max_length=1000, description="every queued run of the station, in the new order")
+
+
+class SimulatorAction(_Request):
+    """What a technician's hands would do on a simulated station (refused on a real one)."""
+
+    action: Literal["place_accelerometer", "turn_board", "turn_laser", "hold_board", "put_board_down"]
+    on: Literal["turntable", "board", "none"] | None = None
+    rotation_deg: tuple[float, float, float] | None = None
+    camera: str | None = Field(default=None, max_length=64)
+
+
+class RunOut(BaseModel):
+    id: str
+    state: RunState
+    station: str
+    requested_by: str
+    created: datetime
+    updated: datetime
+    scheduled_for: datetime | None = None
+    message: str | None = None
+    queue_position: int | None = None
+    config: dict[str, Any]
+
+    @classmethod
+    def of(cls, r: RunRecord) -> "RunOut":
+        return cls(**r.model_dump())
+
+
+class PromptOut(BaseModel):
+    step: str
+    prompt: str
+    schema_: dict[str, Any] | None = Field(default=None, alias="schema", serialization_alias="schema")
+    seq: int
+
+    model_config = ConfigDict(populate_by_name=True)
+
+
+class RunDetail(RunOut):
+    steps: list[StepRecord]
+    prompt: PromptOut | None = Field(default=None, description="the operator prompt waiting for an answer")
+    last_progress: dict[str, Any] | None = None
+    files: list[str] = Field(default_factory=list, description="result files ready to download")
+
+
+class StationOut(BaseModel):
+    name: str
+    simulated: bool
+    cameras: list[str]
+    limits: dict[str, Any]
+    running_run: str | None
+    queued: int
+    interrupted: list[str]
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    schema_version: int
+    stations: list[str]
+
+
+class WhoAmI(BaseModel):
+    name: str
+    role: str
+
+
+class Accepted(BaseModel):
+    run_id: str
+    action: str
+    state: RunState
+
+
+class HistoryEntry(BaseModel):
+    run_id: str
+    finished: datetime
+    cameras: dict[str, Any]
+
+
+__all__ = ["RunConfig", "RunCreate", "ConfirmRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
+           "RunDetail", "PromptOut", "StationOut", "Health", "WhoAmI", "Accepted", "HistoryEntry", "EventRecord",
+           "FrameRecord", "StepRecord", "STEP_NAMES"]

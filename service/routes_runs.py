@@ -1,0 +1,310 @@
+"""Runs: create (queue or schedule), list, detail, steps, frames, events (JSON and SSE), the
+result and its exports, the run folder as a zip, and the actions pause, resume, abort, confirm."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import tempfile
+import zipfile
+from datetime import timezone
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, AsyncIterator
+
+from fastapi import APIRouter, Depends, Header, Query, Request
+from fastapi.responses import FileResponse, Response, StreamingResponse
+from starlette.background import BackgroundTask
+
+from solver.dataset import DatasetError
+from procedures.store import TERMINAL, EventRecord, FrameRecord, RunNotFound, RunRecord, RunState, StepRecord
+from service import auth
+from service.auth import Caller
+from service.errors import ERROR_RESPONSES, ApiError
+from service.residuals import run_residuals
+from service.models import Accepted, ConfirmRequest, RunCreate, RunDetail, RunOut
+from service.settings import Role
+
+if TYPE_CHECKING:  # pragma: no cover
+    from service.app import Hub
+    from service.worker import StationWorker
+
+router = APIRouter(tags=["runs"], responses=ERROR_RESPONSES)
+
+#: files of a run folder that may be downloaded one by one (anything else: the zip)
+RESULT_FILES = ("result.json", "result-paper.json", "camchain.yaml", "run.log")
+SSE_KEEPALIVE_S = 15.0
+MAX_SEQ = 2**53  # event sequence numbers are SQLite integers; larger ones cannot name an event
+
+
+def hub_of(request: Request) -> "Hub":
+    return request.app.state.hub
+
+
+def get_run(hub: "Hub", run_id: str) -> RunRecord:
+    try:
+        return hub.store.get_run(run_id)
+    except RunNotFound:
+        raise ApiError(404, "not_found", f"no run {run_id!r}; GET /api/runs lists the runs") from None
+
+
+def worker_of(hub: "Hub", station: str) -> "StationWorker":
+    w = hub.workers.get(station)
+    if w is None:
+        raise ApiError(404, "not_found", f"no station {station!r} in this service; it has {sorted(hub.workers)}")
+    return w
+
+
+def run_folder(hub: "Hub", record: RunRecord) -> Path:
+    """The run's folder, also for a run of a station this service no longer drives."""
+    worker = hub.workers.get(record.station)
+    if worker is not None:
+        return worker.engine.folder_of(record)
+    named = (record.config or {}).get("folder")
+    return Path(named) if named else hub.settings.runs_root / record.id
+
+
+def result_files(hub: "Hub", record: RunRecord) -> list[str]:
+    folder = run_folder(hub, record)
+    if not folder.is_dir():
+        return []
+    names = [n for n in RESULT_FILES if (folder / n).is_file()]
+    return names + sorted(p.name for p in folder.glob("camera-*.yml") if p.is_file())
+
+
+@router.post("/runs", status_code=201, response_model=RunOut, summary="Queue a run (or schedule it for a time)")
+def create_run(body: RunCreate, request: Request, caller: Caller = Depends(auth.technician)) -> RunOut:
+    hub = hub_of(request)
+    station = body.station or (next(iter(hub.workers)) if len(hub.workers) == 1 else None)
+    if station is None:
+        raise ApiError(422, "invalid", f"name the station: this service has {sorted(hub.workers)}")
+    worker = worker_of(hub, station)
+    when = body.scheduled_for
+    if when is not None:
+        if not caller.may(Role.scheduler):
+            raise ApiError(403, "forbidden", f"{caller.name} ({caller.role.value}) may start runs but not schedule "
+                           "them for a time: that needs the scheduler role")
+        if when.tzinfo is None:
+            when = when.replace(tzinfo=timezone.utc)
+    config = {k: v for k, v in body.config.model_dump().items() if v not in (None, [])}
+    config["station"] = station
+    run_id = hub.store.create_run(config, station=station, requested_by=caller.name, scheduled_for=when)
+    worker.wake()
+    return RunOut.of(hub.store.get_run(run_id))
+
+
+@router.get("/runs", response_model=list[RunOut], summary="Runs, newest first")
+def list_runs(request: Request, state: RunState | None = None, station: str | None = Query(None, max_length=200),
+              limit: int = Query(100, ge=1, le=1000), _: Caller = Depends(auth.viewer)) -> list[RunOut]:
+    return [RunOut.of(r) for r in hub_of(request).store.list_runs(state=state, station=station, limit=limit)]
+
+
+@router.get("/runs/{run_id}", response_model=RunDetail, summary="A run with its steps and the prompt waiting")
+def run_detail(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) -> RunDetail:
+    hub = hub_of(request)
+    record = get_run(hub, run_id)
+    worker = hub.workers.get(record.station)  # None: a run of a station this service does not drive
+    prompt = worker.prompts.get(run_id) if worker and record.state is RunState.waiting_for_operator else None
+    return RunDetail(**RunOut.of(record).model_dump(), steps=hub.store.steps(run_id), prompt=prompt,
+                     last_progress=worker.progress.get(run_id) if worker else None,
+                     files=result_files(hub, record))
+
+
+@router.get("/runs/{run_id}/steps", response_model=list[StepRecord])
+def run_steps(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) -> list[StepRecord]:
+    hub = hub_of(request)
+    get_run(hub, run_id)
+    return hub.store.steps(run_id)
+
+
+@router.get("/runs/{run_id}/frames", response_model=list[FrameRecord])
+def run_frames(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) -> list[FrameRecord]:
+    hub = hub_of(request)
+    get_run(hub, run_id)
+    return hub.store.frames(run_id)
+
+
+@router.get("/runs/{run_id}/events", response_model=list[EventRecord], summary="Stored events after a seq")
+def run_events(run_id: str, request: Request, after: int = Query(0, ge=0, le=MAX_SEQ), limit: int = Query(1000, ge=1, le=10_000),
+               types: str | None = Query(None, max_length=500, description="comma-separated event types to keep"),
+               _: Caller = Depends(auth.viewer)) -> list[EventRecord]:
+    hub = hub_of(request)
+    get_run(hub, run_id)
+    events = hub.store.events(run_id, after=after, limit=limit)
+    if types:
+        wanted = set(types.split(","))
+        events = [e for e in events if e.type in wanted]
+    return events
+
+
+def _sse(event: EventRecord) -> bytes:
+    data = json.dumps({"seq": event.seq, "time": event.time.isoformat(), "type": event.type,
+                       "payload": event.payload}, default=str)
+    return (f"id: {event.seq}\n" if event.seq else "").encode() + f"event: {event.type}\ndata: {data}\n\n".encode()
+
+
+@router.get("/runs/{run_id}/events/stream", summary="Live events (Server-Sent Events); resumes after Last-Event-ID",
+            response_class=StreamingResponse, responses={200: {"content": {"text/event-stream": {}}}})
+async def run_event_stream(run_id: str, request: Request, after: int | None = Query(None, ge=0, le=MAX_SEQ),
+                           last_event_id: str | None = Header(None, max_length=20),
+                           _: Caller = Depends(auth.viewer)) -> StreamingResponse:
+    hub = hub_of(request)
+    record = await asyncio.to_thread(get_run, hub, run_id)
+    engine = worker_of(hub, record.station).engine
+    start = after if after is not None else int(last_event_id) if (last_event_id or "").isdigit() else 0
+    start = min(start, MAX_SEQ)
+    subscription = await asyncio.to_thread(engine.subscribe, run_id, after=start)
+
+    async def stream() -> AsyncIterator[bytes]:
+        last = start
+        try:
+            yield b"retry: 2000\n\n"
+            while True:
+                try:
+                    event = await asyncio.wait_for(subscription.__anext__(), SSE_KEEPALIVE_S)
+                except TimeoutError:
+                    if await request.is_disconnected():
+                        return
+                    yield b": keep-alive\n\n"
+                    continue
+                except StopAsyncIteration:
+                    return
+                if event.type == "lagged":  # the buffer overflowed: fill the gap from the store, in order
+                    while batch := await asyncio.to_thread(hub.store.events, run_id, last):
+                        for e in batch:
+                            last = e.seq
+                            yield _sse(e)
+                            if e.type == "state" and e.payload.get("state") in {s.value for s in TERMINAL}:
+                                return
+                    continue
+                if event.seq <= last:
+                    continue
+                last = event.seq
+                yield _sse(event)
+        finally:
+            subscription.close()
+
+    return StreamingResponse(stream(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+
+def _act(hub: "Hub", run_id: str, action: str) -> Accepted:
+    record = get_run(hub, run_id)
+    worker = worker_of(hub, record.station)
+    executing = run_id in worker.engine.active()
+    try:
+        if action == "pause":
+            if not executing:
+                raise ApiError(409, "conflict", f"run {run_id} is {record.state.value}: only an executing run "
+                               "can be paused")
+            worker.engine.pause(run_id)
+        elif action == "resume":
+            worker.resume(run_id)
+        elif action == "abort":
+            if record.state in TERMINAL:
+                raise ApiError(409, "conflict", f"run {run_id} is {record.state.value} already")
+            worker.engine.abort(run_id)
+    except ValueError as exc:
+        raise ApiError(409, "conflict", str(exc)) from None
+    except TimeoutError:
+        raise ApiError(504, "timeout", f"station {record.station} did not answer; try again") from None
+    except Exception as exc:
+        if type(exc).__name__ == "StationBusy":
+            raise ApiError(409, "conflict", str(exc)) from None
+        raise
+    return Accepted(run_id=run_id, action=action, state=hub.store.get_run(run_id).state)
+
+
+@router.post("/runs/{run_id}/pause", response_model=Accepted, summary="Pause at the next safe point")
+def pause_run(run_id: str, request: Request, _: Caller = Depends(auth.technician)) -> Accepted:
+    return _act(hub_of(request), run_id, "pause")
+
+
+@router.post("/runs/{run_id}/resume", response_model=Accepted,
+             summary="Resume a paused run, or run an interrupted one again")
+def resume_run(run_id: str, request: Request, _: Caller = Depends(auth.technician)) -> Accepted:
+    return _act(hub_of(request), run_id, "resume")
+
+
+@router.post("/runs/{run_id}/abort", response_model=Accepted,
+             summary="Abort (the table is stopped and the laser turned off)")
+def abort_run(run_id: str, request: Request, _: Caller = Depends(auth.technician)) -> Accepted:
+    return _act(hub_of(request), run_id, "abort")
+
+
+@router.post("/runs/{run_id}/confirm", response_model=Accepted, summary="Answer the operator step waiting")
+def confirm_step(run_id: str, body: ConfirmRequest, request: Request,
+                 _: Caller = Depends(auth.technician)) -> Accepted:
+    hub = hub_of(request)
+    record = get_run(hub, run_id)
+    worker = worker_of(hub, record.station)
+    try:
+        worker.engine.confirm(run_id, body.step, body.inputs)
+    except ValueError as exc:
+        raise ApiError(409, "conflict", str(exc)) from None
+    return Accepted(run_id=run_id, action="confirm", state=hub.store.get_run(run_id).state)
+
+
+@router.get("/runs/{run_id}/result", summary="The result document (DATASET.md), method=joint",
+            response_class=Response, responses={200: {"content": {"application/json": {}}}})
+def run_result(run_id: str, request: Request, method: str = Query("joint", pattern="^(joint|paper)$"),
+               _: Caller = Depends(auth.viewer)) -> Response:
+    hub = hub_of(request)
+    record = get_run(hub, run_id)
+    name = "result.json" if method == "joint" else "result-paper.json"
+    path = run_folder(hub, record) / name
+    if not path.is_file():
+        raise ApiError(404, "not_found", f"run {run_id} has no {method} result yet (it is {record.state.value})")
+    return Response(path.read_bytes(), media_type="application/json")
+
+
+@router.get("/runs/{run_id}/files/{name}", summary="One result file: result.json, result-paper.json, "
+            "camchain.yaml (Kalibr), camera-<id>.yml (OpenCV), run.log", response_class=FileResponse,
+            responses={200: {"content": {"application/json": {}, "text/plain": {}}}})
+def run_file(run_id: str, name: str, request: Request, _: Caller = Depends(auth.viewer)) -> FileResponse:
+    hub = hub_of(request)
+    record = get_run(hub, run_id)
+    files = result_files(hub, record)
+    if name not in files:  # a fixed list from the folder itself: no path from the request reaches the disk
+        raise ApiError(404, "not_found", f"run {run_id} has no file {name!r}; it has {files}")
+    media = "application/json" if name.endswith(".json") else "text/plain; charset=utf-8"
+    return FileResponse(run_folder(hub, record) / name, media_type=media, filename=name)
+
+
+def _zip_folder(folder: Path, run_id: str) -> Path:
+    fd = tempfile.NamedTemporaryFile(prefix=f"mfns-{run_id}-", suffix=".zip", delete=False)
+    with fd, zipfile.ZipFile(fd, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        root = folder.resolve()
+        for path in sorted(folder.rglob("*")):
+            if path.is_symlink() or not path.is_file():
+                continue  # a link could point anywhere: never followed
+            if not path.resolve().is_relative_to(root):
+                continue
+            z.write(path, f"{run_id}/{path.relative_to(folder).as_posix()}")
+    return Path(fd.name)
+
+
+@router.get("/runs/{run_id}/folder.zip", summary="The run folder (capture, result, exports, log) as a zip",
+            response_class=FileResponse, responses={200: {"content": {"application/zip": {}}}})
+async def run_zip(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) -> FileResponse:
+    hub = hub_of(request)
+    record = await asyncio.to_thread(get_run, hub, run_id)
+    folder = run_folder(hub, record)
+    if not folder.is_dir():
+        raise ApiError(404, "not_found", f"run {run_id} has no folder yet (it is {record.state.value})")
+    path = await asyncio.to_thread(_zip_folder, folder, run_id)
+    return FileResponse(path, media_type="application/zip", filename=f"mfns-run-{run_id}.zip",
+                        background=BackgroundTask(path.unlink, missing_ok=True))
+
+
+@router.get("/runs/{run_id}/residuals", summary="Residuals per frame, per camera, and as vectors over each image "
+            "(turntable frames re-predicted from the result alone)")
+async def run_residuals_route(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) -> dict[str, Any]:
+    hub = hub_of(request)
+    record = await asyncio.to_thread(get_run, hub, run_id)
+    folder = run_folder(hub, record)
+    if not (folder / "result.json").is_file():
+        raise ApiError(404, "not_found", f"run {run_id} has no result yet (it is {record.state.value})")
+    try:
+        return await asyncio.to_thread(run_residuals, folder)
+    except (DatasetError, ValueError) as exc:
+        raise ApiError(409, "conflict", f"the residuals of run {run_id} cannot be computed: {exc}") from None

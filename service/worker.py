@@ -1,0 +1,389 @@
+"""One worker per station: a thread with its own event loop that owns the station's hardware.
+
+The API never touches a device itself: it asks the worker (:meth:`StationWorker.call`) and
+waits at most ``device_timeout_s``, so a slow or hung device delays one answer, never the API.
+In the worker's loop:
+
+- the scheduler starts the station's next queued run (queue order, ``scheduled_for`` honoured)
+  whenever the station is free: one run owns the hardware at a time, a second is queued,
+  never interleaved;
+- while no run executes, an idle session keeps the devices open for the device panel, jog and
+  camera preview (opened on demand, closed after ``idle_close_s`` without demand and before a
+  run starts, since a serial line or a GigE camera has one owner);
+- the monitor reads the turntable (position, flags, laser) every ``monitor_interval_s`` from
+  whichever session is open, and the accelerometer while idle, into :attr:`snapshot`.
+
+On start the worker marks the station's unfinished runs interrupted (they were running when
+the service stopped); :meth:`resume` runs one again on request.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+import time
+from concurrent.futures import Future
+from contextlib import AsyncExitStack, asynccontextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, AsyncIterator, Awaitable, Callable, TypeVar
+
+from drivers.accelerometer import tilt
+from drivers.errors import DeviceError
+from drivers.station_file import StationFile
+from procedures.cpc import cpc_sequence
+from procedures.devices import StationDevices, make_safe, open_devices
+from procedures.engine import Engine, Step
+from procedures.store import TERMINAL, RunState, RunStore
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class StationBusy(Exception):
+    """The station is executing a run; the request needs it free."""
+
+
+class DeviceUnavailable(Exception):
+    """The devices could not be opened or did not answer; the message says which and why."""
+
+
+def _now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat()
+
+
+class StationWorker:
+    def __init__(self, station: StationFile, store: RunStore, runs_root: Path, *,
+                 sequence: Callable[[dict], list[Step]] = cpc_sequence,
+                 devices: Callable[[StationFile], Any] = open_devices,
+                 scheduler_interval_s: float = 0.5, monitor_interval_s: float = 0.5,
+                 accelerometer_interval_s: float = 2.0, idle_close_s: float = 30.0) -> None:
+        self.station = station
+        self.name = station.name
+        self.store = store
+        self.runs_root = Path(runs_root)
+        self._open_devices = devices
+        self.scheduler_interval_s, self.monitor_interval_s = scheduler_interval_s, monitor_interval_s
+        self.accelerometer_interval_s, self.idle_close_s = accelerometer_interval_s, idle_close_s
+        self.engine = Engine(store, sequence, devices=self._run_devices, runs_root=self.runs_root, cleanup=make_safe)
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._stop: asyncio.Event | None = None
+        self._wake: asyncio.Event | None = None
+        self._run_task: asyncio.Task | None = None
+        self._running_id: str | None = None
+        self._resume_id: str | None = None
+        self._devices: StationDevices | None = None  # the open session: the run's or the idle one
+        self._idle: AsyncExitStack | None = None
+        self._idle_lock: asyncio.Lock | None = None
+        self._demand = 0.0  # monotonic time of the last request that wanted the devices open
+        self._open_error: tuple[float, str] | None = None
+        self._last_accel = 0.0
+        self.interrupted_at_start: list[str] = []
+        #: per executing run: the operator prompt waiting for an answer and the last progress event
+        self.prompts: dict[str, dict] = {}
+        self.progress: dict[str, dict] = {}
+        #: the station's live figures, replaced (never mutated) by the monitor; read from any thread
+        self.snapshot: dict[str, Any] = {"station": self.name, "session": "closed", "time": _now_iso()}
+
+    # --- life cycle (from the API's thread) ------------------------------------------------
+
+    def start(self) -> None:
+        self.interrupted_at_start = self.store.mark_interrupted(station=self.name)
+        for run_id in self.interrupted_at_start:
+            log.warning("station %s: run %s was interrupted (the service stopped); resume it or abort it",
+                        self.name, run_id)
+        self._thread = threading.Thread(target=self._thread_main, name=f"station {self.name}", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(10):
+            raise RuntimeError(f"station {self.name}: the worker did not start")
+
+    def stop(self, timeout_s: float = 60.0) -> None:
+        """Stop: a run executing now is cancelled (it ends interrupted, after its cleanup)."""
+        if self.loop is None or self._thread is None:
+            return
+        with contextlib.suppress(RuntimeError):
+            self.loop.call_soon_threadsafe(self._stop.set)  # type: ignore[union-attr]
+        self._thread.join(timeout_s)
+
+    def _thread_main(self) -> None:
+        asyncio.run(self._main())
+
+    async def _main(self) -> None:
+        self.loop = asyncio.get_running_loop()
+        self._stop, self._wake, self._idle_lock = asyncio.Event(), asyncio.Event(), asyncio.Lock()
+        self._ready.set()
+        tasks = [asyncio.create_task(self._scheduler(), name=f"{self.name}: scheduler"),
+                 asyncio.create_task(self._monitor(), name=f"{self.name}: monitor"),
+                 asyncio.create_task(self._track(), name=f"{self.name}: prompts")]
+        try:
+            await self._stop.wait()
+        finally:
+            for t in tasks:
+                t.cancel()
+            if self._run_task is not None:
+                self._run_task.cancel()
+                with contextlib.suppress(BaseException):
+                    await self._run_task
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await self._close_idle()
+
+    # --- calling into the worker (from any thread) -----------------------------------------
+
+    def submit(self, coro: Awaitable[T]) -> Future[T]:
+        if self.loop is None:
+            raise RuntimeError(f"station {self.name}: the worker is not running")
+        return asyncio.run_coroutine_threadsafe(coro, self.loop)  # type: ignore[arg-type]
+
+    async def call(self, fn: Callable[[], Awaitable[T]], timeout_s: float) -> T:
+        """Await ``fn()`` in the worker's loop from another loop, for at most ``timeout_s``."""
+        future = self.submit(fn())
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(future), timeout_s)
+        except TimeoutError:
+            future.cancel()
+            raise TimeoutError(f"station {self.name}: no answer from the devices within {timeout_s:g} s") from None
+
+    def wake(self) -> None:
+        """Look at the queue now (after a run was created, reordered or resumed)."""
+        if self.loop is not None:
+            with contextlib.suppress(RuntimeError):
+                self.loop.call_soon_threadsafe(self._wake.set)  # type: ignore[union-attr]
+
+    @property
+    def running_run(self) -> str | None:
+        return self._running_id
+
+    # --- scheduling (worker loop) ----------------------------------------------------------
+
+    async def _scheduler(self) -> None:
+        while True:
+            if self._run_task is None:
+                run_id = self._resume_id
+                self._resume_id = None
+                if run_id is None:
+                    record = await asyncio.to_thread(self.store.next_queued, self.name)
+                    run_id = record.id if record is not None else None
+                if run_id is not None:
+                    self._running_id = run_id
+                    self._run_task = asyncio.create_task(self._execute(run_id), name=f"run {run_id}")
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), self.scheduler_interval_s)  # type: ignore[union-attr]
+            self._wake.clear()  # type: ignore[union-attr]
+
+    async def _track(self) -> None:
+        """Keep the waiting prompt and the last progress of each run, for the run's detail page."""
+        async with self.engine.subscribe(None, maxsize=10_000) as events:
+            async for ev in events:
+                if ev.type == "operator_prompt":
+                    self.prompts[ev.run_id] = {"step": ev.payload.get("step"), "prompt": ev.payload.get("prompt", ""),
+                                               "schema": ev.payload.get("schema"), "seq": ev.seq}
+                elif ev.type in ("operator_confirmed", "step_finished", "step_failed") or (
+                        ev.type == "state" and ev.payload.get("state") != "waiting_for_operator"):
+                    self.prompts.pop(ev.run_id, None)
+                if ev.type == "progress":
+                    self.progress[ev.run_id] = {**ev.payload, "seq": ev.seq}
+                elif ev.type == "step_started":
+                    self.progress.pop(ev.run_id, None)
+
+    async def _execute(self, run_id: str) -> None:
+        try:
+            state = await self.engine.run(run_id)
+            log.info("station %s: run %s ended %s", self.name, run_id, getattr(state, "value", state))
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # noqa: BLE001 - the run's own log has it; the scheduler goes on
+            log.exception("station %s: run %s could not be executed", self.name, run_id)
+        finally:
+            self._run_task = None
+            self._running_id = None
+            self.prompts.pop(run_id, None)
+            self.progress.pop(run_id, None)
+            self._wake.set()  # type: ignore[union-attr]
+
+    async def _request_resume(self, run_id: str) -> str:
+        """Resume a paused run, or run an interrupted one again; StationBusy if another run executes."""
+        record = await asyncio.to_thread(self.store.get_run, run_id)
+        if record.station != self.name:
+            raise ValueError(f"run {run_id} belongs to station {record.station!r}, not {self.name!r}")
+        if run_id in self.engine.active():
+            self.engine.resume(run_id)
+            return "resumed"
+        if record.state is not RunState.interrupted:
+            raise ValueError(f"run {run_id} is {record.state.value}: only a paused or interrupted run can be resumed")
+        if self._run_task is not None or self._resume_id is not None:
+            raise StationBusy(f"station {self.name} is executing run {self._running_id or self._resume_id}; "
+                              f"resume run {run_id} when it has ended")
+        self._resume_id = run_id
+        self._wake.set()  # type: ignore[union-attr]
+        return "restarting"
+
+    def resume(self, run_id: str, timeout_s: float = 10.0) -> str:
+        return self.submit(self._request_resume(run_id)).result(timeout_s)
+
+    # --- the devices (worker loop) ---------------------------------------------------------
+
+    @asynccontextmanager
+    async def _run_devices(self, _config: dict) -> AsyncIterator[StationDevices]:
+        """The engine's devices for a run: the idle session is closed first (one owner at a time)."""
+        await self._close_idle()
+        async with self._open_devices(self.station) as devices:
+            self._devices = devices
+            try:
+                yield devices
+            finally:
+                self._devices = None
+
+    async def _open_idle(self) -> StationDevices:
+        async with self._idle_lock:  # type: ignore[union-attr]
+            if self._devices is not None:
+                return self._devices
+            if self._run_task is not None:  # between two runs' sessions: the run's opens next
+                raise StationBusy(f"station {self.name} is starting run {self._running_id}")
+            if self._open_error and time.monotonic() - self._open_error[0] < 5.0:
+                raise DeviceUnavailable(self._open_error[1])
+            stack = AsyncExitStack()
+            try:
+                devices = await stack.enter_async_context(self._open_devices(self.station))
+            except Exception as exc:
+                await stack.aclose()
+                message = f"the station's devices could not be opened: {type(exc).__name__}: {exc}"
+                self._open_error = (time.monotonic(), message)
+                raise DeviceUnavailable(message) from exc
+            self._open_error = None
+            self._idle, self._devices = stack, devices
+            log.info("station %s: devices opened for the device panel", self.name)
+            return devices
+
+    async def _close_idle(self) -> None:
+        async with self._idle_lock:  # type: ignore[union-attr]
+            stack, self._idle = self._idle, None
+            if stack is None:
+                return
+            self._devices = None
+            try:
+                await stack.aclose()
+                log.info("station %s: idle devices closed", self.name)
+            except Exception:  # noqa: BLE001
+                log.exception("station %s: closing the idle devices", self.name)
+
+    async def devices(self) -> StationDevices:
+        """The open devices (the run's during a run), opening an idle session if needed."""
+        self._demand = time.monotonic()
+        if self._devices is not None:
+            return self._devices
+        return await self._open_idle()
+
+    def want_devices(self) -> None:
+        """Note that someone is looking (the device panel): the monitor keeps a session open."""
+        self._demand = time.monotonic()
+
+    # --- monitoring (worker loop) ----------------------------------------------------------
+
+    async def _monitor(self) -> None:
+        while True:
+            try:
+                await self._monitor_once()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - reported in the snapshot, tried again
+                self._publish(session="error", error=f"{type(exc).__name__}: {exc}")
+            await asyncio.sleep(self.monitor_interval_s)
+
+    async def _monitor_once(self) -> None:
+        wanted = time.monotonic() - self._demand < self.idle_close_s
+        if self._devices is None and self._idle is None:
+            if wanted and self._run_task is None:
+                try:
+                    await self._open_idle()
+                except (DeviceUnavailable, StationBusy) as exc:
+                    self._publish(session="error", error=str(exc))
+                    return
+            else:
+                self._publish(session="closed", error=None, turntable=None, accelerometer=None)
+                return
+        if self._idle is not None and not wanted:
+            await self._close_idle()
+            self._publish(session="closed", error=None, turntable=None, accelerometer=None)
+            return
+        devices = self._devices
+        if devices is None:
+            return
+        in_run = self._run_task is not None
+        update: dict[str, Any] = {"session": "run" if in_run else "idle", "error": None,
+                                  "identities": devices.identities}
+        try:
+            status = await asyncio.wait_for(devices.turntable.read_status(), 5.0)
+            laser = await asyncio.wait_for(devices.turntable.laser_on(), 5.0)
+            update["turntable"] = {
+                "main_deg": status.main_deg, "aux_deg": status.aux_deg, "moving": status.moving,
+                "homed": status.homed, "in_position": status.in_position, "fault": status.fault,
+                "fault_code": status.fault_code, "fault_text": status.fault_text if status.fault_code else None,
+                "estop_latched": status.estop_latched, "laser_on": laser,
+                "limits": {"main_deg": list(devices.limits.main_deg), "aux_deg": list(devices.limits.aux_deg)},
+            }
+        except (DeviceError, TimeoutError) as exc:
+            update["turntable"] = None
+            update["error"] = f"turntable: {exc}"
+            if not in_run:  # a fresh session next time (the run's own session is the run's business)
+                await self._close_idle()
+        if (not in_run and devices.accelerometer is not None
+                and time.monotonic() - self._last_accel >= self.accelerometer_interval_s):
+            self._last_accel = time.monotonic()
+            try:
+                force = await asyncio.wait_for(devices.measure(), 10.0)
+                t = tilt(force)
+                update["accelerometer"] = {"ax": force.ax, "ay": force.ay, "az": force.az,
+                                           "tilt_x_deg": t.about_x_deg, "tilt_y_deg": t.about_y_deg}
+            except (DeviceError, TimeoutError) as exc:
+                update["accelerometer"] = None
+                update["error"] = f"accelerometer: {exc}"
+        self._publish(**update)
+
+    def _publish(self, **changes: Any) -> None:
+        self.snapshot = {**self.snapshot, **changes, "run": self._running_id, "time": _now_iso()}
+
+    # --- technician actions (worker loop) --------------------------------------------------
+
+    async def jog(self, main_deg: float, aux_deg: float, speed_deg_s: float | None) -> dict:
+        """Move the table to (main, aux) degrees; refused while a run owns the station."""
+        if self._run_task is not None:
+            raise StationBusy(f"station {self.name} is executing run {self._running_id}: jog is refused "
+                              "during a run; pause or abort it first")
+        devices = await self.devices()
+        devices.limits.check("turntable", main_deg, aux_deg, speed_deg_s or devices.limits.max_speed_deg_s)
+        status = await devices.turntable.move_to(main_deg, aux_deg, speed_deg_s)
+        return {"main_deg": status.main_deg, "aux_deg": status.aux_deg}
+
+    async def home(self) -> dict:
+        if self._run_task is not None:
+            raise StationBusy(f"station {self.name} is executing run {self._running_id}: homing is refused during a run")
+        devices = await self.devices()
+        status = await devices.turntable.home()
+        return {"main_deg": status.main_deg, "aux_deg": status.aux_deg, "homed": status.homed}
+
+    async def stop_table(self) -> None:
+        """Stop the table now, run or no run (a safety action is never refused)."""
+        devices = await self.devices()
+        await devices.turntable.stop()
+
+    async def reset_fault(self) -> dict:
+        if self._run_task is not None:
+            raise StationBusy(f"station {self.name} is executing run {self._running_id}: resume the run, which "
+                              "resets a cleared fault itself")
+        devices = await self.devices()
+        status = await devices.turntable.reset_fault()
+        return {"fault_code": status.fault_code, "estop_latched": status.estop_latched}
+
+    async def capture(self, camera_id: str) -> Any:
+        if camera_id not in self.station.cameras:
+            raise KeyError(camera_id)
+        devices = await self.devices()
+        return await devices.capture(camera_id)
+
+
+def is_finished(state: RunState) -> bool:
+    return state in TERMINAL
