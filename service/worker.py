@@ -371,9 +371,13 @@ class StationWorker:
         await devices.turntable.stop()
 
     async def reset_fault(self) -> dict:
+        """Clear a latched fault or e-stop: with no run, or while the run is paused (the technician
+        clears the cause, resets, then resumes); refused while a run may be moving the table."""
         if self._run_task is not None:
-            raise StationBusy(f"station {self.name} is executing run {self._running_id}: resume the run, which "
-                              "resets a cleared fault itself")
+            state = (await asyncio.to_thread(self.store.get_run, self._running_id)).state if self._running_id else None
+            if state is not RunState.paused:
+                raise StationBusy(f"station {self.name} is executing run {self._running_id}: pause it (or wait for "
+                                  "it to pause on the fault) before resetting the fault")
         devices = await self.devices()
         status = await devices.turntable.reset_fault()
         return {"fault_code": status.fault_code, "estop_latched": status.estop_latched}
