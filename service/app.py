@@ -27,6 +27,8 @@ from service import errors
 from service.auth import TokenTable
 from service.routes_runs import router as runs_router
 from service.routes_stations import router as stations_router
+from service.routes_uploads import UPLOAD_PATH
+from service.routes_uploads import router as uploads_router
 from service.settings import ServiceSettings, Token
 from service.worker import StationWorker
 
@@ -62,18 +64,20 @@ class Hub:
 
 
 class BodyLimit:
-    """Refuse request bodies over ``max_bytes`` with 413, whether or not they declare a length."""
+    """Refuse request bodies over ``max_bytes`` (``upload_bytes`` for the upload paths) with 413,
+    whether or not they declare a length."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
-        self.app, self.max_bytes = app, max_bytes
+    def __init__(self, app: ASGIApp, max_bytes: int, upload_bytes: int, upload_paths: tuple[str, ...]) -> None:
+        self.app, self.default_bytes, self.upload_bytes, self.upload_paths = app, max_bytes, upload_bytes, upload_paths
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        limit = self.upload_bytes if scope.get("path") in self.upload_paths else self.default_bytes
         declared = dict(scope.get("headers") or []).get(b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
-            await self._too_large(send)
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            await self._too_large(send, limit)
             return
         seen = 0
 
@@ -82,17 +86,17 @@ class BodyLimit:
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
+                if seen > limit:
                     raise _TooLarge()
             return message
 
         try:
             await self.app(scope, counting, send)
         except _TooLarge:
-            await self._too_large(send)
+            await self._too_large(send, limit)
 
-    async def _too_large(self, send: Send) -> None:
-        response = JSONResponse({"error": "too_large", "message": f"the request body is over {self.max_bytes} "
+    async def _too_large(self, send: Send, limit: int) -> None:
+        response = JSONResponse({"error": "too_large", "message": f"the request body is over {limit} "
                                  "bytes, the service's limit"}, status_code=413)
         await response({"type": "http"}, _no_receive, send)
 
@@ -140,7 +144,9 @@ def create_app(settings: ServiceSettings, stations: list[StationFile], tokens: l
 
     app.include_router(runs_router, prefix="/api")
     app.include_router(stations_router, prefix="/api")
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.include_router(uploads_router, prefix="/api")
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, upload_bytes=settings.max_upload_bytes,
+                       upload_paths=("/api" + UPLOAD_PATH,))
     if settings.cors_origins:  # closed unless configured: no CORS headers at all
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_credentials=False,
                            allow_methods=["GET", "POST", "PUT", "DELETE"],

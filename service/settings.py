@@ -61,6 +61,7 @@ class ServiceSettings(BaseSettings):
     tokens: list[Token] = Field(default_factory=list)
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed to call the API from a browser")
     max_body_bytes: int = Field(default=1_000_000, gt=0, description="largest request body accepted")
+    max_upload_bytes: int = Field(default=2_000_000_000, gt=0, description="largest capture folder zip accepted")
     device_timeout_s: float = Field(default=30.0, gt=0, description="longest an API call waits on a device")
 
     @field_validator("tokens")
