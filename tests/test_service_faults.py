@@ -186,3 +186,44 @@ def test_tokens_never_reach_a_log(station, tmp_path, caplog):
     for t in TOKENS.values():
         assert t.token not in text
     assert "guessed-token" not in text
+
+
+@pytest.mark.parametrize("fault, reason, fix", [
+    ("modbus_drop", None, None),  # the driver reconnects: no pause at all
+    ("modbus_exception", "Modbus exception 4", "modbus_ok"),
+    ("following_error", "following error", "reset-fault"),
+])
+def test_turntable_faults_mid_move_through_the_service(station, tmp_path, fault, reason, fix):
+    """The fault matrix's turntable rows as the technician sees them: through the service, the run
+    pauses with the device's reason, the technician clears it (through the UI's API) and resumes."""
+    config = {**FAST, "turntable_frames_per_camera": 4}
+    with ServiceThread(tmp_path, [station.station_file()]) as svc, svc.client(Role.technician) as c:
+        name = station.station_file().name
+        run_id = c.post("/api/runs", json={"config": config}).json()["id"]
+        armed, pauses = [], []
+
+        def on_event(ev):
+            if ev["type"] == "frame_captured" and not armed:
+                armed.append(True)
+                httpx.post(station.control_url + "/faults", json={"fault": fault, "when": "mid_move"}, timeout=10)
+            if ev["type"] == "state" and ev["payload"]["state"] == "paused":
+                pauses.append(ev["payload"]["message"])
+                if fix == "modbus_ok":
+                    httpx.post(station.control_url + "/faults", json={"fault": "modbus_ok"}, timeout=10)
+                else:
+                    assert c.post(f"/api/stations/{name}/reset-fault").status_code == 200
+                c.post(f"/api/runs/{run_id}/resume")
+
+        follow_run(svc, run_id, on_event=on_event)
+        run = c.get(f"/api/runs/{run_id}").json()
+        frames = c.get(f"/api/runs/{run_id}/frames").json()
+    assert run["state"] == "done", run["message"]
+    if reason is None:
+        assert pauses == []
+    else:
+        assert len(pauses) == 1 and reason in pauses[0], pauses
+    served = station.turntable_server.log()["served_positions"]
+    for f in frames:  # no position recorded that the controller did not serve
+        assert any(abs(f["reading_main_deg"] - p[0]) < 1e-9 and abs(f["reading_aux_deg"] - p[1]) < 1e-9
+                   for p in served), f["frame_id"]
+    assert len([f for f in frames if f["kind"] == "turntable"]) == 3 * 4
