@@ -178,6 +178,17 @@ def test_cors_is_closed_by_default(svc):
         assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
 
 
+def test_cors_answers_only_the_configured_origins(other_station, tmp_path):
+    with ServiceThread(tmp_path, [other_station.station_file()], cors_origins=["http://station-screen.lab"]) as s, \
+            s.client(None) as c:
+        ok = c.options("/api/runs", headers={"Origin": "http://station-screen.lab",
+                                             "Access-Control-Request-Method": "POST",
+                                             "Access-Control-Request-Headers": "authorization"})
+        assert ok.headers.get("access-control-allow-origin") == "http://station-screen.lab"
+        bad = c.options("/api/runs", headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "POST"})
+        assert "access-control-allow-origin" not in bad.headers
+
+
 def test_jog_out_of_range_is_refused_before_anything_reaches_the_controller(svc, station):
     name = station.station_file().name
     with svc.client(Role.technician) as c:
