@@ -9,10 +9,8 @@ the laser off.
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import threading
-import urllib.request
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import AsyncIterator, Callable, TypeVar
@@ -21,6 +19,7 @@ from drivers.accelerometer import Accelerometer, SpecificForce
 from drivers.cameras import camera_from_url
 from drivers.cameras.base import Camera, Frame
 from drivers.errors import DeviceError, IdentityError
+from drivers.sim_lab import SimulatedLab
 from drivers.station_file import StationFile
 from drivers.turntable import Turntable, TurntableLimits
 
@@ -75,12 +74,7 @@ class StationDevices:
         In a worker thread: the simulator may be serving from this very event loop."""
         if not self.station.simulator:
             return None
-
-        def fetch() -> dict:
-            with urllib.request.urlopen(self.station.simulator + "/truth", timeout=30) as r:
-                return json.loads(r.read())
-
-        return await asyncio.to_thread(fetch)
+        return await asyncio.to_thread(SimulatedLab(self.station.simulator, timeout_s=30).truth)
 
 
 def turntable_limits(station: StationFile) -> TurntableLimits:
