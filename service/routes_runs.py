@@ -24,9 +24,10 @@ from service.residuals import run_residuals
 from service.models import Accepted, ConfirmRequest, RunCreate, RunDetail, RunOut
 from service.settings import Role
 
+from service.worker import StationBusy, StationWorker
+
 if TYPE_CHECKING:  # pragma: no cover
     from service.app import Hub
-    from service.worker import StationWorker
 
 router = APIRouter(tags=["runs"], responses=ERROR_RESPONSES)
 
@@ -203,14 +204,10 @@ def _act(hub: "Hub", run_id: str, action: str) -> Accepted:
             if record.state in TERMINAL:
                 raise ApiError(409, "conflict", f"run {run_id} is {record.state.value} already")
             worker.engine.abort(run_id)
-    except ValueError as exc:
+    except (ValueError, StationBusy) as exc:
         raise ApiError(409, "conflict", str(exc)) from None
     except TimeoutError:
         raise ApiError(504, "timeout", f"station {record.station} did not answer; try again") from None
-    except Exception as exc:
-        if type(exc).__name__ == "StationBusy":
-            raise ApiError(409, "conflict", str(exc)) from None
-        raise
     return Accepted(run_id=run_id, action=action, state=hub.store.get_run(run_id).state)
 
 
