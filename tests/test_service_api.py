@@ -107,6 +107,7 @@ WRITES = {  # (method, path) -> the least role, and a valid body
     ("POST", "/api/stations/{station}/simulator"): (Role.technician, {"action": "place_accelerometer", "on": "none"}),
     ("GET", "/api/stations/{station}/cameras/{camera}/preview.jpg"): (Role.technician, None),
     ("PUT", "/api/stations/{station}/queue"): (Role.scheduler, {"order": []}),
+    ("POST", "/api/uploads/solve"): (Role.technician, None),
 }
 
 
