@@ -15,7 +15,7 @@ from solver.dataset import (
     CameraResult, CameraSigma, Gauge, Intrinsics, Residuals, ResultDocument, TurntableResult, TurntableSigma,
 )
 from solver.frames import (
-    Kinematics, Mat3, body_origin_in_world, matrix_to_euler213, rvec_tvec_to_pose,
+    Kinematics, Mat3, body_origin_in_world, euler213_sigma_deg, matrix_to_euler213, rvec_tvec_to_pose,
 )
 from solver.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from solver.initial import InitialRig, ObservabilityError, PoseView, initial_rig
@@ -76,20 +76,6 @@ def start_point(frames: list[FrameObservation], cameras: dict[str, IntrinsicsRes
     return x
 
 
-def _euler_sigma(C0: Mat3, cov_rot: np.ndarray, nominal: np.ndarray) -> np.ndarray:
-    """1σ of the Euler 2-1-3 angles (deg) of exp([δ]x) C0 for a small-rotation covariance (rad²)."""
-    base = matrix_to_euler213(C0, nominal)
-    J = np.empty((3, 3))
-    h = 1e-7
-    for j in range(3):
-        d = np.zeros(3)
-        d[j] = h
-        plus = matrix_to_euler213(rodrigues(d) @ C0, base)
-        minus = matrix_to_euler213(rodrigues(-d) @ C0, base)
-        J[:, j] = (plus - minus) / (2 * h)
-    return np.sqrt(np.clip(np.diag(J @ cov_rot @ J.T), 0.0, None))
-
-
 def _tuple3(v: np.ndarray) -> tuple[float, float, float]:
     return tuple(float(a) for a in np.asarray(v).ravel())  # type: ignore[return-value]
 
@@ -120,7 +106,7 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
             position_in_body_mm=_tuple3(lay.r_bk_b(x, k)),
             sigma=CameraSigma(
                 fx=sig[o], fy=sig[o + 1], cx=sig[o + 2], cy=sig[o + 3], dist=tuple(sig[o + 4:o + 9]),
-                euler_213_deg=_tuple3(_euler_sigma(C, rot_cov, euler)),
+                euler_213_deg=_tuple3(euler213_sigma_deg(C, rot_cov, euler)),
                 rotation_body_deg=_tuple3(np.degrees(sig[o + 9:o + 12])),
                 position_in_body_mm=_tuple3(sig[o + 12:o + 15]),
             ),
@@ -141,7 +127,7 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
         cameras=cameras,
         turntable=TurntableResult(
             rotation_tt_to_world=_matrix(C_t_w), euler_213_deg=_tuple3(euler_t), origin_in_world_mm=_tuple3(r_wt_w),
-            sigma=TurntableSigma(euler_213_deg=_tuple3(_euler_sigma(C_t_w, cov[ot:ot + 3, ot:ot + 3], euler_t)),
+            sigma=TurntableSigma(euler_213_deg=_tuple3(euler213_sigma_deg(C_t_w, cov[ot:ot + 3, ot:ot + 3], euler_t)),
                                  origin_in_world_mm=_tuple3(sig[ot + 3:ot + 6])),
             **turntable_extra,
         ),

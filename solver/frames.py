@@ -233,3 +233,22 @@ def rvec_tvec_to_pose(rvec: ArrayLike, tvec_mm: ArrayLike) -> tuple[Mat3, Vec3]:
     R = rotvec_to_matrix(rvec)
     C_k_w = R.T
     return C_k_w, -C_k_w @ np.asarray(tvec_mm, dtype=float).ravel()
+
+
+def euler213_sigma_deg(C: ArrayLike, cov_rot_rad2: ArrayLike, nominal_deg: ArrayLike | None = None) -> Vec3:
+    """1σ (deg) of the Euler 2-1-3 angles of exp([δ]x) C, to first order, for a covariance of the
+    small rotation δ (rad², in the frame C maps to). Central differences on the branch nearest
+    ``nominal_deg``; near gimbal lock (φ = ±90°) two of the angles lose meaning and their σ grows
+    without bound while the rotation itself stays well determined."""
+    C = np.asarray(C, dtype=float)
+    base = matrix_to_euler213(C, nominal_deg)
+    J = np.empty((3, 3))
+    h = 1e-7
+    for j in range(3):
+        d = np.zeros(3)
+        d[j] = h
+        plus = matrix_to_euler213(rotvec_to_matrix(d) @ C, base)
+        minus = matrix_to_euler213(rotvec_to_matrix(-d) @ C, base)
+        J[:, j] = ((plus - minus + 180.0) % 360.0 - 180.0) / (2 * h)
+    cov = np.asarray(cov_rot_rad2, dtype=float)
+    return np.sqrt(np.clip(np.diag(J @ cov @ J.T), 0.0, None))

@@ -122,3 +122,88 @@ def test_cli_error_analysis(tmp_path):
         assert (tmp_path / "out" / f"{g}.csv").read_text().startswith("level_")
         ET.fromstring((tmp_path / "out" / f"{g}.svg").read_text())
     assert "0.17 deg" in res.output and "sweep took" in res.output and "attitude error (deg)" in res.output
+
+
+# --- navigation error analysis (issue 7) ---------------------------------------------------------
+
+from solver.error_analysis import (  # noqa: E402
+    calibration_needed, calibration_sigma_vector, evaluate_layout, heading_pose, paper_beacons, paper_rig,
+    propagate_linear, propagate_monte_carlo, ring_layout, survey_sigma_needed, with_calibration_sigma,
+)
+from solver.navigation import BeaconMap, beacons_csv, predicted_covariance, visible_beacons  # noqa: E402
+
+PROPOSED = dict(n_ring=14, ring_heights_mm=(-20.0, 180.0), n_top=3, top_radius_mm=150.0)
+"""The layout design_layout picks for the paper's frame (bench/error_analysis_layout.py)."""
+
+
+@pytest.mark.parametrize("layout,psi", [("paper", 30.0), ("paper", 20.0), ("proposed", 0.0)])
+def test_linearised_and_monte_carlo_propagation_agree(layout, psi):
+    rig = with_calibration_sigma(paper_rig(), calibration_sigma_vector(0.1, 0.6, 0.5, 0.5))
+    beacons = paper_beacons() if layout == "paper" else BeaconMap.from_arrays(ring_layout(**PROPOSED).positions_mm, 0.4)
+    pose = heading_pose(psi)
+    vis = visible_beacons(rig, beacons, pose, 20.0)
+    lin = propagate_linear(rig, beacons, pose, vis)
+    mc = propagate_monte_carlo(rig, beacons, pose, vis, trials=3000, seed=2)
+    ratio = np.r_[mc.sigma_rotation_deg / lin.sigma_rotation_deg, mc.sigma_position_mm / lin.sigma_position_mm]
+    # MC σ from 3000 trials carries about 1.3 % sampling error
+    assert np.all(np.abs(ratio - 1.0) < 0.06), ratio
+    # with the calibration exact, the linearisation is the navigation solver's own covariance
+    exact = with_calibration_sigma(rig, np.zeros(15))
+    np.testing.assert_allclose(propagate_linear(exact, beacons, pose, vis).covariance,
+                               predicted_covariance(exact, beacons, pose, vis), rtol=1e-6)
+    # the calibration's share is real: here it is larger than the beacons'
+    assert np.all(lin.sigma_position_mm > propagate_linear(exact, beacons, pose, vis).sigma_position_mm * 1.2)
+
+
+def test_paper_layout_coverage_matches_the_rendered_experiment():
+    rep = evaluate_layout(paper_rig(), paper_beacons(), "paper", np.arange(0.0, 360.0, 10.0), margin_px=4.0)
+    counts = [h.n_beacons for h in rep.headings]
+    assert sum(c >= 3 for c in counts) == 19 and max(counts) == 4 and rep.min_beacons == 1
+    assert not rep.meets()
+
+
+def test_proposed_layout_meets_the_targets_where_the_paper_does_not():
+    rig = paper_rig()
+    hs = np.arange(0.0, 360.0, 10.0)
+    rep = evaluate_layout(rig, ring_layout(**PROPOSED), "proposed", hs, beacon_sigma_mm=0.4)
+    assert rep.min_beacons >= 4 and rep.min_cameras >= 2
+    assert np.all(rep.worst_position_mm <= 0.5) and np.all(rep.worst_rotation_deg <= 0.05)
+    assert rep.meets()
+
+
+def test_survey_and_calibration_accuracy_needed_are_the_boundaries():
+    rig = paper_rig()
+    hs = np.arange(0.0, 360.0, 30.0)
+    b = ring_layout(**PROPOSED)
+    s = survey_sigma_needed(rig, b, 0.1, 0.01, headings_deg=hs)
+    at = evaluate_layout(rig, b, "", hs, s)
+    above = evaluate_layout(rig, b, "", hs, 1.02 * s)
+    assert np.all(at.worst_position_mm <= 0.1 + 1e-9) and np.all(at.worst_rotation_deg <= 0.01 + 1e-9)
+    assert np.any(above.worst_position_mm > 0.1) or np.any(above.worst_rotation_deg > 0.01)
+    b4 = BeaconMap.from_arrays(b.positions_mm, 0.4)
+    c = calibration_needed(rig, b4, 0.5, 0.05, headings_deg=hs)
+    rg = with_calibration_sigma(rig, calibration_sigma_vector(c["rotation_deg"], c["position_mm"]))
+    rep = evaluate_layout(rg, b4, "", hs, include_calibration=True)
+    assert np.max(rep.worst_position_mm) == pytest.approx(0.5, rel=1e-3) or \
+        np.max(rep.worst_rotation_deg) == pytest.approx(0.05, rel=1e-3)
+    assert np.all(c["paper_requirement_position_mm"] > c["floor_position_mm"])
+
+
+def test_cli_error_analysis_evaluates_a_beacon_layout(tmp_path):
+    app = typer.Typer()
+
+    @app.callback()
+    def _main() -> None:
+        """test app"""
+
+    register(app)
+    (tmp_path / "ring.csv").write_text(beacons_csv(ring_layout(**PROPOSED)))
+    res = CliRunner().invoke(app, ["error-analysis", "--out", str(tmp_path / "out"), "--beacons",
+                                   str(tmp_path / "ring.csv"), "--step-deg", "10"])
+    assert res.exit_code == 0, res.output
+    assert "paper Table 4" in res.output and "ring.csv" in res.output and "survey 1σ needed" in res.output
+    import json
+    doc = json.loads((tmp_path / "out" / "navigation-analysis.json").read_text())
+    ring = doc["layouts"]["ring.csv"]
+    assert ring["min_beacons"] >= 4 and ring["headings_ge3"] == 36
+    assert doc["layouts"]["paper Table 4"]["headings_ge3"] < 36
