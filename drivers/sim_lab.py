@@ -50,6 +50,9 @@ class SimulatedLab:
     def turn_board(self, rotation_deg: tuple[float, float, float]) -> dict:
         return self._call("POST", "/board/turn", {"rotation_deg": list(rotation_deg), "about": "board"})
 
+    def mount_board(self, mounted: bool) -> dict:
+        return self._call("POST", "/board/mount", {"mounted": bool(mounted)})
+
     def turn_laser(self, rotation_deg: tuple[float, float, float]) -> dict:
         return self._call("POST", "/laser/turn", {"rotation_deg": list(rotation_deg)})
 

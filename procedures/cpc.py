@@ -182,7 +182,7 @@ class Preparation(Step):
         await ctx.operator(
             f"Fix the calibration board ({station.board.type}, {station.board.square_mm:g} mm squares) where the "
             "cameras see it as the body turns; mount the body on the turntable with its locating pins; check that "
-            f"the station file '{station.name}' names these devices. Confirm when ready.")
+            f"the station file '{station.name}' names these devices. Confirm when ready.", kind="prepare_station")
         status = await guarded("turntable", ctx.devices.turntable.home())
         return {"identities": ctx.devices.identities, "homed": bool(status.homed)}
 
@@ -194,10 +194,10 @@ class Levelling(Step):
         station, dev = station_of(ctx), ctx.devices
         tolerance = station.tolerances.levelling_arcsec
         await ctx.operator("Place the accelerometer on the turntable's mounting surface, its X axis along the "
-                           "turntable's X axis. Confirm when it rests.")
+                           "turntable's X axis. Confirm when it rests.", kind="place_accelerometer_turntable")
         surface = tilt(await guarded("accelerometer", averaged_force(dev)))
         await ctx.operator("Place the accelerometer on the back of the board, its X axis along the board's X axis "
-                           "(its columns). Confirm when it rests.")
+                           "(its columns). Confirm when it rests.", kind="place_accelerometer_board")
 
         async def live() -> dict:
             return levelling_payload(levelling_guidance(surface, tilt(await averaged_force(dev, 1)), tolerance))
@@ -210,7 +210,8 @@ class Levelling(Step):
             if g.within_tolerance:
                 break
             inputs = await ctx.operator(f"Level the board: {g.instruction}. Confirm when adjusted, or accept it as "
-                                        "it is with a reason.", guidance=live, schema=ACCEPT_SCHEMA)
+                                        "it is with a reason.", guidance=live, schema=ACCEPT_SCHEMA,
+                                        kind="adjust_board")
             if inputs.get("accept"):
                 override = str(inputs.get("reason") or "accepted without a reason")
                 break
@@ -259,7 +260,8 @@ class LaserAlignment(Step):
                 if g.within_tolerance:
                     break
                 inputs = await ctx.operator(f"Align the board: {g.instruction}. Confirm when turned, or accept it "
-                                            "as it is with a reason.", schema=ACCEPT_SCHEMA)
+                                            "as it is with a reason.", schema=ACCEPT_SCHEMA,
+                                            kind="adjust_board")
                 if inputs.get("accept"):
                     override = str(inputs.get("reason") or "accepted without a reason")
                     break
@@ -313,7 +315,8 @@ class FreeFrames(Step):
             ctx.emit("guidance", step=self.name, camera=cid, frames=state["count"], target=FREE_FRAMES, done=False)
             await ctx.operator(f"Hold a board in front of camera {cid} at varied distances, positions and tilts; "
                                "hold it still at each pose: the station takes a frame when the board is still "
-                               "and in a new pose. Confirm when the coverage is good.", guidance=work, interval_s=0.3)
+                               "and in a new pose. Confirm when the coverage is good.", guidance=work, interval_s=0.3,
+                               kind="hold_board", camera=cid)
             if state["count"] < 4:
                 raise StepFailed(f"camera {cid}: only {state['count']} free frames; Zhang's method needs at least 4")
             out[cid] = {"frames": state["count"], **coverage_payload(coverage)}
@@ -523,8 +526,14 @@ class Report(Step):
 
 
 def cpc_sequence(config: dict) -> list[Step]:
-    """The full CPC sequence; ``config["skip"]`` may name steps to leave out (e.g. for a re-capture)."""
+    """The full CPC sequence; ``config["skip"]`` may name steps to leave out (e.g. for a re-capture).
+    With ``config["navigation"]`` the paper's Section 5 check follows the report
+    (procedures/navigation_step.py: navigating from the LED beacons over a full turn)."""
+    from procedures.navigation_step import NavigationTurn  # it uses this module's device helpers
+
     steps = [Preparation(), Levelling(), LaserAlignment(), FreeFrames(), TurntableCapture(), Solve(), Verify(), Report()]
+    if config.get("navigation") is not None:
+        steps.append(NavigationTurn())
     skip = set(config.get("skip", []))
     return [s for s in steps if s.name not in skip]
 

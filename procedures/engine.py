@@ -175,14 +175,17 @@ class StepContext:
         await self._engine._checkpoint(self._control, f"paused by request during {self.step}")
 
     async def operator(self, prompt: str, *, guidance: Callable[[], Awaitable[dict]] | None = None,
-                       interval_s: float = 0.5, schema: dict | None = None) -> dict:
+                       interval_s: float = 0.5, schema: dict | None = None, kind: str | None = None,
+                       camera: str | None = None) -> dict:
         """Ask the operator and wait for ``Engine.confirm(run_id, step, inputs)``; returns the inputs.
 
         While waiting, ``guidance()`` is awaited every ``interval_s`` and its result emitted as a
         ``guidance`` event (an exception becomes a ``warning`` event). ``schema`` (a JSON Schema
         subset: type, properties, required, enum, minimum, maximum, additionalProperties) is
-        shown to the UI and checked by ``confirm``. A pause suspends the prompt (and guidance)
-        and asks again after the resume; an abort raises Aborted.
+        shown to the UI and checked by ``confirm``. ``kind`` (what is asked, e.g.
+        ``place_accelerometer_turntable``) and ``camera`` go into the prompt event for a UI or a
+        simulated technician that must not parse the prompt's words. A pause suspends the prompt
+        (and guidance) and asks again after the resume; an abort raises Aborted.
         """
         engine, c = self._engine, self._control
         while True:
@@ -197,7 +200,8 @@ class StepContext:
             guide: asyncio.Task | None = None
             try:
                 engine._transition(c, RunState.waiting_for_operator, prompt)
-                self.emit("operator_prompt", prompt=prompt, schema=schema)
+                self.emit("operator_prompt", prompt=prompt, schema=schema,
+                          **{k: v for k, v in (("kind", kind), ("camera", camera)) if v is not None})
                 if guidance is not None:
                     guide = asyncio.create_task(self._guide(guidance, interval_s), name=f"{self.run_id}:guidance")
                 answer = await prompt_.future

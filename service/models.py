@@ -10,12 +10,38 @@ from pydantic import BaseModel, ConfigDict, Field
 from procedures.cpc import MAX_FRAMES_PER_CAMERA, MIN_FRAMES_PER_CAMERA, TURNTABLE_FRAMES, cpc_sequence
 from procedures.store import EventRecord, FrameRecord, RunRecord, RunState, StepRecord
 
-STEP_NAMES: tuple[str, ...] = tuple(step.name for step in cpc_sequence({}))
+STEP_NAMES: tuple[str, ...] = tuple(step.name for step in cpc_sequence({"navigation": {}}))
 StepName = Literal[STEP_NAMES]  # type: ignore[valid-type] - the CPC sequence's step names
 
 
 class _Request(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+_Finite = dict(allow_inf_nan=False, ge=-100_000, le=100_000)
+
+
+class BeaconIn(_Request):
+    """An LED beacon at its surveyed position in the beacon frame (turntable-centred), mm."""
+
+    id: str = Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.-]+$")
+    x_mm: float = Field(**_Finite)
+    y_mm: float = Field(**_Finite)
+    z_mm: float = Field(**_Finite)
+    sigma_mm: float | None = Field(default=None, ge=0, le=100, description="survey 1-sigma per axis")
+
+
+class NavigationConfig(_Request):
+    """The paper's Section 5 check after the calibration: the body turns about Z_t and navigates
+    from the LED beacons at each heading (procedures/navigation_step.py)."""
+
+    beacons: list[BeaconIn] = Field(min_length=3, max_length=1000)
+    beacon_sigma_mm: float = Field(default=0.0, ge=0, le=100, description="for beacons given without a sigma")
+    headings_deg: list[float] | None = Field(default=None, min_length=1, max_length=720,
+                                             description="main-axis readings (default 0, 10, ..., 350)")
+    prior: Literal["turntable", "previous", "none"] = "turntable"
+    result_of_run: str | None = Field(default=None, max_length=64,
+                                      description="navigate with a finished run's calibration instead of this run's")
 
 
 class RunConfig(_Request):
@@ -27,6 +53,7 @@ class RunConfig(_Request):
         default=None, ge=MIN_FRAMES_PER_CAMERA, le=MAX_FRAMES_PER_CAMERA,
         description=f"turntable frames per camera (default {TURNTABLE_FRAMES})")
     note: str | None = Field(default=None, max_length=2000, description="free text kept with the run")
+    navigation: NavigationConfig | None = None
 
 
 class RunCreate(_Request):
@@ -56,7 +83,8 @@ class QueueOrder(_Request):
 class SimulatorAction(_Request):
     """What a technician's hands would do on a simulated station (refused on a real one)."""
 
-    action: Literal["place_accelerometer", "turn_board", "turn_laser", "hold_board", "put_board_down"]
+    action: Literal["place_accelerometer", "turn_board", "turn_laser", "hold_board", "put_board_down",
+                    "remove_board", "mount_board"]
     on: Literal["turntable", "board", "none"] | None = None
     rotation_deg: tuple[float, float, float] | None = None
     camera: str | None = Field(default=None, max_length=64)
@@ -128,6 +156,6 @@ class HistoryEntry(BaseModel):
     cameras: dict[str, Any]
 
 
-__all__ = ["RunConfig", "RunCreate", "ConfirmRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
+__all__ = ["BeaconIn", "NavigationConfig", "RunConfig", "RunCreate", "ConfirmRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
            "RunDetail", "PromptOut", "StationOut", "Health", "WhoAmI", "Accepted", "HistoryEntry", "EventRecord",
            "FrameRecord", "StepRecord", "STEP_NAMES"]

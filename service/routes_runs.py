@@ -86,8 +86,22 @@ def create_run(body: RunCreate, request: Request, caller: Caller = Depends(auth.
                            "them for a time: that needs the scheduler role")
         if when.tzinfo is None:
             when = when.replace(tzinfo=timezone.utc)
-    config = {k: v for k, v in body.config.model_dump().items() if v not in (None, [])}
+    config = {k: v for k, v in body.config.model_dump(exclude_none=True).items() if v != []}
     config["station"] = station
+    navigation = body.config.navigation
+    if navigation is not None:
+        lo, hi = worker.station.turntable.main_limits_deg
+        outside = [h for h in navigation.headings_deg or () if not lo <= h <= hi]
+        if outside:
+            raise ApiError(422, "invalid", f"navigation headings {outside} are outside the station's main-axis "
+                           f"limits [{lo:g}, {hi:g}] deg")
+        if navigation.result_of_run is not None:
+            source = get_run(hub, navigation.result_of_run)
+            path = run_folder(hub, source) / "result.json"
+            if source.state is not RunState.done or not path.is_file():
+                raise ApiError(409, "conflict", f"run {source.id} is {source.state.value} and has no result to "
+                               "navigate with")
+            config["navigation"]["result"] = str(path)
     run_id = hub.store.create_run(config, station=station, requested_by=caller.name, scheduled_for=when)
     worker.wake()
     return RunOut.of(hub.store.get_run(run_id))

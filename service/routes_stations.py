@@ -140,7 +140,8 @@ async def reset_fault(station: str, request: Request, _: Caller = Depends(auth.t
 
 @router.post("/stations/{station}/simulator", tags=["stations"],
              summary="A simulated station only: what the technician's hands would do (place the accelerometer, "
-                     "turn the board or the laser, hold the board in front of a camera, put it down)")
+                     "turn the board or the laser, hold a board in front of a camera, put it down, take the fixed "
+                     "board down or put it back)")
 async def simulator_action(station: str, body: SimulatorAction, request: Request,
                            _: Caller = Depends(auth.technician)) -> dict:
     w = worker_of(hub_of(request), station)
@@ -157,7 +158,8 @@ async def simulator_action(station: str, body: SimulatorAction, request: Request
         raise ApiError(422, "invalid", "place_accelerometer needs 'on': turntable, board or none")
     calls = {"place_accelerometer": lambda: lab.place_accelerometer(body.on),
              "turn_board": lambda: lab.turn_board(body.rotation_deg), "turn_laser": lambda: lab.turn_laser(body.rotation_deg),
-             "hold_board": lambda: lab.hold_board(body.camera), "put_board_down": lambda: lab.put_board_down(body.camera)}
+             "hold_board": lambda: lab.hold_board(body.camera), "put_board_down": lambda: lab.put_board_down(body.camera),
+             "remove_board": lambda: lab.mount_board(False), "mount_board": lambda: lab.mount_board(True)}
     try:
         state = await asyncio.to_thread(calls[a])
     except DeviceError as exc:

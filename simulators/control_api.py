@@ -11,6 +11,7 @@ Simulator-only (what a technician's hands or a fault would do; never used by dri
                                         every move asked, every position served, commands, connections
     GET  /truth                      -> the truth as a result document, and each capture's true angles and pose
     POST /board/turn                 -> turn the fixed board by a small rotation
+    POST /board/mount                -> take the fixed board down ({"mounted": false}) or put it back
     POST /laser/turn                 -> turn the laser's mount
     POST /accelerometer/place        -> put the accelerometer on the turntable, the board, or away
     POST /held-board/{id}            -> hold a board in front of camera {id} (rvec, tvec_mm); DELETE releases
@@ -45,6 +46,10 @@ class CaptureRequest(BaseModel):
 class Rotation(BaseModel):
     rotation_deg: tuple[float, float, float]
     about: Literal["board", "turntable"] = "board"
+
+
+class BoardMount(BaseModel):
+    mounted: bool
 
 
 class LaserTurn(BaseModel):
@@ -117,7 +122,8 @@ def create_app(station: "SimulatedStation") -> FastAPI:
                 "laser_on": station.laser_on(),
                 "laser_direction_b": station.lab.laser_direction_b.tolist(),
                 "accelerometer_on": station.lab.accelerometer_on,
-                "held_boards": sorted(station.lab.held)}
+                "held_boards": sorted(station.lab.held),
+                "board_mounted": station.lab.board_mounted}
 
     @app.get("/turntable/log")
     def turntable_log() -> dict:
@@ -132,6 +138,11 @@ def create_app(station: "SimulatedStation") -> FastAPI:
     @app.post("/board/turn")
     def turn_board(r: Rotation) -> dict:
         station.lab.turn_board(r.rotation_deg, r.about)
+        return state()
+
+    @app.post("/board/mount")
+    def mount_board(m: BoardMount) -> dict:
+        station.lab.mount_board(m.mounted)
         return state()
 
     @app.post("/laser/turn")

@@ -41,6 +41,8 @@ class Lab:
     laser_direction_b: Vec3 = field(init=False)
     accelerometer_on: Placement = "turntable"
     held: dict[str, HeldBoard] = field(default_factory=dict)
+    board_mounted: bool = True
+    """False once the technician has taken the fixed board down (for navigation from the beacons)."""
 
     def __post_init__(self) -> None:
         tt = self.scenario.turntable
@@ -67,6 +69,10 @@ class Lab:
         """Turn the laser's mount by a small rotation (deg) about the body axes."""
         with self._lock:
             self.laser_direction_b = rotvec_to_matrix(np.radians(np.asarray(rotation_deg, dtype=float))) @ self.laser_direction_b
+
+    def mount_board(self, mounted: bool) -> None:
+        """Take the fixed board down, or put it back where it was."""
+        self.board_mounted = bool(mounted)
 
     def place_accelerometer(self, where: Placement) -> None:
         self.accelerometer_on = where

@@ -465,7 +465,8 @@ class Renderer:
 
     def render(self, camera_id: str, C_k_w: np.ndarray, r_wk_w: np.ndarray, rng: np.random.Generator, *,
                exposure: float = 1.0, laser_spot_w: np.ndarray | None = None,
-               beacons_w: np.ndarray | None = None, blur_sigma_px: float | None = None) -> np.ndarray:
+               beacons_w: np.ndarray | None = None, blur_sigma_px: float | None = None,
+               board: bool = True) -> np.ndarray:
         """The image (height, width) camera ``camera_id`` takes at pose (C_k^w, r_wk^w mm).
 
         ``exposure`` multiplies all light (board, beacons, laser); the scene saturates at full
@@ -474,6 +475,7 @@ class Renderer:
         drawn when in front of the camera and not hidden behind the board. ``laser_spot_w``
         (3,) mm: the laser's spot on the board, a Gaussian of sigma 3 px, drawn when the
         board's front is seen. ``blur_sigma_px`` overrides the settings' blur (0: none).
+        ``board=False``: the board is taken down (nothing of it drawn, nothing hidden by it).
         Read noise (DN, from ``rng``) and quantisation last. Returns uint8, or uint16 scaled
         to 0..65535 when ``bit_depth`` is 16.
         """
@@ -481,14 +483,18 @@ class Renderer:
         cam = self.scenario.camera(camera_id).pinhole
         C = np.asarray(C_k_w, dtype=float)
         r = np.asarray(r_wk_w, dtype=float).ravel()
-        X, Y, valid = corners_on_board(*self.rays(camera_id), C, r)
-        image = board_image(self.grid, X, Y, valid, st.background_dn)
+        if board:
+            X, Y, valid = corners_on_board(*self.rays(camera_id), C, r)
+            image = board_image(self.grid, X, Y, valid, st.background_dn)
+        else:
+            image = np.full((cam.height, cam.width), float(st.background_dn))
         sigma = st.blur_sigma_px if blur_sigma_px is None else blur_sigma_px
         image = self._blur(image, sigma)
         image = np.minimum(image * exposure, FULL_SCALE_DN)
         if beacons_w is not None and len(beacons_w):
-            self._draw_beacons(image, cam, C, r, np.asarray(beacons_w, dtype=float).reshape(-1, 3), exposure)
-        if laser_spot_w is not None and r[2] < 0:
+            self._draw_beacons(image, cam, C, r, np.asarray(beacons_w, dtype=float).reshape(-1, 3), exposure,
+                               occluding_board=board)
+        if laser_spot_w is not None and board and r[2] < 0:
             self._draw_points(image, cam, C, r, np.asarray(laser_spot_w, dtype=float).reshape(1, 3),
                               LASER_SIGMA_PX, LASER_PEAK * FULL_SCALE_DN * exposure)
         return self._digitise(np.minimum(image, FULL_SCALE_DN), rng)
@@ -501,8 +507,9 @@ class Renderer:
         return cv2.GaussianBlur(image, (0, 0), sigma_px, sigmaY=sigma_px, borderType=cv2.BORDER_REFLECT)
 
     def _draw_beacons(self, image: FloatImage, cam: PinholeCamera, C: Mat3, r: Vec3, beacons_w: NDArray[np.float64],
-                      exposure: float) -> None:
-        visible = ~occluded_by_board(self.scenario.board, beacons_w, r)
+                      exposure: float, occluding_board: bool = True) -> None:
+        visible = (~occluded_by_board(self.scenario.board, beacons_w, r) if occluding_board
+                   else np.ones(len(beacons_w), dtype=bool))
         peak = (BEACON_PEAK * FULL_SCALE_DN - self.settings.background_dn) * exposure
         self._draw_points(image, cam, C, r, beacons_w[visible], BEACON_SIGMA_PX, peak)
 

@@ -172,6 +172,21 @@ class Beacon(_Strict):
     """In the navigation world frame (turntable-centred, SCENARIO.md)."""
 
 
+class NavigationSettings(_Strict):
+    """The Section 5 experiment (scenario ``paper-navigation``): the body turns about Z_t at aux 0.
+
+    The beacon frame n is the turntable frame moved up to O_b at the zero pose (the platform
+    centre): axes parallel to the turntable's, so at main angle Ω the body's pose in it is
+    C_b^n = Rz(Ω), O_b = (0, 0, 0), and C_w^b (the paper's) has Euler 2-1-3 (0, 0, Ω).
+    """
+
+    headings_deg: list[float] = Field(default_factory=lambda: [10.0 * k for k in range(36)])
+    beacons_lit: bool = False
+    """Whether the simulated station's cameras see the beacons (lit LEDs) in every frame."""
+    exposure: float = 1.0
+    """Exposure factor of the navigation frames (1: the renderer's nominal levels)."""
+
+
 class CaptureSettings(_Strict):
     turntable_frames: int = 11
     free_frames: int = 10
@@ -201,6 +216,7 @@ class Scenario(_Strict):
     corner_noise_px: float = 0.1
     capture: CaptureSettings = Field(default_factory=CaptureSettings)
     render: RenderSettings = Field(default_factory=RenderSettings)
+    navigation: NavigationSettings = Field(default_factory=NavigationSettings)
 
     def camera(self, camera_id: str) -> CameraTruth:
         return next(c for c in self.cameras if c.id == camera_id)
@@ -225,6 +241,24 @@ class Scenario(_Strict):
         return camera_pose_in_world(tt.C_t_w, tt.r_wt_w,
                                     C_b_t(main_deg, aux_deg, tt.kinematics, tt.axis_nonorthogonality_deg),
                                     tt.mount_height_mm, cam.C_k_b, cam.r_bk_b)
+
+    @property
+    def beacons_w(self) -> np.ndarray:
+        """The beacons' listed (surveyed) positions (N, 3) mm in the beacon frame."""
+        return np.array([b.position_mm for b in self.beacons], dtype=float).reshape(-1, 3)
+
+    def true_beacons_w(self, seed: int) -> np.ndarray:
+        """Where the beacons truly are (N, 3) mm: the listed positions plus the survey error,
+        N(0, beacon_sigma_mm²) per axis, drawn from ``seed``."""
+        rng = np.random.default_rng([seed, 7])
+        return self.beacons_w + self.beacon_sigma_mm * rng.standard_normal(self.beacons_w.shape)
+
+    def navigation_camera_pose(self, camera_id: str, main_deg: float) -> tuple[Mat3, Vec3]:
+        """Camera k's true pose (C_k^n, r_nk^n mm) in the beacon frame with the main axis at ``main_deg``
+        (aux 0): C_k^n = Rz(main) C_k^b, r_nk^n = Rz(main) r_bk^b (NavigationSettings)."""
+        cam = self.camera(camera_id)
+        C_b_n = C_b_t(main_deg, 0.0, self.turntable.kinematics)
+        return C_b_n @ cam.C_k_b, C_b_n @ cam.r_bk_b
 
     def truth_result(self) -> ResultDocument:
         """The scenario's truth as a DATASET.md result document (method ``truth``)."""
@@ -263,7 +297,7 @@ class Scenario(_Strict):
 
 # --- loading --------------------------------------------------------------------------
 
-SCENARIO_FILES = ("paper", "paper-misaligned")
+SCENARIO_FILES = ("paper", "paper-misaligned", "paper-navigation")
 
 
 def load_scenario(name: str, seed: int = 0) -> Scenario:

@@ -61,6 +61,8 @@ class SimulatedStation:
         self.renderer = Renderer(scenario)
         self._rng = np.random.default_rng(seed)
         self._rng_lock = threading.Lock()
+        lit = scenario.beacons and scenario.navigation.beacons_lit
+        self._true_beacons_n = scenario.true_beacons_w(seed) if lit else None
         tt = scenario.turntable
         self.turntable = TurntableModel(
             main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg, max_speed_deg_s=tt.max_speed_deg_s,
@@ -130,12 +132,24 @@ class SimulatedStation:
     def laser_on(self) -> bool:
         return bool(self.turntable.laser_on)
 
+    def beacons_in_board_frame(self) -> np.ndarray | None:
+        """The LED beacons where they truly are (listed positions plus the survey error of this
+        station's seed), in the board frame w the renderer draws in: they are fixed in the lab, in
+        the turntable-centred beacon frame n (origin O_b at the zero pose), so P_w = r_wt^w +
+        C_t^w (P_n + (0, 0, h)) with the board where the technician has put it now."""
+        if self._true_beacons_n is None:
+            return None
+        C_t_w, r_wt_w = self.lab.board_placement()
+        h = self.scenario.turntable.mount_height_mm
+        return r_wt_w + (self._true_beacons_n + np.array([0.0, 0.0, h])) @ C_t_w.T
+
     def capture(self, camera_id: str, exposure_us: float | None, gain_db: float | None) -> Shot:
         """Render camera ``camera_id``'s view now: the board it sees, at the table's true angles, with
         the laser's spot when the laser is on."""
         main, aux = self.true_angles()
         C_k_w, r_wk_w = self.lab.camera_pose(camera_id, main, aux)
-        spot = self.lab.laser_spot_w(main, aux) if self.laser_on() and camera_id not in self.lab.held else None
+        spot = (self.lab.laser_spot_w(main, aux)
+                if self.laser_on() and camera_id not in self.lab.held and self.lab.board_mounted else None)
         exposure = exposure_us or NOMINAL_EXPOSURE_US
         gain = 10.0 ** ((gain_db or 0.0) / 20.0)
         with self._rng_lock:
@@ -143,7 +157,9 @@ class SimulatedStation:
             self._counters[camera_id] += 1
             counter = self._counters[camera_id]
         image = self.renderer.render(camera_id, C_k_w, r_wk_w, rng, exposure=exposure / NOMINAL_EXPOSURE_US * gain,
-                                     laser_spot_w=spot)
+                                     laser_spot_w=spot,
+                                     beacons_w=None if camera_id in self.lab.held else self.beacons_in_board_frame(),
+                                     board=self.lab.board_mounted or camera_id in self.lab.held)
         rvec, tvec = pose_to_rvec_tvec(C_k_w, r_wk_w)
         held = camera_id in self.lab.held
         self.capture_truth[camera_id][counter] = {

@@ -90,6 +90,8 @@ class SimulatedTechnician:
             turn = self._guidance["laser_alignment"]["turn_board_deg"]
             await self.act(f"turn the board by {turn} deg (laser {n})", "POST", "/board/turn",
                            {"rotation_deg": turn, "about": "board"})
+        elif step == "navigation":
+            await self.act("take the board down", "POST", "/board/mount", {"mounted": False})
         elif step == "free_frames":
             camera = prompt.split("in front of camera ", 1)[1].split(" ", 1)[0]
             self._free_camera = camera
