@@ -255,7 +255,7 @@ class LaserAlignment(Step):
                                      f"{len(sweep)} sweep positions; check the laser and the exposure")
                 g = laser_guidance(fit_trace(np.array(points), aux_deg=used), station.tolerances.laser_trace_deg)
                 payload = {**jsonable(g), "instruction": g.instruction, "turn_board_deg": [0.0, 0.0, g.turn_about_z_deg],
-                           "trace_mm": np.array(points).tolist()}
+                           "trace_mm": np.array(points).tolist(), "camera": ref}
                 ctx.emit("guidance", step=self.name, **payload)
                 if g.within_tolerance:
                     break
@@ -393,6 +393,7 @@ class TurntableCapture(Step):
             if fid in done:
                 continue
             await ctx.checkpoint()
+            ctx.emit("moving_to", frame_id=fid, camera=cid, main_deg=main, aux_deg=aux)
             await guarded("turntable", dev.turntable.move_to(main, aux))
             reading = await guarded("turntable", dev.turntable.read_position())
             for attempt in (1, 2):

@@ -112,6 +112,8 @@ class PromptOut(BaseModel):
     prompt: str
     schema_: dict[str, Any] | None = Field(default=None, alias="schema", serialization_alias="schema")
     seq: int
+    kind: str | None = Field(default=None, description="what is asked, e.g. place_accelerometer_board, hold_board")
+    camera: str | None = None
 
     model_config = ConfigDict(populate_by_name=True)
 
@@ -127,6 +129,7 @@ class StationOut(BaseModel):
     name: str
     simulated: bool
     cameras: list[str]
+    board: dict[str, Any] = Field(description="the calibration board (DATASET.md's board object)")
     limits: dict[str, Any]
     running_run: str | None
     queued: int

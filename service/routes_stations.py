@@ -44,6 +44,7 @@ def _station_out(w: "StationWorker", hub) -> StationOut:  # noqa: ANN001
     queued = hub.store.list_runs(state=RunState.queued, station=w.name, limit=1000)
     interrupted = hub.store.list_runs(state=RunState.interrupted, station=w.name, limit=100)
     return StationOut(name=w.name, simulated=bool(w.station.simulator), cameras=list(w.station.cameras),
+                      board=w.station.board.model_dump(mode="json"),
                       limits={"main_deg": list(t.main_limits_deg), "aux_deg": list(t.aux_limits_deg),
                               "max_speed_deg_s": t.max_speed_deg_s},
                       running_run=w.running_run, queued=len(queued), interrupted=[r.id for r in interrupted])

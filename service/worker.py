@@ -180,7 +180,8 @@ class StationWorker:
             async for ev in events:
                 if ev.type == "operator_prompt":
                     self.prompts[ev.run_id] = {"step": ev.payload.get("step"), "prompt": ev.payload.get("prompt", ""),
-                                               "schema": ev.payload.get("schema"), "seq": ev.seq}
+                                               "schema": ev.payload.get("schema"), "seq": ev.seq,
+                                               "kind": ev.payload.get("kind"), "camera": ev.payload.get("camera")}
                 elif ev.type in ("operator_confirmed", "step_finished", "step_failed") or (
                         ev.type == "state" and ev.payload.get("state") != "waiting_for_operator"):
                     self.prompts.pop(ev.run_id, None)

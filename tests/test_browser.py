@@ -1,0 +1,313 @@
+"""The technician's UI in a real browser: Playwright driving Debian's Chromium against `mfns serve`.
+
+A person's whole calibration of the simulated `paper-misaligned` station from the UI alone: log
+in, start a run, answer every operator step (the Simulator panel is the technician's hands),
+watch the capture, read the results with their plots. A screenshot of each step is kept in
+tests/artifacts/screenshots/. Also: a viewer token sees no start or jog button, and a wrong
+token shows the server's own message.
+
+Timeouts are safety nets for a hung service, never assertions about speed.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import pytest
+
+import playwright.sync_api as playwright_sync
+from browser_helpers import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS, TOKENS, running_service
+
+expect = playwright_sync.expect
+PlaywrightTimeout = playwright_sync.TimeoutError
+
+SAFETY_MS = 120_000  # for one wait: only a hung service takes this long
+RUN_SAFETY_S = 600
+VIEWPORT = {"width": 1366, "height": 768}
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    with running_service(tmp_path_factory.mktemp("browser-service")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: the browser tests use Debian's chromium (apt-get install chromium); "
+                    "never `playwright install`")
+    with playwright_sync.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser, service):
+    context = browser.new_context(viewport=VIEWPORT, base_url=service.url)
+    # nothing leaves 127.0.0.1
+    context.route(re.compile(r"^(?!https?://127\.0\.0\.1[:/]).*"), lambda route: route.abort())
+    pg = context.new_page()
+    pg.set_default_timeout(SAFETY_MS)
+    expect.set_options(timeout=SAFETY_MS)
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.on("console", lambda m: errors.append(m.text) if m.type == "error" and "Failed to load resource" not in m.text
+          else None)
+    pg.errors = errors
+    yield pg
+    context.close()
+
+
+class Shots:
+    def __init__(self, name: str) -> None:
+        self.folder = SCREENSHOTS / name
+        self.folder.mkdir(parents=True, exist_ok=True)
+        for old in self.folder.glob("*.png"):
+            old.unlink()
+        self.n = 0
+        self.taken: list[str] = []
+
+    def __call__(self, page, what: str, full_page: bool = False) -> None:
+        self.n += 1
+        name = f"{self.n:02d}-{what}.png"
+        page.screenshot(path=str(self.folder / name), full_page=full_page)
+        self.taken.append(what)
+
+
+def log_in(page, token: str) -> None:
+    page.goto("/")
+    page.fill("#token", token)
+    page.click("#login")
+
+
+# --- driving the wizard ------------------------------------------------------------------------
+
+def sim_then_confirm(page, sim_button: str) -> None:
+    """Do what the Simulator panel offers (the technician's hands), then confirm the prompt."""
+    page.click(sim_button)
+    expect(page.locator("#sim-done")).to_contain_text("Done")
+    page.click("#confirm")
+
+
+def free_frames(page, shots) -> None:
+    hold = page.locator("#sim-hold")
+    camera = re.search(r"camera (\S+)", hold.inner_text()).group(1)
+    shot_taken = False
+    while True:
+        count = page.locator(f'#free-count[data-camera="{camera}"]')
+        expect(count).to_have_count(1)
+        if count.get_attribute("data-done") == "true":
+            break
+        frames = int(count.get_attribute("data-frames") or 0)
+        if frames >= 3 and not shot_taken:
+            expect(page.locator("svg.coverage .mark").first).to_be_visible()
+            expect(page.locator(f'figure.camera[data-camera="{camera}"][data-loaded="true"]')).to_have_count(1)
+            shots(page, f"free-frames-{camera}")
+            shot_taken = True
+        hold.click()  # a new pose; the station takes a frame when the board is still and new
+        try:  # a pose that gives no frame (not new enough) is replaced by another, as a person would
+            page.wait_for_function(
+                """([cam, n]) => { const e = document.querySelector('#free-count');
+                     return e && e.dataset.camera === cam && (Number(e.dataset.frames) > n || e.dataset.done === 'true'); }""",
+                arg=[camera, frames], timeout=5000)
+        except PlaywrightTimeout:
+            pass
+    expect(page.locator("#free-frames-table tbody tr").first).to_be_visible()
+    sim_then_confirm(page, "#sim-put-down")
+
+
+def answer(page, step: str, shots) -> None:
+    prompt = page.locator("#prompt-text").inner_text()
+    if step == "preparation":
+        expect(page.locator('figure.camera[data-loaded="true"]')).to_have_count(3)  # the live views came in
+        shots(page, "preparation")
+        page.click("#confirm")
+    elif step == "levelling" and "mounting surface" in prompt:
+        shots(page, "levelling-accelerometer-on-turntable")
+        sim_then_confirm(page, "#sim-accel-turntable")
+    elif step == "levelling" and "back of the board" in prompt:
+        sim_then_confirm(page, "#sim-accel-board")
+    elif step == "levelling":
+        expect(page.locator("svg.level .mark")).to_have_count(1)
+        expect(page.locator("#tilt-table")).to_contain_text("Tilt about X")
+        shots(page, "levelling-bubble")
+        sim_then_confirm(page, "#sim-turn-board")
+    elif step == "laser_alignment":
+        expect(page.locator("svg.laser .mark.spot").first).to_be_visible()
+        expect(page.locator("#turn-direction")).to_contain_text("about Z")
+        shots(page, "laser-alignment-trace")
+        sim_then_confirm(page, "#sim-turn-board")
+    elif step == "free_frames":
+        free_frames(page, shots)
+    else:
+        page.click("#confirm")
+
+
+def watch(page, step: str, shots, seen: set) -> None:
+    """Screenshots of the steps that need no answer, while they run."""
+    if step == "turntable_capture" and step not in seen:
+        text = page.locator("#progress-text")
+        expect(text).to_contain_text(re.compile(r"^([4-9]|\d\d) of \d+"))
+        expect(text).to_contain_text("left")  # the time left
+        expect(page.locator("#dials svg.dial .mark.needle")).to_have_count(2)
+        expect(page.locator("#dials svg.dial .mark.target")).to_have_count(2)
+        shots(page, "turntable-capture")
+        seen.add(step)
+        page.click("#pause")  # pause is at hand during the capture, and the run goes on after a resume
+        expect(page.locator("#run-state .badge")).to_have_text("paused")
+        shots(page, "turntable-capture-paused")
+        page.click("#resume")
+        expect(page.locator("#run-state .badge")).to_have_text("running")
+    elif step in ("solve", "verify") and step not in seen:
+        shots(page, step)
+        seen.add(step)
+
+
+def drive(page, shots) -> str:
+    deadline = time.monotonic() + RUN_SAFETY_S
+    seen: set[str] = set()
+    while time.monotonic() < deadline:
+        state = page.locator("#run-state .badge").inner_text().strip()
+        if state in ("done", "failed", "aborted"):
+            return state
+        step = page.locator(".screen-inner").get_attribute("data-step")
+        prompt = page.locator(f'.prompt[data-step="{step}"]')
+        if state == "waiting for operator" and prompt.count():
+            seq = prompt.get_attribute("data-seq")
+            answer(page, step, shots)
+            page.wait_for_selector(f'.prompt[data-seq="{seq}"]', state="detached")
+        else:
+            watch(page, step, shots, seen)
+            page.wait_for_timeout(200)
+    raise AssertionError(f"the run did not end within {RUN_SAFETY_S} s (a hung service?)")
+
+
+# --- the tests ---------------------------------------------------------------------------------------
+
+def test_calibrate_the_simulated_station_from_the_ui(page, service):
+    shots = Shots("calibration")
+    log_in(page, TOKENS["technician"])
+    expect(page.locator("#who-name")).to_have_text("tech (technician)")
+    expect(page.locator("table.runs")).to_be_visible()
+    shots(page, "runs")
+
+    page.click("#new-run-link")
+    page.fill("#frames", "8")
+    page.fill("#note", "browser test: the whole CPC sequence from the UI")
+    shots(page, "new-run")
+    page.click("#start-run")
+    expect(page).to_have_url(re.compile(r"#/run/"))
+    expect(page.locator("#pause")).to_be_visible()  # pause and abort at hand from the start
+    expect(page.locator("#abort")).to_be_visible()
+
+    state = drive(page, shots)
+    assert state == "done", page.locator("#state-message").inner_text()
+    expect(page.locator("#report-table tbody tr")).to_have_count(3)
+    shots(page, "report")
+    for step in ("levelling", "laser_alignment", "free_frames", "turntable_capture", "verify"):
+        page.click(f'.step[data-step="{step}"]')  # the finished steps stay readable
+        expect(page.locator(f'.screen-inner[data-step="{step}"]')).to_be_visible()
+    shots(page, "verify-after-the-run")
+
+    page.click("#results-link")
+    rows = page.locator("#result-table tbody tr")
+    expect(rows).to_have_count(3)
+    for i in range(3):
+        cells = rows.nth(i).locator("td")
+        for k in (0, 2, 3, 4):  # Euler angles, position, fx fy, cx cy: each with its 1σ
+            assert cells.nth(k).inner_text().count("±") >= 2, rows.nth(i).inner_text()
+        assert re.search(r"\d", cells.nth(1).inner_text()), rows.nth(i).inner_text()  # σ about the body axes
+    assert sorted(rows.nth(i).get_attribute("data-camera") for i in range(3)) == ["x", "y", "z"]
+    expect(page.locator("#compare table")).to_have_count(3)  # method=paper beside method=joint
+    assert page.locator("#plot-per-frame svg .mark").count() >= 3 * 8
+    expect(page.locator("#plot-per-camera svg .mark")).to_have_count(3)
+    assert page.locator("#plot-vectors svg .mark").count() > 100
+    expect(page.locator("#history svg")).to_have_count(3)
+    assert page.locator("#history svg .mark").count() >= 3
+    shots(page, "results", full_page=True)
+    page.select_option("#drift-param", "position_in_body_mm.2")
+    page.select_option("#vec-camera", "z")
+    assert page.locator("#plot-vectors svg .mark").count() > 100
+    shots(page, "results-drift-and-vectors-of-z", full_page=True)
+
+    page.click('#nav a[data-nav="schedule"]')
+    expect(page.locator("section.card h3").first).to_be_visible()
+    shots(page, "schedule")
+    page.click('#nav a[data-nav="devices"]')
+    expect(page.locator("#status-table")).to_contain_text("Main axis")
+    expect(page.locator("#jog")).to_be_visible()
+    shots(page, "devices")
+    assert not page.errors, page.errors
+
+
+def test_a_viewer_sees_no_start_or_jog_buttons(page, service):
+    shots = Shots("viewer")
+    log_in(page, TOKENS["viewer"])
+    expect(page.locator("#who-name")).to_have_text("viewer (viewer)")
+    expect(page.locator("table.runs")).to_be_visible()
+    expect(page.locator("#new-run-link")).to_have_count(0)
+    expect(page.locator('#nav a[data-nav="new"]')).to_be_hidden()
+    shots(page, "runs")
+    page.click('#nav a[data-nav="devices"]')
+    expect(page.locator("#status-table")).to_be_visible()
+    expect(page.locator("#no-controls")).to_be_visible()
+    for control in ("#jog", "#home", "#stop", "#reset-fault"):
+        expect(page.locator(control)).to_have_count(0)
+    shots(page, "devices")
+    status, runs = service.api("/api/runs", TOKENS["viewer"])
+    if status == 200 and runs:
+        page.goto(f"/#/run/{runs[0]['id']}")
+        expect(page.locator("#screen .screen-inner")).to_be_visible()
+        for control in ("#pause", "#resume", "#abort", "#confirm", "#sim-hold", "#stop-table"):
+            expect(page.locator(control)).to_have_count(0)
+        shots(page, "run")
+    assert not page.errors, page.errors
+
+
+def test_a_wrong_token_shows_the_servers_message(page, service):
+    shots = Shots("login")
+    status, body = service.api("/api/whoami", "not-a-token-of-this-service")
+    assert status == 401
+    log_in(page, "not-a-token-of-this-service")
+    expect(page.locator(".login .message.error")).to_have_text(body["message"])
+    expect(page.locator("#nav")).to_be_hidden()
+    shots(page, "wrong-token")
+    page.fill("#token", TOKENS["technician"])  # then the right one, from the keyboard
+    expect(page.locator("#token")).to_be_focused()
+    page.keyboard.press("Tab")
+    expect(page.locator("#login")).to_be_focused()
+    page.keyboard.press("Shift+Tab")
+    page.keyboard.press("Enter")
+    expect(page.locator("#who-name")).to_have_text("tech (technician)")
+    shots(page, "logged-in")
+
+
+def test_a_scheduler_reorders_the_queue(page, service):
+    shots = Shots("schedule")
+    created = []
+    for n in range(3):  # the first executes (it waits at preparation), the others queue behind it
+        status, run = service.api("/api/runs", TOKENS["technician"], {"config": {"note": f"queued {n}"}})
+        assert status == 201, run
+        created.append(run["id"])
+    try:
+        log_in(page, TOKENS["admin"])
+        expect(page.locator("#who-name")).to_have_text("boss (admin)")
+        page.click('#nav a[data-nav="schedule"]')
+        rows = page.locator("section.card table tbody tr[data-run]")
+        expect(rows).to_have_count(2)
+        first, second = rows.nth(0).get_attribute("data-run"), rows.nth(1).get_attribute("data-run")
+        shots(page, "queue")
+        rows.nth(0).locator("button.down").click()
+        expect(rows.nth(0)).to_have_attribute("data-run", second)
+        expect(rows.nth(1)).to_have_attribute("data-run", first)
+        station = service.api("/api/stations")[1][0]["name"]
+        status, queue = service.api(f"/api/stations/{station}/queue")
+        assert [r["id"] for r in queue] == [second, first]
+        shots(page, "queue-reordered")
+    finally:
+        for run_id in reversed(created):
+            service.api(f"/api/runs/{run_id}/abort", TOKENS["technician"], {}, "POST")

@@ -1,0 +1,59 @@
+"""`mfns serve` out of the box: no station file, no tokens configured. It starts the simulated
+paper station itself, keeps its runs under ./var/, and prints the URL and the tokens it made."""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_without_arguments_runs_the_simulated_station_and_prints_url_and_tokens(tmp_path):
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MFNS_")}
+    proc = subprocess.Popen([str(ROOT / ".venv/bin/mfns"), "serve", "--port", str(port), "--sim-modbus-port", "0",
+                             "--sim-control-port", "0", "--log-level", "warning"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines: list[str] = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any(line.startswith("admin token:") for line in lines):
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line.rstrip("\n"))
+        text = "\n".join(lines)
+        assert f"http://127.0.0.1:{port}/" in text, text
+        tokens = dict(re.findall(r"^(technician|admin) token: (\S+)$", text, re.M))
+        assert set(tokens) == {"technician", "admin"} and tokens["technician"] != tokens["admin"]
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                health = httpx.get(url + "/api/health", timeout=2).json()
+                break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        assert health["stations"][0].startswith("sim-paper-")
+        who = httpx.get(url + "/api/whoami", headers={"Authorization": f"Bearer {tokens['admin']}"}).json()
+        assert who == {"name": "admin", "role": "admin"}
+        assert httpx.get(url + "/", timeout=5).status_code == 200  # the UI
+        assert (tmp_path / "var" / "runs.sqlite").is_file() and (tmp_path / "var" / "sim-station.toml").is_file()
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=60)
+    # uvicorn shuts down on SIGTERM, then re-raises it: -15 is a clean stop here
+    assert proc.returncode in (0, -15) and "Traceback" not in err, err[-2000:]

@@ -1,0 +1,160 @@
+// The results of a run: per-camera table with 1σ, the method=paper figures beside the joint
+// ones, residual plots (per frame, per camera, vectors over the image) and the station's
+// history of calibrations (the drift of each parameter over time, with 1σ bars).
+
+import { ApiError, get } from "./api.js";
+import { act, button, clear, fmt, fmtTime, h, messageBox } from "./dom.js";
+import { PALETTE, barChart, errorPlot, vectorField } from "./plot.js";
+import { downloads } from "./run.js";
+import { stateBadge } from "./runs.js";
+
+const PARAMS = [
+  ["euler_213_deg.0", "Euler 2-1-3, 1st angle (°)"], ["euler_213_deg.1", "Euler 2-1-3, 2nd angle (°)"],
+  ["euler_213_deg.2", "Euler 2-1-3, 3rd angle (°)"], ["position_in_body_mm.0", "position x in body (mm)"],
+  ["position_in_body_mm.1", "position y in body (mm)"], ["position_in_body_mm.2", "position z in body (mm)"],
+  ["fx", "fx (px)"], ["fy", "fy (px)"], ["cx", "cx (px)"], ["cy", "cy (px)"],
+];
+
+async function optional(path) {
+  try { return await get(path); } catch (e) {
+    if (e instanceof ApiError && e.status === 404) return { missing: e.message };
+    throw e;
+  }
+}
+
+/** value and σ of a parameter of a camera of a result document ("euler_213_deg.1", "fx", ...). */
+function param(cam, key) {
+  if (!cam) return [NaN, NaN];
+  const [name, i] = key.split(".");
+  const sig = cam.sigma || {};
+  if (i !== undefined) return [cam[name]?.[Number(i)], sig[name]?.[Number(i)]];
+  const v = cam.intrinsics ? cam.intrinsics[name] : cam[name];
+  return [v, sig[name]];
+}
+
+const pm = (v, s, d) => (Number.isFinite(s) && s > 0 ? `${fmt(v, d)} ± ${fmt(s, d + 1)}` : fmt(v, d));
+const digits = (key) => (key.startsWith("euler") ? 4 : key.startsWith("position") ? 3 : 2);
+
+export async function resultsPage(el, runId) {
+  const box = messageBox();
+  const id = encodeURIComponent(runId);
+  const run = await get(`/runs/${id}`);
+  clear(el, h("div", { class: "page-head" }, h("h2", {}, "Results of run ", h("span", { class: "mono" }, runId)), stateBadge(run.state),
+    h("a", { href: `#/run/${id}`, class: "btn" }, "The run's steps")), box);
+  const joint = await optional(`/runs/${id}/result`);
+  if (joint.missing) { box.error(joint.missing); return; }
+  const [paper, residuals, history] = await Promise.all([optional(`/runs/${id}/result?method=paper`),
+    optional(`/runs/${id}/residuals`), get(`/stations/${encodeURIComponent(run.station)}/history`).catch((e) => ({ missing: e.message }))]);
+  const cams = Object.keys(joint.cameras || {});
+
+  // --- the per-camera table ----------------------------------------------------------------
+  const summary = h("table", { class: "table results", id: "result-table" },
+    h("caption", {}, `method=joint · ${joint.dataset?.frames_used ?? "?"} frames · RMS ${fmt(joint.residuals?.rms_px, 4)} px · corner σ ${fmt(joint.residuals?.sigma_px, 4)} px`),
+    h("thead", {}, h("tr", {}, ["Camera", "Euler 2-1-3 (°) ± 1σ", "Rotation 1σ about the body axes (°)", "Position in body (mm) ± 1σ", "fx, fy (px) ± 1σ", "cx, cy (px) ± 1σ", "RMS (px)"].map((t) => h("th", { scope: "col" }, t)))),
+    h("tbody", {}, cams.map((c) => {
+      const k = joint.cameras[c], sg = k.sigma || {};
+      return h("tr", { dataset: { camera: c } }, h("th", { scope: "row" }, c),
+        h("td", { class: "num" }, k.euler_213_deg.map((v, i) => pm(v, sg.euler_213_deg?.[i], 4)).join("\n")),
+        h("td", { class: "num" }, (sg.rotation_body_deg || []).map((v) => fmt(v, 5)).join("\n") || "–"),
+        h("td", { class: "num" }, k.position_in_body_mm.map((v, i) => pm(v, sg.position_in_body_mm?.[i], 3)).join("\n")),
+        h("td", { class: "num" }, [pm(k.intrinsics.fx, sg.fx, 2), pm(k.intrinsics.fy, sg.fy, 2)].join("\n")),
+        h("td", { class: "num" }, [pm(k.intrinsics.cx, sg.cx, 2), pm(k.intrinsics.cy, sg.cy, 2)].join("\n")),
+        h("td", { class: "num" }, fmt(k.intrinsics.rms_px, 4)));
+    })));
+  const tt = joint.turntable || {};
+  const turntable = h("p", { class: "muted", id: "turntable-result" },
+    `Turntable in the world (C_t^w): Euler 2-1-3 ${(tt.euler_213_deg || []).map((v, i) => pm(v, tt.sigma?.euler_213_deg?.[i], 4)).join(", ")} °; `,
+    `origin ${(tt.origin_in_world_mm || []).map((v, i) => pm(v, tt.sigma?.origin_in_world_mm?.[i], 3)).join(", ")} mm.`);
+  const warnings = (joint.warnings || []).length ? h("ul", { class: "warnings" }, joint.warnings.map((w) => h("li", {}, w))) : null;
+
+  // --- method=paper beside method=joint ------------------------------------------------------
+  const compare = h("section", { class: "compare", id: "compare" }, h("h3", {}, "method=paper beside method=joint"));
+  if (paper.missing) compare.append(h("p", { class: "muted" }, paper.missing));
+  else {
+    compare.append(h("p", { class: "hint" }, "The paper's chain (Appendix A) is kept as the baseline; the joint estimator is the result. ",
+      ...(paper.warnings || []).map((w) => `${w}. `)));
+    compare.append(h("div", { class: "compare-grid" }, cams.map((c) => h("table", { class: "table compact", id: `compare-${c}` },
+      h("caption", {}, `camera ${c}`),
+      h("thead", {}, h("tr", {}, ["", "joint ± 1σ", "paper", "paper − joint"].map((t) => h("th", { scope: "col" }, t)))),
+      h("tbody", {}, PARAMS.map(([key, label]) => {
+        const [v, sg] = param(joint.cameras[c], key), [p, ps] = param(paper.cameras?.[c], key), d = digits(key);
+        return h("tr", {}, h("th", { scope: "row" }, label), h("td", { class: "num" }, pm(v, sg, d)),
+          h("td", { class: "num" }, pm(p, ps, d)), h("td", { class: "num" }, fmt(p - v, d)));
+      }))))));
+    compare.append(h("div", { class: "plot-card" }, h("h4", {}, "RMS reprojection per camera, joint and paper (px)"),
+      barChart(cams.flatMap((c, i) => [
+        { label: `${c} joint`, value: joint.cameras[c].intrinsics.rms_px, color: PALETTE[i % PALETTE.length] },
+        { label: `${c} paper`, value: paper.cameras?.[c]?.intrinsics?.rms_px ?? NaN, color: "#8a8a8a" }]), { label: "RMS per camera, joint and paper", ylabel: "px", h: 200 })));
+  }
+
+  // --- residuals ---------------------------------------------------------------------------
+  const res = h("section", { class: "residuals", id: "residuals" }, h("h3", {}, "Residuals"));
+  const perFrame = residuals.missing
+    ? Object.fromEntries(Object.entries(joint.residuals?.per_frame || {}).map(([f, r]) => [f, { camera: f.split("-")[0], rms_px: r, kind: f.includes("-free-") ? "free" : "turntable" }]))
+    : residuals.per_frame || {};
+  const perCamera = residuals.missing ? Object.fromEntries(cams.map((c) => [c, joint.cameras[c].intrinsics.rms_px])) : residuals.per_camera || {};
+  const colour = (c) => PALETTE[Math.max(0, cams.indexOf(c)) % PALETTE.length];
+  const frames = Object.entries(perFrame).sort(([a, x], [b, y]) => (x.camera + a).localeCompare(y.camera + b));
+  res.append(h("div", { class: "plot-row" },
+    h("div", { class: "plot-card wide", id: "plot-per-frame" }, h("h4", {}, `RMS per frame (px), ${frames.length} frames, coloured by camera`),
+      barChart(frames.map(([f, r]) => ({ label: f, value: r.rms_px, color: colour(r.camera), title: `${f} (${r.kind}): ${fmt(r.rms_px, 4)} px` })),
+        { label: "RMS per frame", ylabel: "px", w: 760, h: 220, refLine: joint.residuals?.rms_px }),
+      h("p", { class: "legend" }, cams.map((c) => h("span", { class: `key key-${cams.indexOf(c) % PALETTE.length}` }, `camera ${c}`)), " · line: overall RMS")),
+    h("div", { class: "plot-card", id: "plot-per-camera" }, h("h4", {}, "RMS per camera (px)"),
+      barChart(Object.entries(perCamera).sort(([a], [b]) => cams.indexOf(a) - cams.indexOf(b)).map(([c, v]) => ({ label: c, value: v, color: colour(c) })), { label: "RMS per camera", ylabel: "px", w: 320, h: 220 }))));
+  const vecHost = h("div", { class: "plot-card", id: "plot-vectors" });
+  res.append(vecHost);
+  if (residuals.missing || !residuals.vectors) {
+    clear(vecHost, h("h4", {}, "Residual vectors over the image"), h("p", { class: "muted" }, residuals.missing || "no residual vectors in this result"));
+  } else {
+    const vectors = residuals.vectors;
+    const camSel = h("select", { id: "vec-camera" }, cams.map((c) => h("option", { value: c }, `camera ${c}`)));
+    const frameSel = h("select", { id: "vec-frame" });
+    const plotHost = h("div", {});
+    const fillFrames = () => clear(frameSel, h("option", { value: "" }, "all its frames"),
+      Object.entries(vectors).filter(([, v]) => v.camera === camSel.value).map(([f]) => h("option", { value: f }, f)));
+    const draw = () => {
+      const entries = Object.entries(vectors).filter(([f, v]) => v.camera === camSel.value && (!frameSel.value || f === frameSel.value));
+      if (!entries.length) { clear(plotHost, h("p", { class: "muted" }, "no residuals for this choice")); return; }
+      const { width, height } = entries[0][1];
+      const pts = entries.flatMap(([, v]) => v.points);
+      clear(plotHost, vectorField(width, height, pts, { label: `residual vectors of camera ${camSel.value}`, w: 620 }),
+        h("p", { class: "hint" }, `${pts.length} corners over the ${width} × ${height} image; each arrow is the residual, magnified.`));
+    };
+    camSel.addEventListener("change", () => { fillFrames(); draw(); });
+    frameSel.addEventListener("change", draw);
+    fillFrames();
+    clear(vecHost, h("h4", {}, "Residual vectors over the image"),
+      h("div", { class: "toolbar" }, h("label", { for: "vec-camera" }, "Camera"), camSel, h("label", { for: "vec-frame" }, "Frame"), frameSel), plotHost);
+    draw();
+  }
+
+  // --- history and drift -------------------------------------------------------------------
+  const hist = h("section", { class: "history", id: "history" }, h("h3", {}, `History of ${run.station}: drift of each parameter (1σ bars)`));
+  if (history.missing) hist.append(h("p", { class: "muted" }, history.missing));
+  else {
+    const sel = h("select", { id: "drift-param" }, PARAMS.map(([k, l]) => h("option", { value: k }, l)));
+    const plots = h("div", { class: "plot-row" });
+    const draw = () => {
+      clear(plots, cams.map((c, i) => {
+        const points = history.filter((e) => e.cameras[c]).map((e) => {
+          const [v, sg] = param({ ...e.cameras[c], intrinsics: e.cameras[c] }, sel.value);
+          return { x: Date.parse(e.finished), y: v, err: sg, title: `${e.run_id}: ${fmt(v, 4)} ± ${fmt(sg, 4)}${e.run_id === runId ? " (this run)" : ""}` };
+        }).filter((p) => Number.isFinite(p.y));
+        return h("div", { class: "plot-card", dataset: { camera: c } }, h("h4", {}, `camera ${c}`),
+          points.length ? errorPlot([{ name: c, color: PALETTE[i % PALETTE.length], points }], { label: `drift of camera ${c}`, time: true, xlabel: "finished", w: 380, h: 220 })
+            : h("p", { class: "muted" }, "no finished calibration yet"));
+      }));
+    };
+    sel.addEventListener("change", draw);
+    hist.append(h("div", { class: "toolbar" }, h("label", { for: "drift-param" }, "Parameter"), sel,
+      h("span", { class: "muted" }, `${history.length} finished calibration${history.length === 1 ? "" : "s"} of this station`)), plots);
+    hist.append(h("table", { class: "table compact", id: "history-table" }, h("thead", {}, h("tr", {}, ["Run", "Finished", "RMS (px)"].map((t) => h("th", { scope: "col" }, t)))),
+      h("tbody", {}, [...history].reverse().slice(0, 10).map((e) => h("tr", {}, h("td", {}, h("a", { href: `#/results/${encodeURIComponent(e.run_id)}` }, e.run_id)),
+        h("td", {}, fmtTime(e.finished)), h("td", {}, fmt(e.rms_px, 4)))))));
+    draw();
+  }
+
+  el.append(h("section", {}, h("h3", {}, "Per camera, with 1σ"), summary, turntable, warnings), compare, res, hist, downloads(runId, box),
+    h("div", { class: "actions" }, button("Reload", (ev) => act(ev.currentTarget, box, () => resultsPage(el, runId)))));
+}
