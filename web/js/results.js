@@ -76,11 +76,16 @@ export async function resultsPage(el, runId) {
     compare.append(h("div", { class: "compare-grid" }, cams.map((c) => h("table", { class: "table compact", id: `compare-${c}` },
       h("caption", {}, `camera ${c}`),
       h("thead", {}, h("tr", {}, ["", "joint ± 1σ", "paper", "paper − joint"].map((t) => h("th", { scope: "col" }, t)))),
-      h("tbody", {}, PARAMS.map(([key, label]) => {
+      h("tbody", {}, [...PARAMS.map(([key, label]) => {
         const [v, sg] = param(joint.cameras[c], key), [p, ps] = param(paper.cameras?.[c], key), d = digits(key);
         return h("tr", {}, h("th", { scope: "row" }, label), h("td", { class: "num" }, pm(v, sg, d)),
           h("td", { class: "num" }, pm(p, ps, d)), h("td", { class: "num" }, fmt(p - v, d)));
-      }))))));
+      }),
+      // Euler angles near gimbal lock (2nd angle near ±90°) trade off against each other: the angle
+      // between the two rotations says how far apart the two methods really are
+      h("tr", { class: "rotation-apart" }, h("th", { scope: "row" }, "rotation between the two (°)"), h("td", {}, ""),
+        h("td", {}, ""), h("td", { class: "num" }, fmt(angleBetween(joint.cameras[c].rotation_cam_to_body,
+          paper.cameras?.[c]?.rotation_cam_to_body), 4)))]))))));
     compare.append(h("div", { class: "plot-card" }, h("h4", {}, "RMS reprojection per camera, joint and paper (px)"),
       barChart(cams.flatMap((c, i) => [
         { label: `${c} joint`, value: joint.cameras[c].intrinsics.rms_px, color: PALETTE[i % PALETTE.length] },
@@ -157,4 +162,13 @@ export async function resultsPage(el, runId) {
 
   el.append(h("section", {}, h("h3", {}, "Per camera, with 1σ"), summary, turntable, warnings), compare, res, hist, downloads(runId, box),
     h("div", { class: "actions" }, button("Reload", (ev) => act(ev.currentTarget, box, () => resultsPage(el, runId)))));
+}
+
+
+/** The angle (degrees) of the rotation taking A to B (3 x 3 row lists): acos((tr(AᵀB) − 1) / 2). */
+function angleBetween(A, B) {
+  if (!A || !B) return NaN;
+  let tr = 0;
+  for (let i = 0; i < 3; i++) for (let k = 0; k < 3; k++) tr += A[k][i] * B[k][i];
+  return Math.acos(Math.max(-1, Math.min(1, (tr - 1) / 2))) * 180 / Math.PI;
 }
