@@ -124,8 +124,7 @@ def simulated_station(scenario: str, seed: int, station_file: Path, *, modbus_po
 
     truth = scenario_or_exit(scenario, seed)
     if brisk:
-        truth = truth.model_copy(update={"turntable": truth.turntable.model_copy(
-            update={"max_speed_deg_s": 90.0, "accel_deg_s2": 400.0, "settle_s": 0.05})})
+        truth = truth.with_brisk_turntable()
     with StationThread(truth, seed, modbus_port=modbus_port,
                        control_port=control_port) as st:
         sf = st.station_file()

@@ -260,6 +260,12 @@ class Scenario(_Strict):
         C_b_n = C_b_t(main_deg, 0.0, self.turntable.kinematics)
         return C_b_n @ cam.C_k_b, C_b_n @ cam.r_bk_b
 
+    def with_brisk_turntable(self) -> "Scenario":
+        """This station with a turntable at 90 deg/s, 400 deg/s² that settles in 0.05 s, for tests and
+        demonstrations that should not wait on the real table's 20 deg/s (the geometry is unchanged)."""
+        return self.model_copy(update={"turntable": self.turntable.model_copy(
+            update={"max_speed_deg_s": 90.0, "accel_deg_s2": 400.0, "settle_s": 0.05})})
+
     def truth_result(self) -> ResultDocument:
         """The scenario's truth as a DATASET.md result document (method ``truth``)."""
         tt = self.turntable

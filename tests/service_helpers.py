@@ -27,9 +27,7 @@ def headers(role: Role | None) -> dict[str, str]:
 
 def brisk(name: str, seed: int = 1):
     """The scenario with a turntable at 90 deg/s, so tests do not wait on 20 deg/s moves."""
-    sc = load_scenario(name, seed)
-    return sc.model_copy(update={"turntable": sc.turntable.model_copy(
-        update={"max_speed_deg_s": 90.0, "accel_deg_s2": 400.0, "settle_s": 0.05})})
+    return load_scenario(name, seed).with_brisk_turntable()
 
 
 class ServiceThread:

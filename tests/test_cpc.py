@@ -32,9 +32,7 @@ CAPTURE_ONLY = ["levelling", "laser_alignment", "free_frames", "solve", "verify"
 
 def fast(name: str):
     """The scenario with a brisk turntable, so tests do not wait on 20 deg/s moves."""
-    sc = load_scenario(name)
-    return sc.model_copy(update={"turntable": sc.turntable.model_copy(
-        update={"max_speed_deg_s": 90.0, "accel_deg_s2": 400.0, "settle_s": 0.05})})
+    return load_scenario(name).with_brisk_turntable()
 
 
 @pytest.fixture(scope="module")
