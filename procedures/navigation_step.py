@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from procedures.cpc import capture_frame, guarded
+from procedures.cpc import capture_frame, disk_full_pauses, guarded
 from procedures.engine import Step, StepContext, StepFailed
 from procedures.store import FrameRecord
 from solver.beacons import detect_blobs
@@ -161,7 +161,8 @@ class NavigationTurn(Step):
         frame = await capture_frame(ctx, camera)
         data = encode_png(frame.image)
         rel = f"navigation/{camera}/{frame_id}.png"
-        write_atomic(ctx.folder / rel, data)
+        with disk_full_pauses(ctx.folder):  # a full disk pauses the run; nothing is recorded for the frame
+            write_atomic(ctx.folder / rel, data)
         ctx.store.add_frame(ctx.run_id, FrameRecord(
             frame_id=frame_id, camera=camera, kind="navigation", file=rel, sha256=hashlib.sha256(data).hexdigest(),
             reading_main_deg=reading[0], reading_aux_deg=reading[1]))

@@ -8,6 +8,7 @@ token (service.auth); every error is JSON ``{"error", "message"}`` (service.erro
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 import sqlite3
@@ -19,6 +20,7 @@ from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from drivers.station_file import StationFile
@@ -48,8 +50,11 @@ class Hub:
             raise ValueError(f"station names must be unique, got {names}")
         self.settings = settings
         settings.db.parent.mkdir(parents=True, exist_ok=True)
+        # The API's requests wait at most 3 s for a database another process holds, then answer 503;
+        # the engine's writes (a frame, a step) wait as long as the store's default, 10 s.
         self.store = SqliteRunStore(settings.db, busy_timeout_ms=3000)
-        self.workers = {s.name: StationWorker(s, self.store, settings.runs_root, **(worker_options or {}))
+        self.engine_store = SqliteRunStore(settings.db)
+        self.workers = {s.name: StationWorker(s, self.engine_store, settings.runs_root, **(worker_options or {}))
                         for s in stations}
         self.tokens = TokenTable(tokens)
 
@@ -61,6 +66,7 @@ class Hub:
         for w in self.workers.values():
             w.stop()
         self.store.close()
+        self.engine_store.close()
 
 
 class BodyLimit:
@@ -87,7 +93,7 @@ class BodyLimit:
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > limit:
-                    raise _TooLarge()
+                    raise _TooLarge(limit)
             return message
 
         try:
@@ -101,8 +107,11 @@ class BodyLimit:
         await response({"type": "http"}, _no_receive, send)
 
 
-class _TooLarge(Exception):
-    pass
+class _TooLarge(StarletteHTTPException):
+    """Raised while the app reads a body: FastAPI passes HTTP exceptions on (any other becomes 400)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"the request body is over {limit} bytes, the service's limit")
 
 
 async def _no_receive() -> Message:  # pragma: no cover - a JSONResponse never reads
@@ -127,6 +136,7 @@ def create_app(settings: ServiceSettings, stations: list[StationFile], tokens: l
                   lifespan=lifespan)
     app.state.hub = hub
     app.state.tokens = hub.tokens
+    app.state.solve_slot = asyncio.Semaphore(1)  # uploads are solved one at a time
     errors.install(app)
 
     @app.exception_handler(sqlite3.OperationalError)

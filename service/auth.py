@@ -62,4 +62,3 @@ def require(role: Role) -> Callable[..., Caller]:
 viewer = require(Role.viewer)
 technician = require(Role.technician)
 scheduler = require(Role.scheduler)
-admin = require(Role.admin)

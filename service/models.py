@@ -153,12 +153,6 @@ class Accepted(BaseModel):
     state: RunState
 
 
-class HistoryEntry(BaseModel):
-    run_id: str
-    finished: datetime
-    cameras: dict[str, Any]
-
-
 __all__ = ["BeaconIn", "NavigationConfig", "RunConfig", "RunCreate", "ConfirmRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
-           "RunDetail", "PromptOut", "StationOut", "Health", "WhoAmI", "Accepted", "HistoryEntry", "EventRecord",
+           "RunDetail", "PromptOut", "StationOut", "Health", "WhoAmI", "Accepted", "EventRecord",
            "FrameRecord", "StepRecord", "STEP_NAMES"]

@@ -27,7 +27,7 @@ CACHE = "residuals.json"
 def run_residuals(folder: Path) -> dict[str, Any]:
     """``{"per_frame": {id: {camera, kind, rms_px}}, "per_camera": {cid: rms_px},
     "vectors": {id: {camera, width, height, points: [[u, v, du, dv], ...]}}}``, pixels, with
-    du, dv = predicted - observed. FileNotFoundError if the run has no result yet."""
+    du, dv = predicted - observed. DatasetError if the run has no readable result or capture."""
     cached = folder / CACHE
     result_path = folder / "result.json"
     if cached.is_file() and cached.stat().st_mtime >= result_path.stat().st_mtime:

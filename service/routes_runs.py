@@ -20,6 +20,7 @@ from procedures.store import TERMINAL, EventRecord, FrameRecord, RunNotFound, Ru
 from service import auth
 from service.auth import Caller
 from service.errors import ERROR_RESPONSES, ApiError
+from procedures.navigation_step import DEFAULT_HEADINGS
 from service.residuals import run_residuals
 from service.models import Accepted, ConfirmRequest, RunCreate, RunDetail, RunOut
 from service.settings import Role
@@ -91,7 +92,7 @@ def create_run(body: RunCreate, request: Request, caller: Caller = Depends(auth.
     navigation = body.config.navigation
     if navigation is not None:
         lo, hi = worker.station.turntable.main_limits_deg
-        outside = [h for h in navigation.headings_deg or () if not lo <= h <= hi]
+        outside = [h for h in navigation.headings_deg or DEFAULT_HEADINGS if not lo <= h <= hi]
         if outside:
             raise ApiError(422, "invalid", f"navigation headings {outside} are outside the station's main-axis "
                            f"limits [{lo:g}, {hi:g}] deg")

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any, AsyncIterator
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
-from drivers.errors import DeviceError, DeviceFault, LimitError
+from drivers.errors import DeviceError, DeviceFault, DeviceTimeout, LimitError
 from drivers.sim_lab import SimulatedLab
 from procedures.store import RunState
 from service import auth
@@ -98,6 +98,8 @@ async def _on_worker(request: Request, w: "StationWorker", fn, what: str):  # no
         raise ApiError(422, "invalid", f"{what} refused before anything was sent: {exc}") from None
     except DeviceFault as exc:  # the device said no (not homed, e-stop latched, a fault): the person can act
         raise ApiError(409, "conflict", f"{what} refused by the device: {exc}") from None
+    except DeviceTimeout as exc:
+        raise ApiError(504, "timeout", f"{what}: {exc}") from None
     except (DeviceUnavailable, DeviceError) as exc:
         raise ApiError(503, "unavailable", f"{what}: {exc}") from None
     except TimeoutError as exc:

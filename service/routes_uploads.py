@@ -17,7 +17,7 @@ from service.auth import Caller
 from service.errors import ERROR_RESPONSES, ApiError
 from service.routes_runs import hub_of
 from service.uploads import UploadError, unpack_capture
-from solver.dataset import DatasetError, load_dataset, to_json, write_atomic
+from solver.dataset import DatasetError, load_dataset, to_json
 from solver.pipeline import solve_dataset
 
 router = APIRouter(tags=["uploads"], responses=ERROR_RESPONSES)
@@ -26,11 +26,7 @@ UPLOAD_PATH = "/uploads/solve"
 
 def _solve(zip_path: Path, folder: Path, method: str, max_unpacked_bytes: int) -> bytes:
     root = unpack_capture(zip_path, folder, max_unpacked_bytes=max_unpacked_bytes)
-    dataset = load_dataset(root)
-    result = solve_dataset(dataset, method)
-    data = to_json(result)
-    write_atomic(folder / "result.json", data)
-    return data
+    return to_json(solve_dataset(load_dataset(root), method))
 
 
 @router.post(UPLOAD_PATH, response_class=Response, summary="Upload a capture folder (zip, DATASET.md) and solve it",
@@ -45,19 +41,24 @@ async def upload_and_solve(request: Request, method: str = Query("joint", patter
     uploads = hub.settings.runs_root.parent / "uploads"
     uploads.mkdir(parents=True, exist_ok=True)
     upload_id = uuid.uuid4().hex[:12]
-    with tempfile.NamedTemporaryFile(dir=uploads, suffix=".zip") as tmp:
-        async for chunk in request.stream():  # the body limit is enforced by the app's middleware
-            tmp.write(chunk)
-        tmp.flush()
-        folder = uploads / upload_id
-        try:
-            # PNG frames do not shrink in a zip: twice the upload limit unpacked is generous, a bomb is not
-            data = await asyncio.to_thread(_solve, Path(tmp.name), folder, method, 2 * hub.settings.max_upload_bytes)
-        except (UploadError, DatasetError) as exc:
-            shutil.rmtree(folder, ignore_errors=True)
-            raise ApiError(422, "invalid", str(exc)) from None
-        except ValueError as exc:  # the solver's refusals (observability, too few frames, ...)
-            raise ApiError(422, "invalid", f"the solver refused: {exc}") from None
+    folder = uploads / upload_id
+    try:
+        with tempfile.NamedTemporaryFile(dir=uploads, suffix=".zip") as tmp:
+            async for chunk in request.stream():  # the body limit is enforced by the app's middleware
+                await asyncio.to_thread(tmp.write, chunk)
+            await asyncio.to_thread(tmp.flush)
+            async with request.app.state.solve_slot:  # a solve takes both cores for seconds: the others wait
+                data = await asyncio.to_thread(_solve, Path(tmp.name), folder, method,
+                                               # PNG frames do not shrink in a zip: twice the upload limit
+                                               # unpacked is generous, a bomb is not
+                                               2 * hub.settings.max_upload_bytes)
+    except (UploadError, DatasetError) as exc:
+        raise ApiError(422, "invalid", str(exc)) from None
+    except ValueError as exc:  # the solver's refusals (observability, too few frames, ...)
+        raise ApiError(422, "invalid", f"the solver refused: {exc}") from None
+    except OSError as exc:
+        raise ApiError(422, "invalid", f"the zip could not be unpacked: {exc}") from None
+    finally:
+        await asyncio.to_thread(shutil.rmtree, folder, True)  # the result goes back in the answer
     rejected = json.loads(data).get("rejected_frames", {})
-    return Response(data, media_type="application/json",
-                    headers={"X-Upload-Id": upload_id, "X-Rejected-Frames": str(len(rejected))})
+    return Response(data, media_type="application/json", headers={"X-Rejected-Frames": str(len(rejected))})

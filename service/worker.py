@@ -34,9 +34,10 @@ from drivers.accelerometer import tilt
 from drivers.errors import DeviceError
 from drivers.station_file import StationFile
 from procedures.cpc import cpc_sequence
-from procedures.devices import StationDevices, make_safe, open_devices
+from drivers.turntable import Turntable
+from procedures.devices import StationDevices, make_safe, open_devices, turntable_limits
 from procedures.engine import Engine, Step
-from procedures.store import TERMINAL, RunState, RunStore
+from procedures.store import RunState, RunStore
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -79,6 +80,7 @@ class StationWorker:
         self._devices: StationDevices | None = None  # the open session: the run's or the idle one
         self._idle: AsyncExitStack | None = None
         self._idle_lock: asyncio.Lock | None = None
+        self._hardware: asyncio.Lock | None = None  # held by a technician's action on the idle devices
         self._demand = 0.0  # monotonic time of the last request that wanted the devices open
         self._open_error: tuple[float, str] | None = None
         self._last_accel = 0.0
@@ -115,6 +117,7 @@ class StationWorker:
     async def _main(self) -> None:
         self.loop = asyncio.get_running_loop()
         self._stop, self._wake, self._idle_lock = asyncio.Event(), asyncio.Event(), asyncio.Lock()
+        self._hardware = asyncio.Lock()
         self._ready.set()
         tasks = [asyncio.create_task(self._scheduler(), name=f"{self.name}: scheduler"),
                  asyncio.create_task(self._monitor(), name=f"{self.name}: monitor"),
@@ -196,8 +199,15 @@ class StationWorker:
             log.info("station %s: run %s ended %s", self.name, run_id, getattr(state, "value", state))
         except asyncio.CancelledError:
             raise
-        except Exception:  # noqa: BLE001 - the run's own log has it; the scheduler goes on
+        except Exception as exc:  # noqa: BLE001 - the scheduler goes on with the next run
             log.exception("station %s: run %s could not be executed", self.name, run_id)
+            # a run that could not even start (its folder cannot be made, ...) would be picked again at
+            # once, forever, holding up the queue behind it: it ends aborted, with the reason
+            with contextlib.suppress(Exception):
+                record = await asyncio.to_thread(self.store.get_run, run_id)
+                if record.state in (RunState.queued, RunState.interrupted):
+                    await asyncio.to_thread(self.store.set_state, run_id, RunState.aborted,
+                                            f"could not be started: {type(exc).__name__}: {exc}")
         finally:
             self._run_task = None
             self._running_id = None
@@ -229,8 +239,10 @@ class StationWorker:
 
     @asynccontextmanager
     async def _run_devices(self, _config: dict) -> AsyncIterator[StationDevices]:
-        """The engine's devices for a run: the idle session is closed first (one owner at a time)."""
-        await self._close_idle()
+        """The engine's devices for a run: a technician's action under way (a jog, a preview) ends
+        first, then the idle session is closed (one owner of the hardware at a time)."""
+        async with self._hardware:  # type: ignore[union-attr]
+            await self._close_idle()
         async with self._open_devices(self.station) as devices:
             self._devices = devices
             try:
@@ -306,7 +318,7 @@ class StationWorker:
             else:
                 self._publish(session="closed", error=None, turntable=None, accelerometer=None)
                 return
-        if self._idle is not None and not wanted:
+        if self._idle is not None and not wanted and not self._hardware.locked():  # type: ignore[union-attr]
             await self._close_idle()
             self._publish(session="closed", error=None, turntable=None, accelerometer=None)
             return
@@ -329,8 +341,8 @@ class StationWorker:
         except (DeviceError, TimeoutError) as exc:
             update["turntable"] = None
             update["error"] = f"turntable: {exc}"
-            if not in_run:  # a fresh session next time (the run's own session is the run's business)
-                await self._close_idle()
+            if not in_run and not self._hardware.locked():  # type: ignore[union-attr]
+                await self._close_idle()  # a fresh session next time (the run's own is the run's business)
         if (not in_run and devices.accelerometer is not None
                 and time.monotonic() - self._last_accel >= self.accelerometer_interval_s):
             self._last_accel = time.monotonic()
@@ -349,46 +361,63 @@ class StationWorker:
 
     # --- technician actions (worker loop) --------------------------------------------------
 
+    @asynccontextmanager
+    async def _idle_action(self, what: str) -> AsyncIterator[StationDevices]:
+        """The idle devices for one technician action, with the hardware held until it ends, so a
+        run that is due waits for it (and the monitor does not close the devices under it)."""
+        async with self._hardware:  # type: ignore[union-attr]
+            if self._run_task is not None:
+                raise StationBusy(f"station {self.name} is executing run {self._running_id}: {what} is refused "
+                                  "during a run; pause or abort it first")
+            yield await self.devices()
+
     async def jog(self, main_deg: float, aux_deg: float, speed_deg_s: float | None) -> dict:
-        """Move the table to (main, aux) degrees; refused while a run owns the station."""
-        if self._run_task is not None:
-            raise StationBusy(f"station {self.name} is executing run {self._running_id}: jog is refused "
-                              "during a run; pause or abort it first")
-        devices = await self.devices()
-        devices.limits.check("turntable", main_deg, aux_deg, speed_deg_s or devices.limits.max_speed_deg_s)
-        status = await devices.turntable.move_to(main_deg, aux_deg, speed_deg_s)
+        """Move the table to (main, aux) degrees (the driver checks the limits before sending);
+        refused while a run owns the station."""
+        async with self._idle_action("jog") as devices:
+            status = await devices.turntable.move_to(main_deg, aux_deg, speed_deg_s)
         return {"main_deg": status.main_deg, "aux_deg": status.aux_deg}
 
     async def home(self) -> dict:
-        if self._run_task is not None:
-            raise StationBusy(f"station {self.name} is executing run {self._running_id}: homing is refused during a run")
-        devices = await self.devices()
-        status = await devices.turntable.home()
+        async with self._idle_action("homing") as devices:
+            status = await devices.turntable.home()
         return {"main_deg": status.main_deg, "aux_deg": status.aux_deg, "homed": status.homed}
 
     async def stop_table(self) -> None:
-        """Stop the table now, run or no run (a safety action is never refused)."""
-        devices = await self.devices()
-        await devices.turntable.stop()
+        """Stop the table now, run or no run: through the open turntable if there is one, else over
+        a connection of its own (no camera or accelerometer needed, no busy state in the way)."""
+        devices = self._devices
+        if devices is not None:
+            await devices.turntable.stop()
+            return
+        turntable = Turntable.from_url(self.station.turntable.url, turntable_limits(self.station),
+                                       expected_models=tuple(self.station.turntable.expected_models))
+        try:
+            await turntable.connect()
+            await turntable.stop()
+        finally:
+            await turntable.close()
 
     async def reset_fault(self) -> dict:
         """Clear a latched fault or e-stop: with no run, or while the run is paused (the technician
         clears the cause, resets, then resumes); refused while a run may be moving the table."""
         if self._run_task is not None:
             state = (await asyncio.to_thread(self.store.get_run, self._running_id)).state if self._running_id else None
-            if state is not RunState.paused:
+            if state is not RunState.paused or self._devices is None:
                 raise StationBusy(f"station {self.name} is executing run {self._running_id}: pause it (or wait for "
                                   "it to pause on the fault) before resetting the fault")
-        devices = await self.devices()
-        status = await devices.turntable.reset_fault()
+            status = await self._devices.turntable.reset_fault()
+        else:
+            async with self._idle_action("reset fault") as devices:
+                status = await devices.turntable.reset_fault()
         return {"fault_code": status.fault_code, "estop_latched": status.estop_latched}
 
     async def capture(self, camera_id: str) -> Any:
+        """A preview frame: through the run's devices during a run (the driver takes one capture at a
+        time per camera), else through the idle session with the hardware held."""
         if camera_id not in self.station.cameras:
             raise KeyError(camera_id)
-        devices = await self.devices()
-        return await devices.capture(camera_id)
-
-
-def is_finished(state: RunState) -> bool:
-    return state in TERMINAL
+        if self._run_task is not None and self._devices is not None:
+            return await self._devices.capture(camera_id)
+        async with self._idle_action("preview") as devices:
+            return await devices.capture(camera_id)

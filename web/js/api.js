@@ -122,7 +122,7 @@ export function stream(path, { onEvent, onState = () => {}, retryMs = 2000 } = {
           if (field === "event") type = val;
           else if (field === "data") data.push(val);
           else if (field === "id") id = val;
-          else if (field === "retry" && /^\d+$/.test(val)) retryMs = Number(val);
+          else if (field === "retry" && /^\d+$/.test(val)) retryMs = Math.min(60000, Math.max(1000, Number(val)));
         }
         if (id !== null) lastId = id;
         if (!data.length) continue;
@@ -134,18 +134,22 @@ export function stream(path, { onEvent, onState = () => {}, retryMs = 2000 } = {
   }
 
   async function loop() {
+    let failures = 0;  // consecutive: the wait doubles with each, up to a minute
     while (!closed) {
       try {
         const how = await once();
         if (how === "stopped") break;
+        failures = 0;
         onState("reconnecting");
       } catch (e) {
         if (closed) break;
+        failures += 1;
         onState("error", e);
         if (e instanceof ApiError && (e.status === 401 || e.status === 403 || e.status === 404)) break;
       }
       if (closed) break;
-      await new Promise((res) => { timer = setTimeout(res, retryMs); });
+      const wait = Math.min(60000, retryMs * 2 ** Math.min(failures, 5));
+      await new Promise((res) => { timer = setTimeout(res, failures ? wait : retryMs); });
     }
     onState("closed");
   }

@@ -81,11 +81,11 @@ export async function resultsPage(el, runId) {
         return h("tr", {}, h("th", { scope: "row" }, label), h("td", { class: "num" }, pm(v, sg, d)),
           h("td", { class: "num" }, pm(p, ps, d)), h("td", { class: "num" }, fmt(p - v, d)));
       }),
-      // Euler angles near gimbal lock (2nd angle near ±90°) trade off against each other: the angle
+      // near gimbal lock (φ, the first angle, near ±90°: camera Y, CONVENTIONS.md) θ and ψ trade off: the angle
       // between the two rotations says how far apart the two methods really are
       h("tr", { class: "rotation-apart" }, h("th", { scope: "row" }, "rotation between the two (°)"), h("td", {}, ""),
         h("td", {}, ""), h("td", { class: "num" }, fmt(angleBetween(joint.cameras[c].rotation_cam_to_body,
-          paper.cameras?.[c]?.rotation_cam_to_body), 4)))]))))));
+          paper.cameras?.[c]?.rotation_cam_to_body), 4)))])))));
     compare.append(h("div", { class: "plot-card" }, h("h4", {}, "RMS reprojection per camera, joint and paper (px)"),
       barChart(cams.flatMap((c, i) => [
         { label: `${c} joint`, value: joint.cameras[c].intrinsics.rms_px, color: PALETTE[i % PALETTE.length] },
@@ -160,7 +160,7 @@ export async function resultsPage(el, runId) {
     draw();
   }
 
-  el.append(h("section", {}, h("h3", {}, "Per camera, with 1σ"), summary, turntable, warnings), compare, res, hist, downloads(runId, box),
+  el.append(h("section", {}, h("h3", {}, "Per camera, with 1σ"), summary, turntable, warnings), compare, res, hist, downloads(runId, box, run.files?.length ? run.files : undefined),
     h("div", { class: "actions" }, button("Reload", (ev) => act(ev.currentTarget, box, () => resultsPage(el, runId)))));
 }
 

@@ -570,9 +570,9 @@ export async function runPage(el, runId) {
         if (st.prompt?.step === p.step) st.prompt = null;
         break;
       case "operator_prompt":
-        st.prompt = { step: p.step, prompt: p.prompt, schema: p.schema, seq: ev.seq };
+        st.prompt = { step: p.step, prompt: p.prompt, schema: p.schema, seq: ev.seq, kind: p.kind, camera: p.camera };
         if (p.step === "free_frames") {
-          const cam = (p.prompt.match(/in front of camera (\S+)/) || [])[1];
+          const cam = p.camera || (p.prompt.match(/in front of camera (\S+)/) || [])[1];
           if (cam) st.free[cam] = st.free[cam] || { frames: [] };
         }
         break;
@@ -725,9 +725,9 @@ function cameraPicker(station, opts) {
   return { el: h("div", {}, h("label", { for: "camera-pick" }, "Camera "), select, host), stop: () => view?.stop() };
 }
 
-export function downloads(runId, box) {
+/** Download buttons for a run's files: ``files`` as the service lists them (GET /runs/{id} .files). */
+export function downloads(runId, box, files = ["result.json", "result-paper.json", "camchain.yaml", "run.log"]) {
   const id = encodeURIComponent(runId);
-  const files = ["result.json", "result-paper.json", "camchain.yaml", "run.log"];
   return h("div", { class: "downloads" }, h("h4", {}, "Downloads"),
     h("div", { class: "actions wrap" },
       files.map((f) => button(f, (ev) => act(ev.currentTarget, box, () => download(`/runs/${id}/files/${f}`, f)))),
