@@ -167,6 +167,9 @@ def test_errors_are_json_with_a_message_a_person_can_act_on(svc, station):
         assert r.status_code == 404 and r.json()["error"] == "not_found"
         r = c.post("/api/runs", content=b"{" + b" " * 2_000_000 + b"}", headers={"Content-Type": "application/json"})
         assert r.status_code == 413 and r.json()["error"] == "too_large"
+        chunks = (b"{" if i == 0 else b" " * 100_000 for i in range(30))  # no length declared: chunked
+        r = c.post("/api/runs", content=chunks, headers={"Content-Type": "application/json"})
+        assert r.status_code == 413 and "limit" in r.json()["message"]
         r = c.get(f"/api/stations/{name}/cameras/q/preview.jpg")
         assert r.status_code == 404 and "'x'" in r.json()["message"]
 
