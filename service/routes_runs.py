@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING, Any, AsyncIterator
 
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
-from starlette.background import BackgroundTask
 
 from solver.dataset import DatasetError
 from procedures.store import TERMINAL, EventRecord, FrameRecord, RunNotFound, RunRecord, RunState, StepRecord
@@ -165,10 +164,19 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
                            _: Caller = Depends(auth.viewer)) -> StreamingResponse:
     hub = hub_of(request)
     record = await asyncio.to_thread(get_run, hub, run_id)
-    engine = worker_of(hub, record.station).engine
     start = after if after is not None else int(last_event_id) if (last_event_id or "").isdigit() else 0
     start = min(start, MAX_SEQ)
-    subscription = await asyncio.to_thread(engine.subscribe, run_id, after=start)
+    worker = hub.workers.get(record.station)
+    if worker is None:  # a run of a station this service does not drive: what the store holds, then the end
+        async def stored() -> AsyncIterator[bytes]:
+            last = start
+            while batch := await asyncio.to_thread(hub.store.events, run_id, last):
+                for e in batch:
+                    last = e.seq
+                    yield _sse(e)
+
+        return StreamingResponse(stored(), media_type="text/event-stream", headers={"Cache-Control": "no-store"})
+    subscription = await asyncio.to_thread(worker.engine.subscribe, run_id, after=start)
 
     async def stream() -> AsyncIterator[bytes]:
         last = start
@@ -296,16 +304,26 @@ def _zip_folder(folder: Path, run_id: str) -> Path:
 
 
 @router.get("/runs/{run_id}/folder.zip", summary="The run folder (capture, result, exports, log) as a zip",
-            response_class=FileResponse, responses={200: {"content": {"application/zip": {}}}})
-async def run_zip(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) -> FileResponse:
+            response_class=StreamingResponse, responses={200: {"content": {"application/zip": {}}}})
+async def run_zip(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) -> StreamingResponse:
     hub = hub_of(request)
     record = await asyncio.to_thread(get_run, hub, run_id)
     folder = run_folder(hub, record)
     if not folder.is_dir():
         raise ApiError(404, "not_found", f"run {run_id} has no folder yet (it is {record.state.value})")
     path = await asyncio.to_thread(_zip_folder, folder, run_id)
-    return FileResponse(path, media_type="application/zip", filename=f"mfns-run-{run_id}.zip",
-                        background=BackgroundTask(path.unlink, missing_ok=True))
+
+    async def chunks() -> AsyncIterator[bytes]:
+        try:  # the temporary zip goes when the answer ends, also when the client leaves half way
+            with open(path, "rb") as f:
+                while chunk := await asyncio.to_thread(f.read, 1 << 20):
+                    yield chunk
+        finally:
+            path.unlink(missing_ok=True)
+
+    return StreamingResponse(chunks(), media_type="application/zip",
+                             headers={"Content-Disposition": f'attachment; filename="mfns-run-{run_id}.zip"',
+                                      "Content-Length": str(path.stat().st_size)})
 
 
 @router.get("/runs/{run_id}/residuals", summary="Residuals per frame, per camera, and as vectors over each image "

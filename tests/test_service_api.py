@@ -291,9 +291,13 @@ def test_a_run_end_to_end_with_the_queue_results_exports_and_history(svc, statio
         assert img.status_code == 200 and img.content[:2] == b"\xff\xd8"
         board = station.station_file().board
         assert int(img.headers["X-Corners-Found"]) == board.inner_corners[0] * board.inner_corners[1]
-        wait_for(lambda: tech.get(f"/api/stations/{name}/devices").json().get("turntable"), what="the monitor")
-        snap = tech.get(f"/api/stations/{name}/devices").json()
-        assert abs(snap["turntable"]["main_deg"] - pose.reading_main_deg) < 0.01 and snap["session"] == "idle"
+        def settled():  # the monitor's snapshot is taken every 0.5 s: one from after the move
+            snap = tech.get(f"/api/stations/{name}/devices").json()
+            t = snap.get("turntable")
+            return snap if t and not t["moving"] and abs(t["main_deg"] - pose.reading_main_deg) < 0.01 else None
+
+        snap = wait_for(settled, what="the monitor to show the table where the jog left it")
+        assert snap["session"] == "idle" and snap["turntable"]["homed"]
 
 
 def test_the_simulator_hands_work_only_on_a_simulated_station(svc, station):
