@@ -90,17 +90,8 @@ class SimulatorAction(_Request):
     camera: str | None = Field(default=None, max_length=64)
 
 
-class RunOut(BaseModel):
-    id: str
-    state: RunState
-    station: str
-    requested_by: str
-    created: datetime
-    updated: datetime
-    scheduled_for: datetime | None = None
-    message: str | None = None
-    queue_position: int | None = None
-    config: dict[str, Any]
+class RunOut(RunRecord):
+    """A run as the store keeps it (procedures.store.RunRecord)."""
 
     @classmethod
     def of(cls, r: RunRecord) -> "RunOut":

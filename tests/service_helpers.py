@@ -4,6 +4,7 @@ known tokens, and a client that follows a run's Server-Sent Events and answers i
 from __future__ import annotations
 
 import json
+import socket
 import threading
 import time
 from pathlib import Path
@@ -19,6 +20,25 @@ from simulators.scene import load_scenario
 
 TOKENS = {role: Token(name=f"{role.value}-user", role=role, token=f"{role.value}-token-0123456789abcdef")
           for role in Role}
+
+
+def wait_for(predicate: Callable[[], Any], timeout_s: float = 120, what: str = "condition") -> Any:
+    """Poll ``predicate`` every 0.1 s until it gives something true (returned); AssertionError after
+    ``timeout_s`` (a safety net for a hung service, not a timing assertion)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (for a server started as a subprocess)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def headers(role: Role | None) -> dict[str, str]:

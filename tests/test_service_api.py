@@ -17,7 +17,7 @@ from procedures.cpc import VERIFY_PER_CAMERA
 from procedures.store import MIGRATIONS, SCHEMA_VERSION, SqliteRunStore
 from service.settings import Role
 from simulators.station import StationThread
-from service_helpers import ServiceThread, brisk, follow_run, headers
+from service_helpers import ServiceThread, brisk, follow_run, headers, wait_for
 
 FAST = {"skip": ["levelling", "laser_alignment", "free_frames"], "turntable_frames_per_camera": 8}
 ROLE_BELOW = {Role.technician: Role.viewer, Role.scheduler: Role.technician, Role.admin: Role.scheduler}
@@ -41,15 +41,6 @@ def svc(station, tmp_path_factory):
     with ServiceThread(tmp_path_factory.mktemp("service"), [station.station_file()]) as s:
         yield s
 
-
-def wait_for(predicate, timeout_s=120, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def state_of(client, run_id):

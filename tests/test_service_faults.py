@@ -8,7 +8,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -21,7 +20,7 @@ from drivers.station_file import dump_station
 from procedures.cpc import VERIFY_PER_CAMERA, planned_turntable_frames
 from procedures.store import SqliteRunStore
 from service.settings import Role
-from service_helpers import TOKENS, ServiceThread, brisk, follow_run, headers, sse_events
+from service_helpers import TOKENS, ServiceThread, brisk, follow_run, free_port, headers, sse_events, wait_for
 from simulators.station import StationThread
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,20 +33,6 @@ def station():
         yield st
 
 
-def wait_for(predicate, timeout_s=120, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_service(tmp_path: Path, station_file: Path, port: int) -> subprocess.Popen:
