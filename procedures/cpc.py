@@ -209,11 +209,9 @@ class Levelling(Step):
             ctx.emit("guidance", step=self.name, **levelling_payload(g))
             if g.within_tolerance:
                 break
-            inputs = await ctx.operator(f"Level the board: {g.instruction}. Confirm when adjusted, or accept it as "
-                                        "it is with a reason.", guidance=live, schema=ACCEPT_SCHEMA,
-                                        kind="adjust_board")
-            if inputs.get("accept"):
-                override = str(inputs.get("reason") or "accepted without a reason")
+            override = await ask_adjustment(ctx, f"Level the board: {g.instruction}. Confirm when adjusted",
+                                            guidance=live)
+            if override is not None:
                 break
         else:
             raise StepFailed(f"the board is still {g.instruction} after {MAX_ADJUSTMENTS} adjustments")
@@ -222,6 +220,14 @@ class Levelling(Step):
 
 
 ACCEPT_SCHEMA = {"type": "object", "properties": {"accept": {"type": "boolean"}, "reason": {"type": "string"}}}
+
+
+async def ask_adjustment(ctx: StepContext, request: str, guidance=None) -> str | None:  # noqa: ANN001
+    """Ask the technician to adjust the board (``request``), or to accept it as it is with a reason.
+    Returns the override reason when accepted, None when the technician confirms an adjustment."""
+    inputs = await ctx.operator(f"{request}, or accept it as it is with a reason.", guidance=guidance,
+                                schema=ACCEPT_SCHEMA, kind="adjust_board")
+    return str(inputs.get("reason") or "accepted without a reason") if inputs.get("accept") else None
 
 
 class LaserAlignment(Step):
@@ -259,18 +265,15 @@ class LaserAlignment(Step):
                 ctx.emit("guidance", step=self.name, **payload)
                 if g.within_tolerance:
                     break
-                inputs = await ctx.operator(f"Align the board: {g.instruction}. Confirm when turned, or accept it "
-                                            "as it is with a reason.", schema=ACCEPT_SCHEMA,
-                                            kind="adjust_board")
-                if inputs.get("accept"):
-                    override = str(inputs.get("reason") or "accepted without a reason")
+                override = await ask_adjustment(ctx, f"Align the board: {g.instruction}. Confirm when turned")
+                if override is not None:
                     break
             else:
                 raise StepFailed(f"the laser trace is still off after {MAX_ADJUSTMENTS} adjustments")
         finally:  # the link may be what failed: never let this hide the pause (make_safe retries it)
             with contextlib.suppress(DeviceError):
                 await dev.turntable.set_laser(False)
-        return {**payload, "camera": ref, "sweep_aux_deg": used, "iterations": iteration, "override": override}
+        return {**payload, "sweep_aux_deg": used, "iterations": iteration, "override": override}
 
 
 class FreeFrames(Step):

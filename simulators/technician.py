@@ -70,17 +70,18 @@ class SimulatedTechnician:
                         if self._updates_at_pose >= PATIENCE_UPDATES:  # not taken here: try another pose
                             await self.hold_next(self._free_camera)
             elif ev.type == "operator_prompt":
-                await self.on_prompt(payload["step"], payload.get("prompt", ""))
+                await self.on_prompt(payload["step"], payload.get("kind"), payload.get("camera"))
             elif ev.type == "frame_captured" and payload.get("kind") == "free":
                 await self.hold_next(payload["camera"])
             elif ev.type == "state" and payload.get("state") in ("done", "failed", "aborted"):
                 return
 
-    async def on_prompt(self, step: str, prompt: str) -> None:
+    async def on_prompt(self, step: str, kind: str | None, camera: str | None = None) -> None:
+        """Do what the prompt's ``kind`` asks (never its words), then confirm it."""
         n = self._prompts_seen[step] = self._prompts_seen.get(step, 0) + 1
-        if step == "levelling" and "mounting surface" in prompt:
+        if kind == "place_accelerometer_turntable":
             await self.act("accelerometer on the turntable", "POST", "/accelerometer/place", {"on": "turntable"})
-        elif step == "levelling" and "back of the board" in prompt:
+        elif kind == "place_accelerometer_board":
             await self.act("accelerometer on the board", "POST", "/accelerometer/place", {"on": "board"})
         elif step == "levelling":
             turn = self._guidance["levelling"]["turn_board_deg"]
@@ -90,10 +91,9 @@ class SimulatedTechnician:
             turn = self._guidance["laser_alignment"]["turn_board_deg"]
             await self.act(f"turn the board by {turn} deg (laser {n})", "POST", "/board/turn",
                            {"rotation_deg": turn, "about": "board"})
-        elif step == "navigation":
+        elif kind == "remove_board":
             await self.act("take the board down", "POST", "/board/mount", {"mounted": False})
-        elif step == "free_frames":
-            camera = prompt.split("in front of camera ", 1)[1].split(" ", 1)[0]
+        elif kind == "hold_board" and camera is not None:
             self._free_camera = camera
             self._poses[camera] = free_board_poses(self.scenario, camera, 4 * self._free_frames, self._rng)
             await self.hold_next(camera)

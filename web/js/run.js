@@ -285,13 +285,12 @@ export async function runPage(el, runId) {
       }
     };
     const items = [];
-    const text = p.prompt || "";
-    const kind = p.kind || "";  // the prompt's kind; older services sent only the words
+    const kind = p.kind || "";  // what the prompt asks: the UI never parses its words
     if (kind === "remove_board") {
       items.push(button("Take the calibration board down", doSim({ action: "remove_board" }, "the board is down"), { id: "sim-remove-board" }));
-    } else if (kind === "place_accelerometer_turntable" || (!kind && p.step === "levelling" && text.includes("mounting surface"))) {
+    } else if (kind === "place_accelerometer_turntable") {
       items.push(button("Place the accelerometer on the turntable", doSim({ action: "place_accelerometer", on: "turntable" }, "the accelerometer rests on the turntable"), { id: "sim-accel-turntable" }));
-    } else if (kind === "place_accelerometer_board" || (!kind && p.step === "levelling" && text.includes("back of the board"))) {
+    } else if (kind === "place_accelerometer_board") {
       items.push(button("Place the accelerometer on the board", doSim({ action: "place_accelerometer", on: "board" }, "the accelerometer rests on the board"), { id: "sim-accel-board" }));
     } else if (p.step === "levelling" || p.step === "laser_alignment") {
       const turn = st.guidance[p.step]?.turn_board_deg;
@@ -300,7 +299,7 @@ export async function runPage(el, runId) {
         items.push(button(label, doSim({ action: "turn_board", rotation_deg: turn }, "the board was turned"), { id: "sim-turn-board" }));
       } else items.push(h("p", { class: "muted" }, "Waiting for the guidance…"));
     } else if (p.step === "free_frames") {
-      const cam = p.camera || st.guidance.free_frames?.camera || (text.match(/in front of camera (\S+)/) || [])[1];
+      const cam = p.camera || st.guidance.free_frames?.camera;
       if (cam) {
         items.push(button(`Hold the board in front of camera ${cam} (a new pose)`, doSim({ action: "hold_board", camera: cam }, `the board is held at a new pose in front of camera ${cam}`), { id: "sim-hold" }),
           button(`Put the board down (camera ${cam})`, doSim({ action: "put_board_down", camera: cam }, `the board in front of camera ${cam} is put down; confirm above`), { id: "sim-put-down" }));
@@ -572,7 +571,7 @@ export async function runPage(el, runId) {
       case "operator_prompt":
         st.prompt = { step: p.step, prompt: p.prompt, schema: p.schema, seq: ev.seq, kind: p.kind, camera: p.camera };
         if (p.step === "free_frames") {
-          const cam = p.camera || (p.prompt.match(/in front of camera (\S+)/) || [])[1];
+          const cam = p.camera;
           if (cam) st.free[cam] = st.free[cam] || { frames: [] };
         }
         break;
