@@ -44,6 +44,11 @@ class SimulatedLab:
     def truth(self) -> dict:
         return self._call("GET", "/truth")
 
+    def reset_for_run(self, placement: bool = False) -> list[str]:
+        """The lab as the scenario starts (no board held, accelerometer on the turntable, board
+        mounted); returns what was found otherwise, in words."""
+        return list(self._call("POST", "/lab/reset", {"placement": bool(placement)})["found"])
+
     def place_accelerometer(self, on: str) -> dict:
         return self._call("POST", "/accelerometer/place", {"on": on})
 

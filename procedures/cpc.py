@@ -3,8 +3,12 @@
 preparation -> levelling -> laser alignment -> free-board frames -> turntable capture ->
 solve -> verify -> report. Every frame is written, fsync'd and hashed, then recorded in the
 run store, so a crash loses nothing and a resumed run continues from the last recorded frame.
-A device fault pauses the run with the device's own reason; the solver's refusal fails it with
-the solver's message. Degrees and millimetres; frames per CONVENTIONS.md.
+A device fault pauses the run with the device's own reason. A step that cannot finish for want
+of data (too few free frames, the board or the laser spot not found, the solver's refusal)
+pauses the run with the reason and offers to redo it (engine.RedoOffered); nothing recorded
+before is lost. Each step that needs a pose commands it and reads it back within
+devices.pose_tolerance_deg before it measures, and records the pose it measured at.
+Degrees and millimetres; frames per CONVENTIONS.md.
 """
 
 from __future__ import annotations
@@ -24,8 +28,8 @@ import numpy as np
 from drivers.accelerometer import SpecificForce, tilt
 from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, LimitError, ProtocolError
 from drivers.station_file import StationFile
-from procedures.devices import StationDevices
-from procedures.engine import PauseRequested, Step, StepContext, StepFailed
+from procedures.devices import HOME_POSE_DEG, StationDevices, check_pose, go_home, go_to_pose
+from procedures.engine import PauseRequested, RedoOffered, Step, StepContext, StepFailed
 from procedures.guidance import (
     Coverage, fit_trace, frame_parameters, is_novel, is_still, laser_guidance, levelling_guidance,
     locate_spot_on_board, reprojection_errors,
@@ -179,12 +183,55 @@ class Preparation(Step):
 
     async def run(self, ctx: StepContext) -> dict:
         station = station_of(ctx)
+        found = await guarded("simulator", ctx.devices.reset_simulated_lab())
+        if found:  # a simulated station starts each run from the scenario's lab
+            ctx.emit("warning", message="the simulated lab was put back to the scenario's start: " + "; ".join(found))
         await ctx.operator(
             f"Fix the calibration board ({station.board.type}, {station.board.square_mm:g} mm squares) where the "
-            "cameras see it as the body turns; mount the body on the turntable with its locating pins; check that "
-            f"the station file '{station.name}' names these devices. Confirm when ready.", kind="prepare_station")
-        status = await guarded("turntable", ctx.devices.turntable.home())
-        return {"identities": ctx.devices.identities, "homed": bool(status.homed)}
+            "cameras see it as the body turns; mount the body on the turntable with its locating pins; take any "
+            "hand-held board out of the cameras' views and put the accelerometer on the turntable's mounting "
+            f"surface; check that the station file '{station.name}' names these devices. Confirm when ready.",
+            kind="prepare_station")
+        status = await guarded("turntable", go_home(ctx.devices))
+        return {"identities": ctx.devices.identities, "homed": bool(status.homed),
+                "pose_deg": [status.main_deg, status.aux_deg], "lab_reset": found}
+
+
+PLACEMENT_NOISE_SIGMAS = 5.0
+"""Two accelerometer placements whose readings differ by less than this many of the readings' own
+standard deviations (per axis) are taken as one placement: the sensor was not moved."""
+MIN_FORCE_SIGMA = 1e-6
+"""m/s², the floor of the estimated reading noise (a simulated sensor may be noiseless)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Placement:
+    """The averaged specific force (m/s², sensor axes) of one accelerometer placement and the
+    standard deviation of its single readings per axis."""
+
+    force: SpecificForce
+    sigma: tuple[float, float, float]
+
+    @property
+    def upside_down(self) -> bool:
+        return self.force.az < 0.0
+
+
+async def measure_placement(devices: StationDevices, n: int = LEVELLING_READINGS) -> Placement:
+    forces = np.array([[f.ax, f.ay, f.az] for f in [await devices.measure() for _ in range(n)]])
+    return Placement(SpecificForce(*forces.mean(axis=0).tolist()), tuple(forces.std(axis=0, ddof=1).tolist()))
+
+
+def same_placement(a: Placement, b: Placement) -> bool:
+    """True when ``b`` reads what ``a`` read within the noise of the two means (the sensor did not move)."""
+    fa, fb = np.array([a.force.ax, a.force.ay, a.force.az]), np.array([b.force.ax, b.force.ay, b.force.az])
+    n = LEVELLING_READINGS
+    sigma = np.maximum(np.hypot(a.sigma, b.sigma) / np.sqrt(n), MIN_FORCE_SIGMA)
+    return bool(np.all(np.abs(fa - fb) <= PLACEMENT_NOISE_SIGMAS * sigma))
+
+
+UPSIDE_DOWN = ("the accelerometer reads gravity along its -Z: it is upside down. Place it with its Z axis "
+               "up (its base on the surface)")
 
 
 class Levelling(Step):
@@ -193,20 +240,60 @@ class Levelling(Step):
     async def run(self, ctx: StepContext) -> dict:
         station, dev = station_of(ctx), ctx.devices
         tolerance = station.tolerances.levelling_arcsec
-        await ctx.operator("Place the accelerometer on the turntable's mounting surface, its X axis along the "
-                           "turntable's X axis. Confirm when it rests.", kind="place_accelerometer_turntable")
-        surface = tilt(await guarded("accelerometer", averaged_force(dev)))
-        await ctx.operator("Place the accelerometer on the back of the board, its X axis along the board's X axis "
-                           "(its columns). Confirm when it rests.", kind="place_accelerometer_board")
+        # The surface is only the reference at the zero pose: command it and read it back first.
+        pose = await guarded("turntable", go_to_pose(dev, *HOME_POSE_DEG, "levelling pose"))
+        ctx.emit("pose", pose_deg=list(pose), target_deg=list(HOME_POSE_DEG), purpose="levelling")
+
+        async def at_pose() -> tuple[float, float]:
+            """The table must not have left the levelling pose since (read back before each measurement)."""
+            reading = await guarded("turntable", dev.turntable.read_position())
+            try:
+                return check_pose(dev, reading, HOME_POSE_DEG, "levelling pose")
+            except DeviceFault as exc:
+                raise PauseRequested(str(exc)) from exc
+
+        request = ("Place the accelerometer on the turntable's mounting surface, its X axis along the turntable's X "
+                   "axis. Confirm when it rests.")
+        while True:
+            await ctx.operator(request, kind="place_accelerometer_turntable")
+            surface_pose = await at_pose()
+            surface_reading = await guarded("accelerometer", measure_placement(dev))
+            if not surface_reading.upside_down:
+                break
+            request = f"{UPSIDE_DOWN} on the turntable's mounting surface. Confirm when it rests."
+            ctx.emit("warning", message=UPSIDE_DOWN)
+        surface = tilt(surface_reading.force)
+        request = ("Place the accelerometer on the back of the board, its X axis along the board's X axis (its "
+                   "columns). Confirm when it rests.")
+        placement_override = None
+        while True:
+            inputs = await ctx.operator(request, kind="place_accelerometer_board", schema=ACCEPT_SCHEMA)
+            await at_pose()
+            board_reading = await guarded("accelerometer", measure_placement(dev))
+            if board_reading.upside_down:
+                reason = UPSIDE_DOWN
+            elif inputs.get("accept"):  # the technician says it was moved: the board is as level as the surface
+                placement_override = str(inputs.get("reason") or "accepted without a reason")
+                break
+            elif same_placement(surface_reading, board_reading):
+                reason = ("the accelerometer reads the same as on the turntable's surface, within its noise: it "
+                          "has not been moved to the board")
+            else:
+                break
+            ctx.emit("warning", message=reason)
+            request = (f"{reason}. Place it on the back of the board, its X axis along the board's X axis, then "
+                       "confirm; or, if it is on the board already, accept with a reason.")
 
         async def live() -> dict:
-            return levelling_payload(levelling_guidance(surface, tilt(await averaged_force(dev, 1)), tolerance))
+            return {**levelling_payload(levelling_guidance(surface, tilt(await averaged_force(dev, 1)), tolerance)),
+                    "pose_deg": list(surface_pose)}
 
         override = None
         for iteration in range(1, MAX_ADJUSTMENTS + 1):
             await ctx.checkpoint()
+            pose = await at_pose()
             g = levelling_guidance(surface, tilt(await guarded("accelerometer", averaged_force(dev))), tolerance)
-            ctx.emit("guidance", step=self.name, **levelling_payload(g))
+            ctx.emit("guidance", step=self.name, **levelling_payload(g), pose_deg=list(pose))
             if g.within_tolerance:
                 break
             override = await ask_adjustment(ctx, f"Level the board: {g.instruction}. Confirm when adjusted",
@@ -214,9 +301,10 @@ class Levelling(Step):
             if override is not None:
                 break
         else:
-            raise StepFailed(f"the board is still {g.instruction} after {MAX_ADJUSTMENTS} adjustments")
+            raise RedoOffered(f"the board is still {g.instruction} after {MAX_ADJUSTMENTS} adjustments")
         return {"surface_tilt_deg": [surface.about_x_deg, surface.about_y_deg], **levelling_payload(g),
-                "iterations": iteration, "override": override}
+                "iterations": iteration, "override": override, "placement_override": placement_override,
+                "pose_deg": list(pose), "surface_pose_deg": list(surface_pose)}
 
 
 ACCEPT_SCHEMA = {"type": "object", "properties": {"accept": {"type": "boolean"}, "reason": {"type": "string"}}}
@@ -245,23 +333,26 @@ class LaserAlignment(Step):
         await guarded("turntable", dev.turntable.set_laser(True))
         try:
             for iteration in range(1, MAX_ADJUSTMENTS + 1):
-                points, used = [], []
+                points, used, poses = [], [], []
                 for n, aux in enumerate(sweep):
                     await ctx.checkpoint()
-                    await guarded("turntable", dev.turntable.move_to(plan.facing_deg[0], aux))
+                    pose = await guarded("turntable", go_to_pose(dev, plan.facing_deg[0], aux, f"laser sweep {n + 1}"))
                     frame = await capture_frame(ctx, ref)
                     det = detect_board(frame.image, station.board)
                     found = locate_spot_on_board(frame.image, det, station.board, pinhole.K, pinhole.dist) if det.ok else None
                     if found is not None:
                         points.append(found[1])
                         used.append(aux)
-                    ctx.progress(n + 1, len(sweep), f"laser sweep {iteration}: aux {aux:.2f}°")
+                        poses.append(list(pose))
+                    ctx.progress(n + 1, len(sweep), f"laser sweep {iteration}: aux {aux:.2f}° "
+                                                    f"(read main {pose[0]:.4f}°, aux {pose[1]:.4f}°)")
                 if len(points) < 3:
-                    raise StepFailed(f"camera {ref} saw the laser spot on the board in {len(points)} of "
-                                     f"{len(sweep)} sweep positions; check the laser and the exposure")
+                    raise RedoOffered(f"camera {ref} saw the laser spot on the board in {len(points)} of "
+                                      f"{len(sweep)} sweep positions; check the laser and the exposure")
                 g = laser_guidance(fit_trace(np.array(points), aux_deg=used), station.tolerances.laser_trace_deg)
                 payload = {**jsonable(g), "instruction": g.instruction, "turn_board_deg": [0.0, 0.0, g.turn_about_z_deg],
-                           "trace_mm": np.array(points).tolist(), "camera": ref}
+                           "trace_mm": np.array(points).tolist(), "camera": ref, "sweep": iteration,
+                           "pose_deg": poses}
                 ctx.emit("guidance", step=self.name, **payload)
                 if g.within_tolerance:
                     break
@@ -269,11 +360,45 @@ class LaserAlignment(Step):
                 if override is not None:
                     break
             else:
-                raise StepFailed(f"the laser trace is still off after {MAX_ADJUSTMENTS} adjustments")
+                raise RedoOffered(f"the laser trace is still off after {MAX_ADJUSTMENTS} adjustments")
         finally:  # the link may be what failed: never let this hide the pause (make_safe retries it)
             with contextlib.suppress(DeviceError):
                 await dev.turntable.set_laser(False)
-        return {**payload, "sweep_aux_deg": used, "iterations": iteration, "override": override}
+        return {**payload, "sweep_aux_deg": used, "sweep_pose_deg": poses, "iterations": iteration,
+                "override": override}
+
+
+MIN_FREE_FRAMES = 4
+"""Zhang's method needs at least this many free frames of a camera; fewer are never accepted."""
+OVERRIDE_SCHEMA = {"type": "object", "properties": {"override": {"type": "boolean"}, "reason": {"type": "string"}}}
+
+
+def free_frames_target_met(frames: int, good_enough: bool) -> bool:
+    """The coverage target: every coverage progress (x, y, size, skew) at 1, or FREE_FRAMES frames."""
+    return good_enough or frames >= FREE_FRAMES
+
+
+def free_frames_refusal(camera: str, frames: int, good_enough: bool, inputs: dict) -> str | None:
+    """Why a confirm of camera ``camera``'s free frames is refused now, or None if it is accepted."""
+    if frames < MIN_FREE_FRAMES:
+        return (f"camera {camera}: {frames} free frame{'s' if frames != 1 else ''} taken; Zhang's method needs at "
+                f"least {MIN_FREE_FRAMES}: hold the board at {MIN_FREE_FRAMES - frames} more new pose(s)")
+    if free_frames_target_met(frames, good_enough):
+        return None
+    if inputs.get("override") and str(inputs.get("reason") or "").strip():
+        return None
+    return (f"camera {camera}: the coverage target is not met ({frames} of {FREE_FRAMES} frames and the coverage "
+            "of position, size and skew not complete): take more frames, or confirm with "
+            "{\"override\": true, \"reason\": \"...\"}")
+
+
+def free_frames_requirements(camera: str, frames: int, coverage: Coverage) -> dict:
+    """What the free-frames prompt requires, for the UI beside its confirm button."""
+    met = free_frames_target_met(frames, coverage.good_enough)
+    return {"camera": camera, "frames": frames, "min_frames": MIN_FREE_FRAMES, "target_frames": FREE_FRAMES,
+            "coverage_good_enough": bool(coverage.good_enough), "target_met": met,
+            "override_allowed": frames >= MIN_FREE_FRAMES and not met,
+            "progress": jsonable(coverage.progress), "covered_fraction": float(coverage.covered_fraction)}
 
 
 class FreeFrames(Step):
@@ -311,18 +436,29 @@ class FreeFrames(Step):
                             previous_params.append(params)
                     else:
                         state["last"] = None
-                done = state["count"] >= FREE_FRAMES or coverage.good_enough
+                done = free_frames_target_met(state["count"], coverage.good_enough)
+                refusal = free_frames_refusal(cid, state["count"], coverage.good_enough, {})
                 return {"camera": cid, "frames": state["count"], "target": FREE_FRAMES, "done": done,
+                        "min_frames": MIN_FREE_FRAMES, "confirm_allowed": refusal is None, "confirm_refusal": refusal,
+                        "override_allowed": state["count"] >= MIN_FREE_FRAMES and not done,
                         **coverage_payload(coverage)}
 
-            ctx.emit("guidance", step=self.name, camera=cid, frames=state["count"], target=FREE_FRAMES, done=False)
-            await ctx.operator(f"Hold a board in front of camera {cid} at varied distances, positions and tilts; "
-                               "hold it still at each pose: the station takes a frame when the board is still "
-                               "and in a new pose. Confirm when the coverage is good.", guidance=work, interval_s=0.3,
-                               kind="hold_board", camera=cid)
-            if state["count"] < 4:
-                raise StepFailed(f"camera {cid}: only {state['count']} free frames; Zhang's method needs at least 4")
-            out[cid] = {"frames": state["count"], **coverage_payload(coverage)}
+            ctx.emit("guidance", step=self.name, camera=cid, frames=state["count"], target=FREE_FRAMES, done=False,
+                     min_frames=MIN_FREE_FRAMES)
+            inputs = await ctx.operator(
+                f"Hold a board in front of camera {cid} at varied distances, positions and tilts; hold it still at "
+                f"each pose: the station takes a frame when the board is still and in a new pose. Confirm when the "
+                f"coverage is good (at least {MIN_FREE_FRAMES} frames; below the coverage target only with a reason).",
+                guidance=work, interval_s=0.3, kind="hold_board", camera=cid, schema=OVERRIDE_SCHEMA,
+                accept=lambda inputs, cid=cid, state=state, coverage=coverage: free_frames_refusal(
+                    cid, state["count"], coverage.good_enough, inputs),
+                requirements=lambda cid=cid, state=state, coverage=coverage: free_frames_requirements(
+                    cid, state["count"], coverage))
+            if state["count"] < MIN_FREE_FRAMES:  # the prompt refuses this; kept for a resumed or raced answer
+                raise RedoOffered(f"camera {cid}: only {state['count']} free frames; Zhang's method needs at least "
+                                  f"{MIN_FREE_FRAMES}")
+            out[cid] = {"frames": state["count"], **coverage_payload(coverage),
+                        "override": (str(inputs.get("reason")) if inputs.get("override") else None)}
         return out
 
 
@@ -388,17 +524,15 @@ class TurntableCapture(Step):
         planned = checked_plan(ctx)
         done = {f.frame_id for f in ctx.store.frames(ctx.run_id)}
         retaken = []
-        # A resumed run may find the table still moving (a crash mid-move): wait until it is at rest,
-        # and home it if the controller has lost its reference (home() sends nothing when homed).
-        await guarded("turntable", dev.turntable.wait_idle())
-        await guarded("turntable", dev.turntable.home())
+        # A resumed run may find the table still moving (a crash mid-move) or without its reference:
+        # go_home waits until it rests, homes it if needed and ends at the home pose.
+        await guarded("turntable", go_home(dev))
         for n, (fid, cid, main, aux) in enumerate(planned, start=1):
             if fid in done:
                 continue
             await ctx.checkpoint()
             ctx.emit("moving_to", frame_id=fid, camera=cid, main_deg=main, aux_deg=aux)
-            await guarded("turntable", dev.turntable.move_to(main, aux))
-            reading = await guarded("turntable", dev.turntable.read_position())
+            reading = await guarded("turntable", go_to_pose(dev, main, aux, fid))
             for attempt in (1, 2):
                 frame = await capture_frame(ctx, cid)
                 det = detect_board(frame.image, station.board)
@@ -407,7 +541,9 @@ class TurntableCapture(Step):
                 if attempt == 1:
                     retaken.append(fid)
             else:
-                raise StepFailed(f"camera {cid}: {det.reason} at main {main:.3f}°, aux {aux:.3f}° (retaken once)")
+                raise RedoOffered(f"camera {cid}: {det.reason} at main {main:.3f}°, aux {aux:.3f}° (retaken once); "
+                                  f"check that the board is mounted and lit, then redo the step (the "
+                                  f"{len(done)} frames taken are kept)")
             save_frame(ctx, fid, cid, "turntable", frame.image, reading, frame_counter=frame.frame_counter,
                        planned_deg=[main, aux])
             ctx.progress(n, len(planned), f"{fid} at main {reading[0]:.4f}°, aux {reading[1]:.4f}°")
@@ -466,8 +602,8 @@ class Solve(Step):
         try:  # in a worker thread, so pause, abort and the event stream stay live during the solve
             result = await asyncio.to_thread(solve_dataset, dataset, "joint",
                                              progress=lambda m: ctx.emit("log", message=m))
-        except SOLVER_REFUSALS as exc:
-            raise StepFailed(f"the solver refused: {exc}") from exc
+        except SOLVER_REFUSALS as exc:  # the data is short: redo this step or an earlier one that takes it
+            raise RedoOffered(f"the solver refused: {exc}") from exc
         sizes = {c.id: (c.width, c.height) for c in dataset.manifest.cameras}
         with disk_full_pauses(ctx.folder):
             write_atomic(ctx.folder / "result.json", to_json(result))
@@ -500,16 +636,18 @@ class Verify(Step):
             for k in range(VERIFY_PER_CAMERA):
                 a, b = mine[k], mine[k + 1]  # neighbours of one sweep: their midpoint keeps the board in view
                 fid = f"{cid}-verify-{k + 1:02d}"
-                if fid not in done:
+                if fid not in done:  # recorded only once the board is found in it, so a redo takes it again
                     await ctx.checkpoint()
-                    await guarded("turntable", dev.turntable.move_to((a[2] + b[2]) / 2, (a[3] + b[3]) / 2))
-                    reading = await guarded("turntable", dev.turntable.read_position())
+                    reading = await guarded("turntable", go_to_pose(dev, (a[2] + b[2]) / 2, (a[3] + b[3]) / 2, fid))
                     frame = await capture_frame(ctx, cid)
+                    det = detect_board(frame.image, station.board)
+                    if not det.ok:
+                        raise RedoOffered(f"camera {cid}: {det.reason} in held-back frame {fid}")
                     done[fid] = save_frame(ctx, fid, cid, "verify", frame.image, reading)
                 record = done[fid]
                 det = detect_board(load_png(ctx.folder / "dataset" / record.file), station.board)
                 if not det.ok:
-                    raise StepFailed(f"camera {cid}: {det.reason} in held-back frame {fid}")
+                    raise StepFailed(f"camera {cid}: {det.reason} in the recorded held-back frame {fid}")
                 reading = (record.reading_main_deg, record.reading_aux_deg)
                 observations.append(FrameObservation(fid, cid, "turntable", reading, det.object_points, det.image_points))
                 readings[fid] = reading

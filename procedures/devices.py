@@ -4,6 +4,10 @@ The turntable driver is async; the accelerometer and camera drivers are blocking
 worker threads, so a slow device never blocks the engine's event loop. Identities are checked
 on opening (model and firmware, camera serials), and cleanup always stops the table and turns
 the laser off.
+
+Poses are enforced, not assumed: ``go_to_pose`` commands a pose and reads it back within
+``pose_tolerance_deg``, and ``go_home`` always ends homed at the home pose (0, 0), whatever
+state the table was left in (the controller's home command alone is a no-op once it is homed).
 """
 
 from __future__ import annotations
@@ -18,10 +22,10 @@ from typing import AsyncIterator, Callable, TypeVar
 from drivers.accelerometer import Accelerometer, SpecificForce
 from drivers.cameras import camera_from_url
 from drivers.cameras.base import Camera, Frame
-from drivers.errors import DeviceError, IdentityError
+from drivers.errors import ConnectionLost, DeviceError, DeviceFault, IdentityError
 from drivers.sim_lab import SimulatedLab
 from drivers.station_file import StationFile
-from drivers.turntable import Turntable, TurntableLimits
+from drivers.turntable import Turntable, TurntableLimits, TurntableStatus
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -68,6 +72,17 @@ class StationDevices:
             raise DeviceError("accelerometer", "this station file names no accelerometer")
         return await self._blocking("accelerometer", self.accelerometer.measure)
 
+    async def reset_simulated_lab(self) -> list[str] | None:
+        """On a simulated station, put its lab back to the scenario's start (drivers.sim_lab) and
+        return what was found otherwise, in words; None on a real station. A control API that does
+        not answer is a lost link (ConnectionLost): the run pauses with the reason."""
+        if not self.station.simulator:
+            return None
+        try:
+            return await asyncio.to_thread(SimulatedLab(self.station.simulator, timeout_s=30).reset_for_run)
+        except DeviceError as exc:
+            raise ConnectionLost(exc.device, exc.text) from exc
+
     async def simulator_truth(self) -> dict | None:
         """The simulated station's truth (simulator-only API), or None for a real station.
 
@@ -75,6 +90,65 @@ class StationDevices:
         if not self.station.simulator:
             return None
         return await asyncio.to_thread(SimulatedLab(self.station.simulator, timeout_s=30).truth)
+
+
+HOME_POSE_DEG = (0.0, 0.0)
+"""The home pose (main, aux) in degrees: the zero pose of CONVENTIONS.md (C_b^t = I)."""
+
+
+class PoseNotReached(DeviceFault):
+    """The table reports in position, but its reading is farther from the commanded pose than the
+    tolerance: the pose a measurement needs was not reached, so nothing is measured there."""
+
+
+def pose_tolerance_deg(station: StationFile) -> float:
+    """How far (deg, per axis) a reading may be from a commanded pose: five times the turntable's
+    stated accuracy (8 arcsec: 0.011 deg), at least 0.005 deg. The reading error of the encoders is
+    of the order of the accuracy, so a settled table is within this; a stopped or stalled one is not."""
+    return max(0.005, 5.0 * station.turntable.accuracy_arcsec / 3600.0)
+
+
+def pose_error(reading: tuple[float, float], target: tuple[float, float]) -> float:
+    """The larger per-axis distance (deg) between a reading and a target."""
+    return max(abs(reading[0] - target[0]), abs(reading[1] - target[1]))
+
+
+def check_pose(devices: "StationDevices", reading: tuple[float, float], target: tuple[float, float],
+               what: str) -> tuple[float, float]:
+    """``reading`` if within the tolerance of ``target``; PoseNotReached naming both otherwise."""
+    tol = pose_tolerance_deg(devices.station)
+    err = pose_error(reading, target)
+    if err > tol:
+        raise PoseNotReached(devices.turntable.name,
+                             f"{what}: commanded main {target[0]:.4f}°, aux {target[1]:.4f}° but the table reads "
+                             f"main {reading[0]:.4f}°, aux {reading[1]:.4f}° ({err:.4f}° off, tolerance {tol:.4f}°)")
+    return reading
+
+
+async def go_to_pose(devices: "StationDevices", main_deg: float, aux_deg: float, what: str) -> tuple[float, float]:
+    """Command (main, aux) degrees, wait until in position and read the pose back; returns the
+    reading (deg). PoseNotReached if it is outside ``pose_tolerance_deg``; the driver's errors pass."""
+    await devices.turntable.wait_idle()  # a table left moving (a jog, a crash mid-move) ends its motion first
+    await devices.turntable.move_to(main_deg, aux_deg)
+    reading = await devices.turntable.read_position()
+    return check_pose(devices, reading, (main_deg, aux_deg), what)
+
+
+async def go_home(devices: "StationDevices") -> TurntableStatus:
+    """End homed at the home pose, from whatever state: the controller homes if it has lost its
+    reference (its home command moves to 0 and sets the flag), and a table already homed but
+    elsewhere is moved to the home pose. Idempotent: at home already, nothing moves. Returns the
+    status read at the end; PoseNotReached if it is not homed at the home pose then."""
+    await devices.turntable.wait_idle()
+    status = await devices.turntable.home()
+    tol = pose_tolerance_deg(devices.station)
+    if not status.homed or pose_error(status.position, HOME_POSE_DEG) > tol or status.moving:
+        await devices.turntable.move_to(*HOME_POSE_DEG)
+        status = await devices.turntable.read_status()
+    if not status.homed:
+        raise PoseNotReached(devices.turntable.name, f"home: not homed after homing ({status.describe()})")
+    check_pose(devices, status.position, HOME_POSE_DEG, "home")
+    return status
 
 
 def turntable_limits(station: StationFile) -> TurntableLimits:

@@ -20,7 +20,8 @@ Events (``EventRecord.type`` and payload): ``state`` {state, message}; ``step_st
 message}; ``step_restored`` {step, state} (done before a resume, not run again);
 ``operator_prompt`` {step, prompt, schema}; ``operator_confirmed`` {step, inputs};
 ``guidance`` {step, **guidance()'s dict}; ``progress`` {step, done, total, message}; ``warning`` {step,
-message}; plus whatever steps emit. Every event is also a line in ``<run folder>/run.log``.
+message}; ``redo_offered`` {step, message} (the step failed for want of data: the run is paused
+and ``Engine.redo`` re-runs it); plus whatever steps emit. Every event is also a line in ``<run folder>/run.log``.
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ from .store import ALLOWED, TERMINAL, EventRecord, RunRecord, RunState, RunStore
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Aborted", "StepFailed", "PauseRequested", "Step", "StepContext", "Engine", "Subscription"]
+__all__ = ["Aborted", "StepFailed", "PauseRequested", "RedoOffered", "ConfirmRefused", "Step", "StepContext", "Engine",
+           "Subscription"]
 
 
 class Aborted(Exception):
@@ -55,6 +57,26 @@ class StepFailed(Exception):
 
 class PauseRequested(Exception):
     """A step pauses the run with this reason (e.g. a device fault); resume re-runs the step from its start."""
+
+
+class RedoOffered(PauseRequested):
+    """A step cannot finish for want of data (too few free frames, the board not found, a refused
+    solve): the step is recorded failed with this reason, the run pauses and offers to redo the step
+    (``Engine.redo``; ``Engine.resume`` does the same). Nothing recorded before is lost: the step
+    re-runs from its start and consults the store for what it already has."""
+
+
+class ConfirmRefused(ValueError):
+    """``Engine.confirm`` refused the inputs because the step would refuse them (the reason says why
+    and what to do, e.g. fewer free frames than Zhang's method needs)."""
+
+
+class _RedoFrom(Exception):
+    """Internal: go back to an earlier step (``Engine.redo(run_id, step)``)."""
+
+    def __init__(self, step: str) -> None:
+        super().__init__(step)
+        self.step = step
 
 
 class Step(ABC):
@@ -79,6 +101,8 @@ class _Prompt:
     future: asyncio.Future
     schema: dict | None
     answered: bool = False
+    accept: Callable[[dict], str | None] | None = None
+    requirements: Callable[[], dict] | None = None
 
 
 class _Control:
@@ -99,6 +123,9 @@ class _Control:
         self.abort_timer: asyncio.TimerHandle | None = None
         self.cleanup_errors: list[str] = []
         self.logged: BaseException | None = None
+        self.redo_offer: dict | None = None  # {step, message, redoable} while a failed step waits to be redone
+        self.redo_from: str | None = None  # an earlier step to go back to, set by Engine.redo
+        self.ran: list[str] = []  # the steps run (or restored) so far, in order
 
     def call(self, fn: Callable[..., Any], *args: Any) -> None:
         """Run ``fn(*args)`` on the run's loop, from any thread."""
@@ -176,7 +203,8 @@ class StepContext:
 
     async def operator(self, prompt: str, *, guidance: Callable[[], Awaitable[dict]] | None = None,
                        interval_s: float = 0.5, schema: dict | None = None, kind: str | None = None,
-                       camera: str | None = None) -> dict:
+                       camera: str | None = None, accept: Callable[[dict], str | None] | None = None,
+                       requirements: Callable[[], dict] | None = None) -> dict:
         """Ask the operator and wait for ``Engine.confirm(run_id, step, inputs)``; returns the inputs.
 
         While waiting, ``guidance()`` is awaited every ``interval_s`` and its result emitted as a
@@ -184,8 +212,12 @@ class StepContext:
         subset: type, properties, required, enum, minimum, maximum, additionalProperties) is
         shown to the UI and checked by ``confirm``. ``kind`` (what is asked, e.g.
         ``place_accelerometer_turntable``) and ``camera`` go into the prompt event for a UI or a
-        simulated technician that must not parse the prompt's words. A pause suspends the prompt
-        (and guidance) and asks again after the resume; an abort raises Aborted.
+        simulated technician that must not parse the prompt's words. ``accept(inputs)`` is what the
+        step would refuse: it returns the reason (``confirm`` then raises ConfirmRefused with it and
+        the prompt keeps waiting) or None; it is called from the confirming thread, so it may only
+        read plain values. ``requirements()`` gives what the UI shows beside the confirm button
+        (``Engine.prompt_status``). A pause suspends the prompt (and guidance) and asks again after
+        the resume; an abort raises Aborted.
         """
         engine, c = self._engine, self._control
         while True:
@@ -195,7 +227,7 @@ class StepContext:
                     raise Aborted("abort requested")
                 if self.step in c.prompts:
                     raise RuntimeError(f"step {self.step} is already waiting for the operator")
-                prompt_ = _Prompt(c.loop.create_future(), schema)
+                prompt_ = _Prompt(c.loop.create_future(), schema, accept=accept, requirements=requirements)
                 c.prompts[self.step] = prompt_
             guide: asyncio.Task | None = None
             try:
@@ -412,8 +444,66 @@ class Engine:
         c.log.info("abort requested")
         c.call(self._on_abort, c)
 
+    def redo(self, run_id: str, step: str | None = None) -> str:
+        """Redo the step whose failure paused the run (RedoOffered), or, with ``step``, an earlier step
+        of the run (e.g. the free frames after the solver refused them): the run goes on from that
+        step, and the steps after it run again. Returns the step's name. ValueError if no redo is on
+        offer or ``step`` is not the failed step nor one that ran before it."""
+        c = self._control(run_id)
+        with c.lock:
+            offer = c.redo_offer
+            future = c.pause_future
+            if offer is None or future is None:
+                raise ValueError(f"run {run_id}: no step is waiting to be redone")
+            allowed = offer.get("redoable", [offer["step"]])
+            target = offer["step"] if step is None else step
+            if target not in allowed:
+                raise ValueError(f"run {run_id}: {target!r} cannot be redone now; the steps that can are {allowed}")
+            c.redo_from = None if target == offer["step"] else target
+            c.pause_requested = False
+        c.log.info("redo of %s requested", target)
+        c.call(_resolve, future, None)
+        return target
+
+    def redo_offer(self, run_id: str) -> dict | None:
+        """{step, message} of the failed step waiting to be redone, or None."""
+        with self._lock:
+            c = self._controls.get(run_id)
+        if c is None:
+            return None
+        with c.lock:
+            return None if c.redo_offer is None else dict(c.redo_offer)
+
+    def prompt_status(self, run_id: str, step: str) -> dict | None:
+        """What the waiting prompt of ``step`` requires and whether a plain confirm ({}) would be
+        accepted now: ``{"confirm_allowed": bool, "confirm_refusal": str | None, **requirements()}``;
+        None if ``step`` is not waiting."""
+        with self._lock:
+            c = self._controls.get(run_id)
+        if c is None:
+            return None
+        with c.lock:
+            prompt = c.prompts.get(step)
+            if prompt is None or prompt.answered:
+                return None
+            accept, requirements = prompt.accept, prompt.requirements
+        out: dict[str, Any] = {}
+        if requirements is not None:
+            try:
+                out.update(requirements())
+            except Exception as exc:  # noqa: BLE001 - advice for the UI: never fatal
+                out["requirements_error"] = f"{type(exc).__name__}: {exc}"
+        refusal = None
+        if accept is not None:
+            try:
+                refusal = accept({})
+            except Exception as exc:  # noqa: BLE001
+                refusal = f"{type(exc).__name__}: {exc}"
+        return {**out, "confirm_allowed": refusal is None, "confirm_refusal": refusal}
+
     def confirm(self, run_id: str, step: str, inputs: dict) -> None:
-        """Answer the operator prompt of ``step``; ValueError if it is not waiting or the inputs do not fit."""
+        """Answer the operator prompt of ``step``; ValueError if it is not waiting or the inputs do not
+        fit, ConfirmRefused (a ValueError) if the step would refuse them."""
         c = self._control(run_id)
         try:
             inputs = json.loads(dumps(inputs))
@@ -426,6 +516,9 @@ class Engine:
             if prompt is None or prompt.answered or prompt.future.done():
                 raise ValueError(f"run {run_id}: step {step!r} is not waiting for the operator")
             _check_inputs(prompt.schema, inputs)
+            refusal = prompt.accept(inputs) if prompt.accept is not None else None
+            if refusal is not None:
+                raise ConfirmRefused(refusal)
             prompt.answered = True
         c.log.info("operator confirmed %s", step)
         c.call(_resolve, prompt.future, inputs)
@@ -671,12 +764,27 @@ class Engine:
         outputs = self.store.step_outputs(c.run_id)
         finished = {s.name: s.state for s in self.store.steps(c.run_id) if s.state in ("done", "skipped")}
         try:
-            for step in steps:
+            i = 0
+            while i < len(steps):
+                step = steps[i]
+                i += 1
                 if step.name in finished:
                     c.log.info("step %s was %s before: not run again", step.name, finished[step.name])
                     self._emit(c, "step_restored", {"step": step.name, "state": finished[step.name]})
+                    if finished[step.name] == "done":
+                        c.ran.append(step.name)
                     continue
-                outputs[step.name] = await self._one_step(c, step, devices, config, dict(outputs), folder)
+                if step.name not in c.ran:
+                    c.ran.append(step.name)
+                try:
+                    outputs[step.name] = await self._one_step(c, step, devices, config, dict(outputs), folder)
+                except _RedoFrom as back:  # the steps from ``back.step`` on run again
+                    i = next(n for n, s in enumerate(steps) if s.name == back.step)
+                    for s in steps[i:]:
+                        outputs.pop(s.name, None)
+                        finished.pop(s.name, None)
+                    c.ran = c.ran[:c.ran.index(back.step)]
+                    c.log.info("going back to step %s", back.step)
             with c.lock:  # an abort that came during the last step still counts; one after this does not
                 if not c.abort_requested:
                     c.finishing = True
@@ -712,12 +820,29 @@ class Engine:
                 if aborting:
                     self._step_failed(c, step, "aborted")
                     raise Aborted("abort requested") from exc
-                c.log.warning("step %s asks for a pause: %s", step.name, exc)
+                message = str(exc) or f"{step.name} asked for a pause"
+                redo = isinstance(exc, RedoOffered)
+                if redo:  # failed for want of data: recorded so, and offered again
+                    self._step_failed(c, step, message)
+                    redoable = [*[n for n in c.ran if n != step.name], step.name]
+                    with c.lock:
+                        c.redo_offer = {"step": step.name, "message": message, "redoable": redoable}
+                    self._emit(c, "redo_offered", {"step": step.name, "message": message, "redoable": redoable})
+                    message = f"{step.name} failed: {message}. Redo the step when ready (nothing taken before is lost)"
+                else:
+                    c.log.warning("step %s asks for a pause: %s", step.name, exc)
                 try:
-                    await self._pause_wait(c, str(exc) or f"{step.name} asked for a pause")
+                    await self._pause_wait(c, message)
                 except Aborted:
-                    self._step_failed(c, step, "aborted")
+                    if not redo:  # a step waiting for its redo is recorded failed with its reason already
+                        self._step_failed(c, step, "aborted")
                     raise
+                finally:
+                    with c.lock:
+                        c.redo_offer = None
+                        back, c.redo_from = c.redo_from, None
+                if back is not None:
+                    raise _RedoFrom(back)
                 continue  # re-run the step from its start
             except Aborted:
                 self._step_failed(c, step, "aborted")

@@ -14,6 +14,9 @@ Simulator-only (what a technician's hands or a fault would do; never used by dri
     POST /board/mount                -> take the fixed board down ({"mounted": false}) or put it back
     POST /laser/turn                 -> turn the laser's mount
     POST /accelerometer/place        -> put the accelerometer on the turntable, the board, or away
+    POST /lab/reset                  -> the lab as the scenario starts (no board held, accelerometer on the
+                                        turntable, board mounted; {"placement": true} also the board's
+                                        placement): {"found": [what was otherwise, in words], "state": ...}
     POST /held-board/{id}            -> hold a board in front of camera {id} (rvec, tvec_mm); DELETE releases
     POST /held-board/{id}/next       -> hold it at the next of a set of varied poses (free frames)
     POST /faults                     -> inject a fault (see FaultRequest); when="mid_move" arms a turntable
@@ -58,6 +61,10 @@ class LaserTurn(BaseModel):
 
 class Placement(BaseModel):
     on: Literal["turntable", "board", "none"]
+
+
+class LabReset(BaseModel):
+    placement: bool = False
 
 
 class HeldBoardPose(BaseModel):
@@ -154,6 +161,11 @@ def create_app(station: "SimulatedStation") -> FastAPI:
     def place(p: Placement) -> dict:
         station.lab.place_accelerometer(p.on)
         return state()
+
+    @app.post("/lab/reset")
+    def reset_lab(r: LabReset | None = None) -> dict:
+        found = station.lab.reset_for_run(placement=bool(r and r.placement))
+        return {"found": found, "state": state()}
 
     @app.post("/held-board/{camera_id}")
     def hold(camera_id: str, pose: HeldBoardPose) -> dict:

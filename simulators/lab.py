@@ -84,6 +84,30 @@ class Lab:
     def release_board(self, camera_id: str) -> None:
         self.held.pop(camera_id, None)
 
+    def reset_for_run(self, placement: bool = False) -> list[str]:
+        """Put the lab back to the scenario's start before a run: no board held in front of any
+        camera, the accelerometer on the turntable's mounting surface, the fixed board mounted (and,
+        with ``placement``, the fixed board and the laser back at the scenario's placement). Returns
+        what was found otherwise, in words (empty when the lab was as the scenario starts)."""
+        found = [f"a board was held in front of camera {cid}: put down" for cid in sorted(self.held)]
+        self.held.clear()
+        if self.accelerometer_on != "turntable":
+            found.append(f"the accelerometer was on the {self.accelerometer_on}: put on the turntable's surface"
+                         if self.accelerometer_on != "none" else
+                         "the accelerometer was off the station: put on the turntable's surface")
+            self.accelerometer_on = "turntable"
+        if not self.board_mounted:
+            found.append("the fixed board was taken down: mounted again")
+            self.board_mounted = True
+        if placement:
+            tt = self.scenario.turntable
+            d = np.asarray(self.scenario.laser.direction_b, dtype=float)
+            with self._lock:
+                self.C_t_w, self.r_wt_w = tt.C_t_w.copy(), tt.r_wt_w.copy()
+                self.laser_direction_b = d / np.linalg.norm(d)
+            found.append("the fixed board and the laser were put back at the scenario's placement")
+        return found
+
     # --- what the devices see ------------------------------------------------------------
     def camera_pose(self, camera_id: str, main_deg: float, aux_deg: float) -> tuple[Mat3, Vec3]:
         """Camera k's true pose (C_k^w, r_wk^w) relative to the board it sees: a held board if there is

@@ -114,7 +114,8 @@ class SimulatedTechnician:
             if self._free_camera == camera:
                 self._free_camera = None
                 await self.act(f"put the board down (camera {camera})", "DELETE", f"/held-board/{camera}")
-                self._confirm("free_frames", {"camera": camera})
+                self._confirm("free_frames", {"camera": camera, "override": True,
+                                              "reason": "the simulated technician has no new pose to offer"})
             return
         if not poses:
             return

@@ -170,13 +170,27 @@ async def reset_fault(sf):
         await tt.close()
 
 
-def test_a_refused_solve_fails_the_run_with_the_solvers_message(tmp_path, station):
+def test_a_refused_solve_pauses_the_run_with_the_solvers_message_and_offers_a_redo(tmp_path, station):
     store, sf, run_id = new_run(tmp_path, station, skip=["levelling", "laser_alignment", "free_frames"],
                                 turntable_frames_per_camera=3)
-    state = asyncio.run(asyncio.wait_for(run_sequence(sf, store, tmp_path, run_id, technician(station)), 300))
-    assert state == "failed"
-    message = store.get_run(run_id).message
-    assert "solver refused" in message and "need at least 4" in message
+    seen = {}
+
+    async def hook(engine, ev):
+        if ev.type == "redo_offered":
+            seen["offer"] = ev.payload
+        if ev.type == "state" and ev.payload["state"] == "paused" and "offer" in seen:
+            seen["message"] = ev.payload["message"]
+            seen["detail_offer"] = engine.redo_offer(run_id)
+            engine.abort(run_id)
+
+    state = asyncio.run(run_with(hook, store, sf, run_id, tmp_path, station))
+    assert state == RunState.aborted
+    offer = seen["offer"]
+    assert offer["step"] == "solve" and "solver refused" in offer["message"] and "need at least 4" in offer["message"]
+    assert offer["redoable"] == ["preparation", "turntable_capture", "solve"]
+    assert "Redo the step" in seen["message"] and seen["detail_offer"]["step"] == "solve"
+    # nothing taken before is lost: every planned frame is still recorded
+    assert len(store.frames(run_id)) == len(planned_turntable_frames(sf, 3))
 
 
 def test_kill_9_mid_capture_then_resume_loses_and_repeats_nothing(tmp_path, station):
