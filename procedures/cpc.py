@@ -543,7 +543,8 @@ class TurntableCapture(Step):
             else:
                 raise RedoOffered(f"camera {cid}: {det.reason} at main {main:.3f}°, aux {aux:.3f}° (retaken once); "
                                   f"check that the board is mounted and lit, then redo the step (the "
-                                  f"{len(done)} frames taken are kept)")
+                                  f"{sum(1 for f in ctx.store.frames(ctx.run_id) if f.kind == 'turntable')} turntable "
+                                  "frames taken are kept)")
             save_frame(ctx, fid, cid, "turntable", frame.image, reading, frame_counter=frame.frame_counter,
                        planned_deg=[main, aux])
             ctx.progress(n, len(planned), f"{fid} at main {reading[0]:.4f}°, aux {reading[1]:.4f}°")

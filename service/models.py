@@ -70,6 +70,11 @@ class ConfirmRequest(_Request):
                                    "(e.g. {'accept': true, 'reason': '...'} to accept out of tolerance)")
 
 
+class RedoRequest(_Request):
+    step: StepName | None = Field(default=None, description="the step to redo: by default the one that failed; an "
+                                  "earlier step of the run goes back to it (the steps after it run again)")
+
+
 class JogRequest(_Request):
     main_deg: float = Field(ge=-3600, le=3600, allow_inf_nan=False)
     aux_deg: float = Field(ge=-3600, le=3600, allow_inf_nan=False)
@@ -105,6 +110,13 @@ class PromptOut(BaseModel):
     seq: int
     kind: str | None = Field(default=None, description="what is asked, e.g. place_accelerometer_board, hold_board")
     camera: str | None = None
+    confirm_allowed: bool = Field(default=True, description="whether a plain confirm ({} inputs) is accepted now; "
+                                  "when false, POST confirm answers 422 with confirm_refusal")
+    confirm_refusal: str | None = Field(default=None, description="why a plain confirm is refused now, and what to do")
+    requirements: dict[str, Any] | None = Field(
+        default=None, description="what the step requires before a confirm, e.g. for free frames: camera, frames, "
+        "min_frames, target_frames, coverage_good_enough, target_met, override_allowed (confirm with "
+        "{'override': true, 'reason': '...'} below the target), progress, covered_fraction")
 
     model_config = ConfigDict(populate_by_name=True)
 
@@ -112,6 +124,8 @@ class PromptOut(BaseModel):
 class RunDetail(RunOut):
     steps: list[StepRecord]
     prompt: PromptOut | None = Field(default=None, description="the operator prompt waiting for an answer")
+    redo: dict[str, Any] | None = Field(default=None, description="while paused after a step failed for want of "
+                                        "data: {step, message, redoable}; POST /api/runs/{id}/redo redoes it")
     last_progress: dict[str, Any] | None = None
     files: list[str] = Field(default_factory=list, description="result files ready to download")
 
@@ -144,6 +158,6 @@ class Accepted(BaseModel):
     state: RunState
 
 
-__all__ = ["BeaconIn", "NavigationConfig", "RunConfig", "RunCreate", "ConfirmRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
+__all__ = ["BeaconIn", "NavigationConfig", "RunConfig", "RunCreate", "ConfirmRequest", "RedoRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
            "RunDetail", "PromptOut", "StationOut", "Health", "WhoAmI", "Accepted", "EventRecord",
            "FrameRecord", "StepRecord", "STEP_NAMES"]

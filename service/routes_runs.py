@@ -1,5 +1,5 @@
 """Runs: create (queue or schedule), list, detail, steps, frames, events (JSON and SSE), the
-result and its exports, the run folder as a zip, and the actions pause, resume, abort, confirm."""
+result and its exports, the run folder as a zip, and the actions pause, resume, abort, redo, confirm."""
 
 from __future__ import annotations
 
@@ -21,7 +21,8 @@ from service.auth import Caller
 from service.errors import ERROR_RESPONSES, ApiError
 from procedures.navigation_step import DEFAULT_HEADINGS
 from service.residuals import run_residuals
-from service.models import Accepted, ConfirmRequest, RunCreate, RunDetail, RunOut
+from procedures.engine import ConfirmRefused
+from service.models import Accepted, ConfirmRequest, PromptOut, RedoRequest, RunCreate, RunDetail, RunOut
 from service.settings import Role
 
 from service.worker import StationBusy, StationWorker
@@ -119,7 +120,12 @@ def run_detail(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) 
     record = get_run(hub, run_id)
     worker = hub.workers.get(record.station)  # None: a run of a station this service does not drive
     prompt = worker.prompts.get(run_id) if worker and record.state is RunState.waiting_for_operator else None
-    return RunDetail(**RunOut.of(record).model_dump(), steps=hub.store.steps(run_id), prompt=prompt,
+    if prompt is not None:
+        status = worker.engine.prompt_status(run_id, prompt["step"]) or {}
+        prompt = PromptOut(**prompt, confirm_allowed=status.pop("confirm_allowed", True),
+                           confirm_refusal=status.pop("confirm_refusal", None), requirements=status or None)
+    redo = worker.engine.redo_offer(run_id) if worker and record.state is RunState.paused else None
+    return RunDetail(**RunOut.of(record).model_dump(), steps=hub.store.steps(run_id), prompt=prompt, redo=redo,
                      last_progress=worker.progress.get(run_id) if worker else None,
                      files=result_files(hub, record))
 
@@ -211,7 +217,7 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
                              headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
 
 
-def _act(hub: "Hub", run_id: str, action: str) -> Accepted:
+def _act(hub: "Hub", run_id: str, action: str, step: str | None = None) -> Accepted:
     record = get_run(hub, run_id)
     worker = worker_of(hub, record.station)
     executing = run_id in worker.engine.active()
@@ -227,6 +233,11 @@ def _act(hub: "Hub", run_id: str, action: str) -> Accepted:
             if record.state in TERMINAL:
                 raise ApiError(409, "conflict", f"run {run_id} is {record.state.value} already")
             worker.engine.abort(run_id)
+        elif action == "redo":
+            if not executing:
+                raise ApiError(409, "conflict", f"run {run_id} is {record.state.value}: only a paused run whose step "
+                               "failed for want of data can redo it")
+            worker.engine.redo(run_id, step)
     except (ValueError, StationBusy) as exc:
         raise ApiError(409, "conflict", str(exc)) from None
     except TimeoutError:
@@ -251,6 +262,14 @@ def abort_run(run_id: str, request: Request, _: Caller = Depends(auth.technician
     return _act(hub_of(request), run_id, "abort")
 
 
+@router.post("/runs/{run_id}/redo", response_model=Accepted,
+             summary="Redo the step that failed for want of data (or, with a body naming it, an earlier step of the "
+                     "run); nothing taken before is lost")
+def redo_run(run_id: str, request: Request, body: RedoRequest | None = None,
+             _: Caller = Depends(auth.technician)) -> Accepted:
+    return _act(hub_of(request), run_id, "redo", body.step if body is not None else None)
+
+
 @router.post("/runs/{run_id}/confirm", response_model=Accepted, summary="Answer the operator step waiting")
 def confirm_step(run_id: str, body: ConfirmRequest, request: Request,
                  _: Caller = Depends(auth.technician)) -> Accepted:
@@ -259,6 +278,8 @@ def confirm_step(run_id: str, body: ConfirmRequest, request: Request,
     worker = worker_of(hub, record.station)
     try:
         worker.engine.confirm(run_id, body.step, body.inputs)
+    except ConfirmRefused as exc:  # the step would refuse it: the prompt keeps waiting
+        raise ApiError(422, "refused", str(exc)) from None
     except ValueError as exc:
         raise ApiError(409, "conflict", str(exc)) from None
     return Accepted(run_id=run_id, action="confirm", state=hub.store.get_run(run_id).state)

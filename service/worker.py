@@ -35,7 +35,7 @@ from drivers.errors import DeviceError
 from drivers.station_file import StationFile
 from procedures.cpc import cpc_sequence
 from drivers.turntable import Turntable
-from procedures.devices import StationDevices, make_safe, open_devices, turntable_limits
+from procedures.devices import StationDevices, go_home, make_safe, open_devices, turntable_limits
 from procedures.engine import Engine, Step
 from procedures.store import RunState, RunStore
 
@@ -379,9 +379,11 @@ class StationWorker:
         return {"main_deg": status.main_deg, "aux_deg": status.aux_deg}
 
     async def home(self) -> dict:
+        """Home and end at the home pose (procedures.devices.go_home), from whatever state."""
         async with self._idle_action("homing") as devices:
-            status = await devices.turntable.home()
-        return {"main_deg": status.main_deg, "aux_deg": status.aux_deg, "homed": status.homed}
+            status = await go_home(devices)
+        return {"main_deg": status.main_deg, "aux_deg": status.aux_deg, "homed": status.homed,
+                "in_position": status.in_position, "done": True}
 
     async def stop_table(self) -> None:
         """Stop the table now, run or no run: through the open turntable if there is one, else over
