@@ -222,12 +222,16 @@ async def measure_placement(devices: StationDevices, n: int = LEVELLING_READINGS
     return Placement(SpecificForce(*forces.mean(axis=0).tolist()), tuple(forces.std(axis=0, ddof=1).tolist()))
 
 
-def same_placement(a: Placement, b: Placement) -> bool:
-    """True when ``b`` reads what ``a`` read within the noise of the two means (the sensor did not move)."""
+def same_placement(a: Placement, b: Placement, n: int = LEVELLING_READINGS) -> bool:
+    """True when ``b`` reads what ``a`` read within the noise of the two means (the sensor did not move).
+
+    The noise of one reading is pooled over the three axes of both placements (12 degrees of
+    freedom from 3 readings each, steadier than each axis's own); the difference of two means of
+    ``n`` readings has sqrt(2/n) times that. A board already as level as the surface reads the same
+    too: the prompt that asks again lets the technician accept it with a reason."""
     fa, fb = np.array([a.force.ax, a.force.ay, a.force.az]), np.array([b.force.ax, b.force.ay, b.force.az])
-    n = LEVELLING_READINGS
-    sigma = np.maximum(np.hypot(a.sigma, b.sigma) / np.sqrt(n), MIN_FORCE_SIGMA)
-    return bool(np.all(np.abs(fa - fb) <= PLACEMENT_NOISE_SIGMAS * sigma))
+    single = max(float(np.sqrt(np.mean(np.square([*a.sigma, *b.sigma])))), MIN_FORCE_SIGMA)
+    return bool(np.all(np.abs(fa - fb) <= PLACEMENT_NOISE_SIGMAS * single * np.sqrt(2.0 / n)))
 
 
 UPSIDE_DOWN = ("the accelerometer reads gravity along its -Z: it is upside down. Place it with its Z axis "

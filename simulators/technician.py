@@ -80,8 +80,16 @@ class SimulatedTechnician:
         """Do what the prompt's ``kind`` asks (never its words), then confirm it."""
         n = self._prompts_seen[step] = self._prompts_seen.get(step, 0) + 1
         if kind == "place_accelerometer_turntable":
+            self._prompts_seen["place_accelerometer_board"] = 0
             await self.act("accelerometer on the turntable", "POST", "/accelerometer/place", {"on": "turntable"})
         elif kind == "place_accelerometer_board":
+            if self._prompts_seen.get("place_accelerometer_board", 0) >= 1:
+                # asked again although it lies on the board: the board is as level as the surface
+                self._prompts_seen["place_accelerometer_board"] = 0
+                self._confirm(step, {"accept": True, "reason": "the accelerometer is on the board; the board is "
+                                                               "as level as the surface already"})
+                return
+            self._prompts_seen["place_accelerometer_board"] = 1
             await self.act("accelerometer on the board", "POST", "/accelerometer/place", {"on": "board"})
         elif step == "levelling":
             turn = self._guidance["levelling"]["turn_board_deg"]

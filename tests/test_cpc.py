@@ -51,11 +51,11 @@ def new_run(tmp_path, station, **config):
     return store, sf, store.create_run({"station": sf.name, **config}, station=sf.name, requested_by="test")
 
 
-async def run_with(engine_hook, store, sf, run_id, runs_root, station):
+async def run_with(engine_hook, store, sf, run_id, runs_root, station, technician_class=SimulatedTechnician):
     """Run with the simulated technician; ``engine_hook(engine, event)`` sees every event."""
     engine = Engine(store, cpc_sequence, devices=lambda _c: open_devices(sf), runs_root=runs_root, cleanup=make_safe)
-    tech = SimulatedTechnician(station.control_url, station.scenario,
-                               lambda step, inputs: engine.confirm(run_id, step, inputs), seed=3)
+    tech = technician_class(station.control_url, station.scenario,
+                            lambda step, inputs: engine.confirm(run_id, step, inputs), seed=3)
     tasks = [asyncio.create_task(tech.follow(engine.subscribe(run_id)))]
 
     async def watch():
@@ -78,6 +78,11 @@ def test_a_full_auto_run_on_the_misaligned_station_agrees_with_the_truth(tmp_pat
     assert state == "done", store.get_run(run_id).message
     outputs = store.step_outputs(run_id)
     assert outputs["levelling"]["within_tolerance"] and outputs["laser_alignment"]["within_tolerance"]
+    tol = 5 * sf.turntable.accuracy_arcsec / 3600  # every measurement at its commanded pose, as read back
+    assert np.allclose(outputs["levelling"]["pose_deg"], (0, 0), atol=tol)
+    laser = outputs["laser_alignment"]
+    assert len(laser["sweep_pose_deg"]) == len(laser["sweep_aux_deg"]) >= 3
+    assert np.allclose([p[1] for p in laser["sweep_pose_deg"]], laser["sweep_aux_deg"], atol=tol)
     folder = tmp_path / run_id
     ds = load_dataset(folder / "dataset")
     truth, result = ds.truth_result(), load_result(folder / "result.json")
@@ -221,3 +226,90 @@ def test_kill_9_mid_capture_then_resume_loses_and_repeats_nothing(tmp_path, stat
         assert hashlib.sha256((out / "dataset" / f.file).read_bytes()).hexdigest() == f.sha256
     events = store.events(run_id, limit=100000)
     assert any(e.type == "state" and e.payload.get("state") == "interrupted" for e in events)
+
+
+# --- physical preconditions, from dirty states ------------------------------------------------
+
+ONLY_LEVELLING = ["preparation", "laser_alignment", "free_frames", "turntable_capture", "solve", "verify", "report"]
+
+
+async def move_table(sf, main, aux):
+    """Leave the table where an earlier run or a jog left it."""
+    from drivers.turntable import Turntable
+    from procedures.devices import turntable_limits
+    tt = Turntable.from_url(sf.turntable.url, turntable_limits(sf), expected_models=tuple(sf.turntable.expected_models))
+    await tt.connect()
+    try:
+        await tt.home()
+        await tt.move_to(main, aux)
+    finally:
+        await tt.close()
+
+
+class ForgetfulTechnician(SimulatedTechnician):
+    """Confirms the first 'accelerometer on the board' without moving it (the issue's trap)."""
+
+    forgot = False
+
+    async def on_prompt(self, step, kind, camera=None):
+        if kind == "place_accelerometer_board" and not self.forgot:
+            self.forgot = True
+            self._confirm(step, {})
+            return
+        await super().on_prompt(step, kind, camera)
+
+
+def true_board_tilt_arcsec(station) -> float:
+    """The angle between Z_w and Z_t (the board's true tilt against the turntable), arcsec."""
+    C_t_w, _ = station.lab.board_placement()
+    return float(np.degrees(np.arccos(np.clip(C_t_w[2, 2], -1, 1))) * 3600)
+
+
+@pytest.mark.parametrize("left_at", [(30.0, 10.0), (0.0, 5.5)])
+def test_levelling_is_measured_at_the_zero_pose_whatever_the_table_was_left_at(tmp_path, station, left_at):
+    """Preparation is skipped, so nothing but the levelling step itself brings the table to the zero pose."""
+    import httpx
+    sf = station.station_file()
+    asyncio.run(move_table(sf, *left_at))
+    assert np.allclose(station.true_angles(), left_at, atol=0.01)
+    httpx.post(station.control_url + "/board/turn", json={"rotation_deg": [0.6, -0.4, 0.0]}, timeout=10)
+    assert true_board_tilt_arcsec(station) > 1000  # the board is off level, as on a new station
+    store, sf, run_id = new_run(tmp_path, station, skip=ONLY_LEVELLING)
+    events = []
+
+    async def hook(engine, ev):
+        events.append(ev)
+
+    forgetful = left_at == (30.0, 10.0)
+    state = asyncio.run(run_with(hook, store, sf, run_id, tmp_path, station,
+                                 ForgetfulTechnician if forgetful else SimulatedTechnician))
+    assert state == RunState.done, store.get_run(run_id).message
+    out = store.step_outputs(run_id)["levelling"]
+    tol = 5 * sf.turntable.accuracy_arcsec / 3600
+    for key in ("pose_deg", "surface_pose_deg"):  # the pose each measurement was taken at, as read back
+        assert np.allclose(out[key], (0.0, 0.0), atol=tol), (key, out[key])
+    guidance = [e.payload for e in events if e.type == "guidance" and e.payload.get("step") == "levelling"]
+    assert guidance and all(np.allclose(g["pose_deg"], (0.0, 0.0), atol=tol) for g in guidance)
+    # levelled against the surface at the zero pose: the board is truly level, and the figure says so
+    true_tilt = true_board_tilt_arcsec(station)
+    assert true_tilt < sf.tolerances.levelling_arcsec + 5, true_tilt
+    assert abs(out["tilt_arcsec"] - true_tilt) < 20, (out["tilt_arcsec"], true_tilt)
+    board_prompts = [e for e in events if e.type == "operator_prompt" and e.payload.get("kind") == "place_accelerometer_board"]
+    if forgetful:  # the unmoved accelerometer was noticed and asked for again, with the reason
+        warnings = [e.payload["message"] for e in events if e.type == "warning"]
+        assert any("has not been moved to the board" in w for w in warnings), warnings
+        assert len(board_prompts) == 2 and "has not been moved" in board_prompts[1].payload["prompt"]
+        assert out["placement_override"] is None
+    else:
+        assert len(board_prompts) == 1
+
+
+def test_an_upside_down_or_unmoved_accelerometer_is_told_from_a_moved_one():
+    from drivers.accelerometer import SpecificForce
+    from procedures.cpc import Placement, same_placement
+    g, s = 9.80665, 4.4e-4  # one reading's noise per axis on the simulated sensor (100-sample averaging)
+    surface = Placement(SpecificForce(0.0, 0.0, g), (s, s, s))
+    unmoved = Placement(SpecificForce(2e-4, -3e-4, g + 1e-4), (s, s, s))
+    tilted_board = Placement(SpecificForce(g * np.sin(np.radians(0.5)), 0.0, g * np.cos(np.radians(0.5))), (s, s, s))
+    assert same_placement(surface, unmoved) and not same_placement(surface, tilted_board)
+    assert Placement(SpecificForce(0.0, 0.0, -g), (s, s, s)).upside_down and not surface.upside_down

@@ -90,6 +90,7 @@ WRITES = {  # (method, path) -> the least role, and a valid body
     ("POST", "/api/runs/{run_id}/pause"): (Role.technician, None),
     ("POST", "/api/runs/{run_id}/resume"): (Role.technician, None),
     ("POST", "/api/runs/{run_id}/abort"): (Role.technician, None),
+    ("POST", "/api/runs/{run_id}/redo"): (Role.technician, None),
     ("POST", "/api/runs/{run_id}/confirm"): (Role.technician, {"step": "preparation", "inputs": {}}),
     ("POST", "/api/stations/{station}/jog"): (Role.technician, {"main_deg": 0, "aux_deg": 0}),
     ("POST", "/api/stations/{station}/home"): (Role.technician, None),
