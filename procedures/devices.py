@@ -40,6 +40,8 @@ class StationDevices:
     cameras: dict[str, Camera]
     accelerometer: Accelerometer | None = None
     identities: dict[str, dict] = field(default_factory=dict)
+    last_frames: dict[str, Frame] = field(default_factory=dict)
+    """The latest frame taken of each camera (by the run or a preview), for a preview that cannot grab."""
     _locks: dict[str, threading.Lock] = field(default_factory=dict)
 
     async def _blocking(self, device: str, fn: Callable[..., T], *args: object) -> T:
@@ -65,7 +67,9 @@ class StationDevices:
         """One frame; ``timeout_s`` defaults to the station file's ``frame_timeout_s`` for the camera."""
         if timeout_s is None:
             timeout_s = self.station.cameras[camera_id].frame_timeout_s
-        return await self._blocking(f"camera {camera_id}", self.cameras[camera_id].capture, timeout_s)
+        frame = await self._blocking(f"camera {camera_id}", self.cameras[camera_id].capture, timeout_s)
+        self.last_frames[camera_id] = frame
+        return frame
 
     async def measure(self) -> SpecificForce:
         if self.accelerometer is None:

@@ -7,6 +7,7 @@ import asyncio
 import json
 from typing import TYPE_CHECKING, Any, AsyncIterator
 
+import cv2
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
@@ -104,6 +105,9 @@ async def _on_worker(request: Request, w: "StationWorker", fn, what: str):  # no
         raise ApiError(503, "unavailable", f"{what}: {exc}") from None
     except TimeoutError as exc:
         raise ApiError(504, "timeout", f"{what}: {exc}") from None
+    except (KeyError, AttributeError, OSError) as exc:  # a device closed under the request (a run ending)
+        raise ApiError(503, "unavailable", f"{what}: the device was closed during the request "
+                       f"({type(exc).__name__}: {exc}); ask again") from None
 
 
 @router.post("/stations/{station}/jog", tags=["stations"], summary="Move the turntable (refused during a run)")
@@ -131,7 +135,7 @@ async def home(station: str, request: Request, _: Caller = Depends(auth.technici
 async def stop(station: str, request: Request, _: Caller = Depends(auth.technician)) -> dict:
     w = worker_of(hub_of(request), station)
     await _on_worker(request, w, w.stop_table, "stop")
-    return {"station": station, "stopped": True}
+    return {"station": station, "stopped": True, "done": True}
 
 
 @router.post("/stations/{station}/reset-fault", tags=["stations"],
@@ -171,16 +175,22 @@ async def simulator_action(station: str, body: SimulatorAction, request: Request
 
 
 @router.get("/stations/{station}/cameras/{camera}/preview.jpg", tags=["stations"], response_class=Response,
-            summary="A fresh frame as JPEG, with the detected board corners drawn when asked",
+            summary="A frame as JPEG, with the detected board corners drawn when asked; X-Preview-Source: live "
+                    "(grabbed now, also inside a run) or last (the camera's latest frame while a run opens or "
+                    "closes its devices); 503 with the reason when there is none",
             responses={200: {"content": {"image/jpeg": {}}}})
 async def preview(station: str, camera: str, request: Request, corners: bool = False,
                   width: int = Query(640, ge=64, le=4096), _: Caller = Depends(auth.technician)) -> Response:
     w = worker_of(hub_of(request), station)
     if camera not in w.station.cameras:
         raise ApiError(404, "not_found", f"station {station} has no camera {camera!r}; it has {list(w.station.cameras)}")
-    frame = await _on_worker(request, w, lambda: w.capture(camera), f"camera {camera}")
-    jpeg, found = await asyncio.to_thread(preview_jpeg, frame.image, w.station.board if corners else None, width)
-    headers = {"Cache-Control": "no-store", "X-Frame-Counter": str(frame.frame_counter)}
+    frame, source = await _on_worker(request, w, lambda: w.preview(camera), f"camera {camera}")
+    try:
+        jpeg, found = await asyncio.to_thread(preview_jpeg, frame.image, w.station.board if corners else None, width)
+    except (ValueError, TypeError, cv2.error) as exc:  # a frame that cannot be shown: said, never a 500
+        raise ApiError(503, "unavailable", f"camera {camera}: the frame cannot be shown ({type(exc).__name__}: "
+                       f"{exc}); ask again") from None
+    headers = {"Cache-Control": "no-store", "X-Frame-Counter": str(frame.frame_counter), "X-Preview-Source": source}
     if corners:
         headers["X-Corners-Found"] = str(found)
     return Response(jpeg, media_type="image/jpeg", headers=headers)

@@ -31,11 +31,13 @@ from pathlib import Path
 from typing import Any, AsyncIterator, Awaitable, Callable, TypeVar
 
 from drivers.accelerometer import tilt
-from drivers.errors import DeviceError
+from drivers.errors import DeviceError, DeviceTimeout
 from drivers.station_file import StationFile
 from procedures.cpc import cpc_sequence
 from drivers.turntable import Turntable
-from procedures.devices import StationDevices, go_home, make_safe, open_devices, turntable_limits
+from procedures.devices import (
+    StationDevices, go_home, make_safe, open_devices, pose_error, pose_tolerance_deg, turntable_limits,
+)
 from procedures.engine import Engine, Step
 from procedures.store import RunState, RunStore
 
@@ -85,6 +87,9 @@ class StationWorker:
         self._open_error: tuple[float, str] | None = None
         self._last_accel = 0.0
         self.interrupted_at_start: list[str] = []
+        self._last_frames: dict[str, Any] = {}  # camera id -> the latest frame taken of it, run or preview
+        self._jog: Any = None  # the jog's MoveStatus while one moves
+        self._jog_stopped = False
         #: per executing run: the operator prompt waiting for an answer and the last progress event
         self.prompts: dict[str, dict] = {}
         self.progress: dict[str, dict] = {}
@@ -249,6 +254,7 @@ class StationWorker:
                 yield devices
             finally:
                 self._devices = None
+                self._last_frames.update(getattr(devices, "last_frames", {}))
 
     async def _open_idle(self) -> StationDevices:
         async with self._idle_lock:  # type: ignore[union-attr]
@@ -373,10 +379,32 @@ class StationWorker:
 
     async def jog(self, main_deg: float, aux_deg: float, speed_deg_s: float | None) -> dict:
         """Move the table to (main, aux) degrees (the driver checks the limits before sending);
-        refused while a run owns the station."""
+        refused while a run owns the station. Answers when the move ends: ``in_position`` when the
+        reading is within procedures.devices.pose_tolerance_deg of the target (also if the controller
+        was slow to say so), ``stopped`` when a Stop ended it (the table is free for the next move at
+        once)."""
         async with self._idle_action("jog") as devices:
-            status = await devices.turntable.move_to(main_deg, aux_deg, speed_deg_s)
-        return {"main_deg": status.main_deg, "aux_deg": status.aux_deg}
+            motion = devices.turntable.move_to(main_deg, aux_deg, speed_deg_s)
+            self._jog, self._jog_stopped = motion, False
+            stopped = False
+            try:
+                status = await motion
+            except asyncio.CancelledError:
+                if not self._jog_stopped:
+                    raise
+                stopped = True
+            except DeviceTimeout:
+                status = None  # judged by the reading below
+            finally:
+                self._jog = None
+            status = await devices.turntable.read_status()
+        reading = (status.main_deg, status.aux_deg)
+        close = pose_error(reading, (main_deg, aux_deg)) <= pose_tolerance_deg(self.station)
+        if not stopped and not close:
+            raise DeviceTimeout(devices.turntable.name, f"jog to main {main_deg:g}°, aux {aux_deg:g}° ended at main "
+                                f"{reading[0]:.4f}°, aux {reading[1]:.4f}° ({status.describe()})")
+        return {"main_deg": status.main_deg, "aux_deg": status.aux_deg, "in_position": close and not status.moving,
+                "stopped": stopped, "done": True}
 
     async def home(self) -> dict:
         """Home and end at the home pose (procedures.devices.go_home), from whatever state."""
@@ -390,6 +418,10 @@ class StationWorker:
         a connection of its own (no camera or accelerometer needed, no busy state in the way)."""
         devices = self._devices
         if devices is not None:
+            jog = self._jog
+            if jog is not None and not jog.done:  # the driver stops the table as it abandons the jog
+                self._jog_stopped = True
+                jog.cancel()
             await devices.turntable.stop()
             return
         turntable = Turntable.from_url(self.station.turntable.url, turntable_limits(self.station),
@@ -415,11 +447,41 @@ class StationWorker:
         return {"fault_code": status.fault_code, "estop_latched": status.estop_latched}
 
     async def capture(self, camera_id: str) -> Any:
-        """A preview frame: through the run's devices during a run (the driver takes one capture at a
-        time per camera), else through the idle session with the hardware held."""
+        """A preview frame (see :meth:`preview`)."""
+        return (await self.preview(camera_id))[0]
+
+    async def preview(self, camera_id: str) -> tuple[Any, str]:
+        """A preview frame and where it comes from: ``live`` (grabbed now: through the run's devices
+        during a run, the driver taking one capture at a time per camera; else through the idle
+        session with the hardware held) or ``last`` (the latest frame of the camera, while a run is
+        opening or closing its devices, so a preview inside its own run is never refused).
+        DeviceUnavailable with the reason when there is neither."""
         if camera_id not in self.station.cameras:
             raise KeyError(camera_id)
-        if self._run_task is not None and self._devices is not None:
-            return await self._devices.capture(camera_id)
-        async with self._idle_action("preview") as devices:
-            return await devices.capture(camera_id)
+        if self._run_task is None:
+            try:
+                async with self._idle_action("preview") as devices:
+                    frame = await devices.capture(camera_id)
+                self._last_frames[camera_id] = frame
+                return frame, "live"
+            except StationBusy:
+                pass  # a run has just started: its devices (or its last frame) below
+        devices = self._devices
+        if devices is not None:
+            try:
+                frame = await devices.capture(camera_id)
+                self._last_frames[camera_id] = frame
+                return frame, "live"
+            except DeviceError:
+                raise
+            except Exception as exc:  # the run ended under the preview and closed the camera
+                last = devices.last_frames.get(camera_id) or self._last_frames.get(camera_id)
+                if last is not None:
+                    return last, "last"
+                raise DeviceUnavailable(f"camera {camera_id}: the run closed the camera during the preview "
+                                        f"({type(exc).__name__}); ask again") from exc
+        last = self._last_frames.get(camera_id)
+        if last is not None:
+            return last, "last"
+        raise DeviceUnavailable(f"camera {camera_id}: run {self._running_id} is opening or closing the devices and "
+                                "no frame of this camera was taken yet; ask again in a moment")

@@ -137,3 +137,62 @@ def test_home_from_a_dirty_pose_ends_homed_at_the_home_pose(svc, station):
         again = tech.post(f"/api/stations/{name}/home").json()["reached"]
         assert again["homed"] and station.true_angles() == (main, aux)
         wait_for(lambda: tech.get(f"/api/stations/{name}/devices").json().get("turntable"), 30, "device status")
+
+
+def test_a_preview_inside_its_own_run_is_served_and_never_a_500_around_an_abort(svc, station):
+    name = station.station_file().name
+    config = {"skip": ["levelling", "laser_alignment", "free_frames", "solve", "verify", "report"],
+              "turntable_frames_per_camera": 3}
+    with svc.client(Role.technician) as tech:
+        run_id = tech.post("/api/runs", json={"station": name, "config": config}).json()["id"]
+        wait_for(lambda: tech.get(f"/api/runs/{run_id}").json()["state"] == "waiting_for_operator", 120, "the prompt")
+        # inside its own run's Preparation: a live frame with the board's corners, not a refusal
+        r = tech.get(f"/api/stations/{name}/cameras/z/preview.jpg", params={"corners": True})
+        assert r.status_code == 200, r.text
+        assert r.headers["content-type"] == "image/jpeg" and r.headers["X-Preview-Source"] == "live"
+        assert int(r.headers["X-Corners-Found"]) > 0  # camera z faces the fixed board at the home pose
+        assert tech.post(f"/api/runs/{run_id}/confirm", json={"step": "preparation", "inputs": {}}).status_code == 200
+        wait_for(lambda: any(e["type"] == "frame_captured" for e in tech.get(f"/api/runs/{run_id}/events").json()),
+                 120, "a turntable frame")
+        assert tech.post(f"/api/runs/{run_id}/abort").status_code == 200
+        codes = set()
+        for _ in range(15):  # across the abort, the cleanup and the idle session that follows
+            r = tech.get(f"/api/stations/{name}/cameras/x/preview.jpg")
+            codes.add(r.status_code)
+            assert r.status_code in (200, 409, 503), r.text
+            if r.status_code != 200:
+                assert r.json()["message"]
+        wait_for(lambda: tech.get(f"/api/runs/{run_id}").json()["state"] == "aborted", 60, "the abort")
+        r = tech.get(f"/api/stations/{name}/cameras/x/preview.jpg")
+        assert r.status_code == 200 and r.headers["X-Preview-Source"] == "live", r.text
+
+
+def test_stop_during_a_jog_frees_the_table_at_once_and_a_jog_reports_in_position(svc, station):
+    import threading
+    name = station.station_file().name
+    answers = {}
+    with svc.client(Role.technician) as tech:
+        assert tech.post(f"/api/stations/{name}/home").status_code == 200
+
+        def long_jog():
+            answers["jog"] = tech.post(f"/api/stations/{name}/jog",
+                                       json={"main_deg": 300.0, "aux_deg": 0.0, "speed_deg_s": 10.0})
+
+        t = threading.Thread(target=long_jog)
+        t.start()
+        wait_for(lambda: abs(station.true_angles()[0]) > 1.0, 30, "the jog to start")
+        stop = tech.post(f"/api/stations/{name}/stop")
+        assert stop.status_code == 200 and stop.json()["done"]
+        t.join(20)
+        assert not t.is_alive(), "the jog did not end with the stop"
+        jog = answers["jog"]
+        assert jog.status_code == 200, jog.text
+        assert jog.json()["reached"]["stopped"] and not jog.json()["reached"]["in_position"]
+        assert station.true_angles()[0] < 299.0
+        # the table is movable again at once, and a jog that gets there says so
+        again = tech.post(f"/api/stations/{name}/jog", json={"main_deg": 30.0, "aux_deg": 0.0})
+        assert again.status_code == 200, again.text
+        reached = again.json()["reached"]
+        assert reached["in_position"] and reached["done"] and not reached["stopped"]
+        assert abs(reached["main_deg"] - 30.0) < 0.011  # the reading: within the encoder's few arcsec
+        assert tech.post(f"/api/stations/{name}/home").status_code == 200
