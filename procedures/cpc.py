@@ -44,7 +44,7 @@ from solver.detection import detect_board
 from solver.initial import ObservabilityError
 from solver.intrinsics import CalibrationError
 from solver.paper_method import PaperMethodError
-from solver.exports import kalibr_camchain, opencv_yaml
+from solver.exports import kalibr_camchain, kalibr_losses, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
 from solver.planning import order_for_travel, plan_camera
@@ -615,6 +615,9 @@ class Solve(Step):
             for cid, (w, h) in sizes.items():
                 write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
             write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
+        export_warnings = {"camchain.yaml": kalibr_losses(result, sizes)}
+        for message in export_warnings["camchain.yaml"]:
+            ctx.emit("warning", message=message)
         paper_note = None
         try:  # the baseline is for the record: whatever it does, it cannot fail the run
             paper = await asyncio.to_thread(solve_dataset, dataset, "paper")
@@ -623,7 +626,8 @@ class Solve(Step):
             paper_note = f"method=paper did not give a result: {type(exc).__name__}: {exc}"
             ctx.emit("warning", message=paper_note)
         return {"result": "result.json", "rms_px": result.residuals.rms_px, "paper": paper_note or "result-paper.json",
-                "rejected_frames": result.rejected_frames, "warnings": result.warnings}
+                "rejected_frames": result.rejected_frames, "warnings": result.warnings,
+                "export_warnings": {k: v for k, v in export_warnings.items() if v}}
 
 
 class Verify(Step):

@@ -128,6 +128,9 @@ class RunDetail(RunOut):
                                         "data: {step, message, redoable}; POST /api/runs/{id}/redo redoes it")
     last_progress: dict[str, Any] | None = None
     files: list[str] = Field(default_factory=list, description="result files ready to download")
+    export_warnings: dict[str, list[str]] = Field(
+        default_factory=dict, description="per export file, what it cannot hold of the result (e.g. camchain.yaml: "
+        "Kalibr's radtan model has no k3); empty when an export holds everything")
 
 
 class StationOut(BaseModel):

@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING, Any, AsyncIterator
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
 
-from solver.dataset import DatasetError
+from solver.dataset import DatasetError, load_result
+from solver.exports import kalibr_losses
 from procedures.store import TERMINAL, EventRecord, FrameRecord, RunNotFound, RunRecord, RunState, StepRecord
 from service import auth
 from service.auth import Caller
@@ -73,6 +74,24 @@ def result_files(hub: "Hub", record: RunRecord) -> list[str]:
     return names + sorted(p.name for p in folder.glob("camera-*.yml") if p.is_file())
 
 
+def export_warnings(hub: "Hub", record: RunRecord) -> dict[str, list[str]]:
+    """What each export of the run cannot hold (solver.exports.kalibr_losses), from its result."""
+    path = run_folder(hub, record) / "result.json"
+    if not path.is_file():
+        return {}
+    try:
+        result = load_result(path)
+        sizes = {cid: (c.width, c.height) for cid, c in hub.workers[record.station].station.cameras.items()} \
+            if record.station in hub.workers else None
+        if sizes is None or set(sizes) != set(result.cameras):
+            manifest = json.loads((run_folder(hub, record) / "dataset" / "manifest.json").read_text(encoding="utf-8"))
+            sizes = {c["id"]: (c["width"], c["height"]) for c in manifest["cameras"]}
+        losses = kalibr_losses(result, sizes)
+    except (OSError, ValueError, KeyError, DatasetError):
+        return {}
+    return {"camchain.yaml": losses} if losses else {}
+
+
 @router.post("/runs", status_code=201, response_model=RunOut, summary="Queue a run (or schedule it for a time)")
 def create_run(body: RunCreate, request: Request, caller: Caller = Depends(auth.technician)) -> RunOut:
     hub = hub_of(request)
@@ -127,7 +146,7 @@ def run_detail(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) 
     redo = worker.engine.redo_offer(run_id) if worker and record.state is RunState.paused else None
     return RunDetail(**RunOut.of(record).model_dump(), steps=hub.store.steps(run_id), prompt=prompt, redo=redo,
                      last_progress=worker.progress.get(run_id) if worker else None,
-                     files=result_files(hub, record))
+                     files=result_files(hub, record), export_warnings=export_warnings(hub, record))
 
 
 @router.get("/runs/{run_id}/steps", response_model=list[StepRecord])

@@ -43,12 +43,45 @@ def _matrix_yaml(T: np.ndarray, indent: str) -> str:
     return "\n".join(f"{indent}- [{', '.join(f'{v:.12g}' for v in row)}]" for row in T)
 
 
+def k3_corner_shift_px(fx: float, fy: float, cx: float, cy: float, k3: float, width: int, height: int) -> float:
+    """How far (px) dropping the radial term k3 r^6 moves a point at the image's farthest corner: for
+    the corner's normalised coordinates (x, y) = ((u - cx)/fx, (v - cy)/fy), r^2 = x^2 + y^2 (taken
+    as the undistorted ray, a first-order figure), the shift is |k3| r^6 |(fx x, fy y)|."""
+    corners = [(0.0, 0.0), (width - 1.0, 0.0), (0.0, height - 1.0), (width - 1.0, height - 1.0)]
+    shifts = []
+    for u, v in corners:
+        x, y = (u - cx) / fx, (v - cy) / fy
+        shifts.append(abs(k3) * (x * x + y * y) ** 3 * np.hypot(fx * x, fy * y))
+    return float(max(shifts))
+
+
+def kalibr_losses(result: ResultDocument, sizes: dict[str, tuple[int, int]]) -> list[str]:
+    """What camchain.yaml cannot hold of ``result``, one line per camera: Kalibr's pinhole/radtan
+    model has k1, k2, p1, p2 only, so a non-zero k3 is dropped (with the pixel shift it makes at the
+    image's farthest corner). Empty when nothing is lost."""
+    out = []
+    for cid, cam in result.cameras.items():
+        intr = cam.intrinsics
+        k3 = float(intr.dist[4]) if len(intr.dist) > 4 else 0.0
+        if k3 != 0.0:
+            w, h = sizes[cid]
+            shift = k3_corner_shift_px(intr.fx, intr.fy, intr.cx, intr.cy, k3, w, h)
+            out.append(f"camera {cid}: k3 = {k3:.6g} is not in Kalibr's radtan model and is dropped from "
+                       f"camchain.yaml (up to {shift:.2f} px at the image corners); use camera-{cid}.yml or "
+                       "result.json for the full model")
+    return out
+
+
 def kalibr_camchain(result: ResultDocument, sizes: dict[str, tuple[int, int]]) -> str:
     """A Kalibr-style camchain.yaml: pinhole/radtan intrinsics, T_cam_body, and T_cn_cnm1 between cameras.
 
-    Kalibr's radtan model has k1, k2, p1, p2 only; a non-zero k3 is noted in a comment.
+    Kalibr's radtan model has k1, k2, p1, p2 only: a non-zero k3 is dropped, and said at the top of
+    the file (``kalibr_losses``) and beside the camera.
     """
     lines = [f"# MFNS calibration, method={result.method}; translations in metres; body frame per CONVENTIONS.md"]
+    losses = kalibr_losses(result, sizes)
+    if losses:
+        lines += ["# WARNING: this file does not hold the whole calibration:"] + [f"#   {m}" for m in losses]
     ids = list(result.cameras)
     for n, cid in enumerate(ids):
         intr = result.cameras[cid].intrinsics
@@ -65,7 +98,7 @@ def kalibr_camchain(result: ResultDocument, sizes: dict[str, tuple[int, int]]) -
             _matrix_yaml(_T_cam_body(result, cid), "  "),
         ]
         if abs(intr.dist[4]) > 0:
-            lines.append(f"  # k3 = {intr.dist[4]:.6g} is not part of Kalibr's radtan model")
+            lines.append(f"  # k3 = {intr.dist[4]:.6g} is not part of Kalibr's radtan model: dropped (see the top)")
         if n > 0:
             T = _T_cam_body(result, cid) @ np.linalg.inv(_T_cam_body(result, ids[n - 1]))
             lines += ["  T_cn_cnm1:", _matrix_yaml(T, "  ")]
