@@ -672,8 +672,17 @@ class Report(Step):
         summary = {cid: {"euler_213_deg": c["euler_213_deg"], "position_in_body_mm": c["position_in_body_mm"],
                          "sigma": {k: c["sigma"][k] for k in ("euler_213_deg", "rotation_body_deg", "position_in_body_mm")}}
                    for cid, c in result["cameras"].items()}
+        lev, laser = ctx.outputs.get("levelling", {}), ctx.outputs.get("laser_alignment", {})
+        solve = ctx.outputs.get("solve", {})
+        preconditions = {  # where each precondition was measured, as read back (deg), and how it ended
+            "levelling": {k: lev.get(k) for k in ("pose_deg", "surface_pose_deg", "tilt_arcsec", "within_tolerance",
+                                                   "override", "placement_override")} if lev else None,
+            "laser_alignment": {k: laser.get(k) for k in ("sweep_pose_deg", "within_tolerance", "override")}
+            if laser else None,
+        }
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
-                "verify": ctx.outputs.get("verify", {})}
+                "verify": ctx.outputs.get("verify", {}), "preconditions": preconditions,
+                "export_warnings": solve.get("export_warnings", {})}
 
 
 def cpc_sequence(config: dict) -> list[Step]:

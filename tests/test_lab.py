@@ -68,3 +68,24 @@ def test_held_board_replaces_the_fixed_one_for_that_camera_only():
     assert np.allclose(lab.camera_pose("z", 0, 0)[1], Lab(load_scenario("paper")).camera_pose("z", 0, 0)[1])
     lab.release_board("x")
     assert np.allclose(lab.camera_pose("x", -90, -90)[0], fixed[0])
+
+
+def test_a_run_starts_from_the_scenarios_lab_whatever_the_last_run_left():
+    sc = load_scenario("paper-misaligned")
+    lab = Lab(sc)
+    assert lab.reset_for_run() == []  # as the scenario starts: nothing to say
+    lab.turn_board((0.5, 0.0, 0.0))  # the technician levelled it a bit
+    levelled = lab.board_placement()
+    x_pose = lab.camera_pose("x", 0.0, 0.0)
+    lab.hold_board("x", [0.1, 0.2, 0.0], [0.0, 0.0, 400.0])  # left held in front of camera x
+    lab.place_accelerometer("board")
+    lab.mount_board(False)
+    found = lab.reset_for_run()
+    assert len(found) == 3 and "camera x" in found[0] and "accelerometer" in found[1] and "board" in found[2]
+    assert lab.held == {} and lab.accelerometer_on == "turntable" and lab.board_mounted
+    # camera x sees the fixed board again, never the board held before the run
+    assert all(np.allclose(a, b) for a, b in zip(lab.camera_pose("x", 0.0, 0.0), x_pose))
+    # the fixed board stays where the technician put it, unless the placement is asked back too
+    assert all(np.allclose(a, b) for a, b in zip(lab.board_placement(), levelled))
+    lab.reset_for_run(placement=True)
+    assert np.allclose(lab.board_placement()[0], sc.turntable.C_t_w)
