@@ -313,3 +313,29 @@ def test_an_upside_down_or_unmoved_accelerometer_is_told_from_a_moved_one():
     tilted_board = Placement(SpecificForce(g * np.sin(np.radians(0.5)), 0.0, g * np.cos(np.radians(0.5))), (s, s, s))
     assert same_placement(surface, unmoved) and not same_placement(surface, tilted_board)
     assert Placement(SpecificForce(0.0, 0.0, -g), (s, s, s)).upside_down and not surface.upside_down
+
+
+def test_laser_alignment_measures_at_its_sweep_poses_whatever_the_table_was_left_at(tmp_path, station):
+    from procedures.cpc import reference_camera
+    from solver.planning import plan_camera
+    sf = station.station_file()
+    asyncio.run(move_table(sf, 30.0, 10.0))
+    skip = ["preparation", "levelling", "free_frames", "turntable_capture", "solve", "verify", "report"]
+    store, sf, run_id = new_run(tmp_path, station, skip=skip)
+    events = []
+
+    async def hook(engine, ev):
+        events.append(ev)
+
+    state = asyncio.run(run_with(hook, store, sf, run_id, tmp_path, station))
+    assert state == RunState.done, store.get_run(run_id).message
+    out = store.step_outputs(run_id)["laser_alignment"]
+    plan = plan_camera(sf.geometry(), reference_camera(sf), 11, sf.tolerances.capture_margin_px)
+    tol = 5 * sf.turntable.accuracy_arcsec / 3600
+    assert len(out["sweep_pose_deg"]) >= 3
+    for (main, aux), planned_aux in zip(out["sweep_pose_deg"], out["sweep_aux_deg"]):
+        assert abs(main - plan.facing_deg[0]) <= tol and abs(aux - planned_aux) <= tol
+    # each sweep's guidance carries the poses it was measured at, and says which sweep it is
+    sweeps = [e.payload for e in events if e.type == "guidance" and e.payload.get("step") == "laser_alignment"]
+    assert sweeps and [g["sweep"] for g in sweeps] == list(range(1, len(sweeps) + 1))
+    assert all(len(g["pose_deg"]) == len(g["trace_mm"]) for g in sweeps)
