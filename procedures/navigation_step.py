@@ -15,8 +15,12 @@ Config (``ctx.config["navigation"]``, all optional except the beacons):
 * ``beacon_sigma_mm``: survey 1σ for beacons given without one (default 0);
 * ``result``: the calibration result.json (default: the run folder's, from the solve step);
 * ``headings_deg``: main-axis readings (default 0, 10, ..., 350);
-* ``prior``: ``turntable`` (default: the reading as prior pose), ``previous`` (the last pose)
-  or ``none`` (minimal-set search at every heading);
+* ``prior``: ``turntable`` (default: the reading as prior pose), ``previous`` (the last pose,
+  turned by the reading's change) or ``none`` (minimal-set search at every heading);
+* ``prior_sigma_deg``, ``prior_sigma_mm``: the prior's 1σ. Default: the station's figures, i.e.
+  the turntable's stated accuracy (``accuracy_arcsec``) combined with the navigation defaults
+  (5° and 50 mm, for a turntable whose zero is not the beacon frame's and a body not
+  centred); a pose beyond the prior's gate is refused (``prior_mismatch``), never returned;
 * ``centroid_sigma_px`` (default 0.05);
 * ``board_removed``: the board is not in view already (else the operator is asked to take it down).
 
@@ -41,7 +45,8 @@ from procedures.store import FrameRecord
 from solver.beacons import detect_blobs
 from solver.dataset import DatasetError, decode_png, encode_png, load_result, write_atomic
 from solver.navigation import (
-    BeaconMap, NavigationError, NavigationRefused, Pose, Rig, error_table, load_beacons_csv, navigate,
+    PRIOR_SIGMA_DEG, PRIOR_SIGMA_MM, BeaconMap, NavigationError, NavigationRefused, Pose, Rig, error_table,
+    load_beacons_csv, navigate,
 )
 
 DEFAULT_HEADINGS = [10.0 * k for k in range(36)]
@@ -95,6 +100,7 @@ class NavigationTurn(Step):
         if prior_mode not in ("turntable", "previous", "none"):
             raise StepFailed(f"navigation: prior must be turntable, previous or none, not {prior_mode!r}")
         centroid_sigma = float(cfg.get("centroid_sigma_px", 0.05))
+        sigma_deg, sigma_mm = self._prior_sigma(ctx, cfg)
         cameras = [c for c in ctx.devices.cameras if c in result.cameras]
         if not cameras:
             raise StepFailed(f"navigation: no camera of the station is in {result_path.name} "
@@ -107,6 +113,7 @@ class NavigationTurn(Step):
         rows: list[dict] = []
         rig: Rig | None = None
         previous: Pose | None = None
+        previous_main = 0.0
         for n, heading in enumerate(headings):
             await ctx.checkpoint()
             await guarded("turntable", ctx.devices.turntable.move_to(heading, 0.0))
@@ -119,18 +126,24 @@ class NavigationTurn(Step):
             if rig is None:
                 full = Rig.from_result(result, sizes)
                 rig = Rig({c: full.cameras[c] for c in cameras})
-            prior = {"turntable": Pose.from_euler([0.0, 0.0, main], [0.0, 0.0, 0.0]), "previous": previous,
-                     "none": None}[prior_mode]
+            prior = None
+            if prior_mode == "turntable":
+                prior = Pose.from_euler([0.0, 0.0, main], [0.0, 0.0, 0.0])
+            elif prior_mode == "previous" and previous is not None:
+                # the last pose turned about Z_t by the reading's change (C_w^b = Rz(Ω) for the zero pose)
+                turn = Pose.from_euler([0.0, 0.0, main - previous_main], [0.0, 0.0, 0.0]).C_w_b
+                prior = Pose(previous.C_w_b @ turn, previous.r_wb_w)
             row: dict[str, Any] = {"heading_deg": heading, "reading_deg": {"main": main, "aux": aux},
                                    "blobs": {c: int(len(v)) for c, v in blobs.items()}}
             try:
                 nav = await asyncio.to_thread(navigate, blobs, rig, beacons, prior=prior,
+                                              prior_sigma_deg=sigma_deg, prior_sigma_mm=sigma_mm,
                                               centroid_sigma_px=centroid_sigma, fallback_to_prior=False,
                                               nominal_euler_deg=[0.0, 0.0, main])
             except NavigationRefused as exc:
                 row.update(status=exc.reason, message=str(exc))
             else:
-                previous = nav.pose
+                previous, previous_main = nav.pose, main
                 err = np.r_[_wrap(np.asarray(nav.euler_213_deg) - [0.0, 0.0, main]), nav.position_mm]
                 row.update(status="ok", **{k: v for k, v in nav.to_json().items()},
                            error=dict(zip(AXES, err.tolist())))
@@ -147,6 +160,20 @@ class NavigationTurn(Step):
         ctx.log.info("%s", format_table(summary))
         return {"file": "navigation.json", "headings": len(rows), **summary,
                 "refusals": {r["heading_deg"]: r["status"] for r in rows if r["status"] != "ok"}}
+
+    @staticmethod
+    def _prior_sigma(ctx: StepContext, cfg: dict) -> tuple[float, float]:
+        """The prior's 1σ (deg, mm): the config's, else the turntable's accuracy with the navigation defaults."""
+        turntable = getattr(getattr(ctx.devices, "station", None), "turntable", None)
+        accuracy_deg = float(getattr(turntable, "accuracy_arcsec", 0.0) or 0.0) / 3600.0
+        try:
+            sigma_deg = float(cfg.get("prior_sigma_deg", np.hypot(PRIOR_SIGMA_DEG, accuracy_deg)))
+            sigma_mm = float(cfg.get("prior_sigma_mm", PRIOR_SIGMA_MM))
+        except (TypeError, ValueError) as exc:
+            raise StepFailed(f"navigation: prior_sigma_deg / prior_sigma_mm must be numbers: {exc}") from exc
+        if not (np.isfinite(sigma_deg) and np.isfinite(sigma_mm) and sigma_deg > 0 and sigma_mm > 0):
+            raise StepFailed(f"navigation: the prior's 1σ must be > 0, got {sigma_deg} deg and {sigma_mm} mm")
+        return sigma_deg, sigma_mm
 
     @staticmethod
     async def _frame(ctx: StepContext, done: dict[str, FrameRecord], frame_id: str, camera: str,

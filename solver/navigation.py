@@ -18,25 +18,38 @@ when asked], recomputed each Gauss-Newton step; the pose's covariance is (Jᵀ �
 Attitude increments are small rotations δ about the body axes, C_w^b ← exp([δ]x) C_w^b,
 so ``sigma.rotation_deg`` is the 1σ of frames.rotation_error_body_deg(C_est, C_true).
 
-Correspondence without a human:
+Correspondence without a human, never confidently wrong:
 
-* with a prior pose (e.g. the previous pose, or the turntable reading): every beacon is
-  projected, blobs are matched to the nearest prediction within a gate, the pose refined and
-  the matching redone with a tighter gate;
-* without: hypotheses from minimal sets. For every triple of blobs (spread over cameras
-  first) and every ordered triple of beacons, a generalised P3P (each ray from its own
-  camera's centre; the three distances along the rays by Newton's method from a grid of
-  starts, batched over all hypotheses; then absolute orientation) gives candidate poses; each is scored by how many blobs it explains (reprojection within a gate)
-  and how many beacons it predicts in view that no blob shows. The best few are refined as
-  with a prior. When another pose explains the blobs equally well, the capture is reported
-  ambiguous (``NavigationRefused(reason="ambiguous")``), not guessed.
+* hypotheses from minimal sets: for every triple of blobs (spread over cameras first) and
+  every ordered triple of beacons, a generalised P3P (each ray from its own camera's centre;
+  the three distances along the rays by Newton's method from a grid of starts, batched over
+  all hypotheses; then absolute orientation) gives candidate poses, scored by how many blobs
+  they explain (reprojection within a gate) and how many beacons they predict in view that
+  no blob shows; the best few with distinct assignments are refined (matching, GLS fit,
+  outliers beyond OUTLIER_SIGMA of the centroid and survey σ rejected: RANSAC-style
+  consensus, then a residual test);
+* a prior pose (previous pose, turntable reading) has an uncertainty (``prior_sigma_deg``
+  about each body axis, ``prior_sigma_mm`` per axis; defaults 5° and 50 mm, a turntable
+  whose zero is not the beacon frame's): the search keeps only candidates within twice the
+  gate, matching at the prior itself adds one more, and every refined hypothesis is scored
+  by χ² of its fit + MISSING_CHI2 per unseen beacon + its squared Mahalanobis distance to
+  the prior. A pose farther than PRIOR_GATE_SIGMA from the prior is never returned
+  (``reason="prior_mismatch"``, also when a pose outside the gate explains the blobs better);
+* the best is returned only when no distinct pose (more than AMBIGUITY_SIGMA apart) that
+  explains as many blobs scores within AMBIGUITY_CHI2 of it; else the capture is refused,
+  naming both (``reason="ambiguous"``). Without a prior, three beacons are then ambiguous
+  (any three fit exactly) unless ``max_tilt_deg`` leaves one candidate.
 
-Robustness: after the fit, an observation whose Mahalanobis residual exceeds
-``OUTLIER_SIGMA`` (a wrong beacon, a reflection matched by chance) is rejected, reported
-and the pose refitted; beacons predicted in view but not seen are reported as missing.
+Measured on the paper-navigation renders (one beacon draw, 20 headings with >= 3 blobs): a
+prior 3° or 8° off (σ 5°, 50 mm) gives the right pose on all 20; 30° off is refused on 17
+and on 3 gives a wrong pose that lies within the gate (3.0-3.9σ of the prior: the prior,
+6σ off, is what is wrong there). Without a prior, ``max_tilt_deg=3`` resolves all 20.
+
+Robustness: beacons predicted in view but not seen are reported as missing; an unexplained
+blob near an unmatched beacon is reported as that beacon off its surveyed position.
 Fewer than three identified beacons is a refusal (``NavigationRefused(reason="too_few")``)
 unless a prior is given and ``fallback_to_prior`` is set: then the prior comes back,
-marked ``source="prior"``.
+marked ``source="prior"`` (its 1σ and RMS null in JSON).
 """
 
 from __future__ import annotations
@@ -80,7 +93,10 @@ class NavigationError(ValueError):
 
 
 class NavigationRefused(NavigationError):
-    """No pose can be given: ``reason`` is ``too_few`` or ``ambiguous``; ``seen`` lists the blobs per camera."""
+    """No pose can be given: ``reason`` is ``too_few``, ``ambiguous`` or ``prior_mismatch``; ``seen``: blobs per camera.
+
+    ``details["poses"]``: the poses concerned (Euler 2-1-3 deg, mm, beacons per camera, σ from the prior).
+    """
 
     def __init__(self, message: str, reason: str, seen: dict[str, int] | None = None,
                  details: dict | None = None) -> None:
@@ -169,36 +185,87 @@ class BeaconMap:
         return self.ids.index(str(beacon_id))
 
 
+BEACON_COLUMNS = ("id", "x_mm", "y_mm", "z_mm")
+"""Required columns of a beacons CSV; ``sigma_mm`` (survey 1σ per axis, mm) is optional."""
+
+
 def parse_beacons_csv(text: str, source: str = "beacons.csv", default_sigma_mm: float = 0.0) -> BeaconMap:
-    """A beacon map from CSV text with the header ``id,x_mm,y_mm,z_mm`` and optional ``sigma_mm``."""
-    reader = csv.DictReader(io.StringIO(text))
-    need = {"id", "x_mm", "y_mm", "z_mm"}
-    header = {h.strip() for h in (reader.fieldnames or [])}
-    if not need <= header:
-        raise NavigationError(f"{source}: header must hold id,x_mm,y_mm,z_mm (and optionally sigma_mm); "
-                              f"got {sorted(header)}")
-    ids, pos, sig = [], [], []
-    for n, row in enumerate(reader, start=2):
-        row = {k.strip(): (v or "").strip() for k, v in row.items() if k}
-        try:
-            ids.append(row["id"])
-            pos.append([float(row["x_mm"]), float(row["y_mm"]), float(row["z_mm"])])
-            sig.append(float(row["sigma_mm"]) if row.get("sigma_mm") else default_sigma_mm)
-        except ValueError as exc:
-            raise NavigationError(f"{source}: line {n}: {exc}") from None
-        if not np.all(np.isfinite(pos[-1])) or not np.isfinite(sig[-1]) or sig[-1] < 0:
-            raise NavigationError(f"{source}: line {n}: positions must be finite and sigma_mm >= 0")
+    """A beacon map from CSV text with the header ``id,x_mm,y_mm,z_mm`` and optional ``sigma_mm``.
+
+    Validated where it enters: a header with missing, unknown or repeated columns, a row with
+    more or fewer fields than the header, an empty or repeated id, a non-numeric or non-finite
+    value, a negative sigma_mm: NavigationError, one line naming ``source`` and the row
+    (row 1 is the header).
+    """
+    if "\x00" in text:
+        raise NavigationError(f"{source}: not a text CSV (NUL bytes)")
+    try:
+        rows = list(csv.reader(io.StringIO(text)))
+    except csv.Error as exc:
+        raise NavigationError(f"{source}: not a valid CSV: {exc}") from None
+    numbered = [(n, [c.strip() for c in r]) for n, r in enumerate(rows, start=1) if any(c.strip() for c in r)]
+    if not numbered:
+        raise NavigationError(f"{source}: empty; want a header id,x_mm,y_mm,z_mm[,sigma_mm] and a row per beacon")
+    hrow, header = numbered[0]
+    allowed = set(BEACON_COLUMNS) | {"sigma_mm"}
+    missing = [c for c in BEACON_COLUMNS if c not in header]
+    unknown = [c for c in header if c not in allowed]
+    repeated = sorted({c for c in header if header.count(c) > 1})
+    if missing or unknown or repeated:
+        what = "; ".join(x for x in (f"missing {missing}" if missing else "", f"unknown {unknown}" if unknown else "",
+                                     f"repeated {repeated}" if repeated else "") if x)
+        raise NavigationError(f"{source}: row {hrow}: header must be id,x_mm,y_mm,z_mm[,sigma_mm] ({what})")
+    col = {c: header.index(c) for c in header}
+    ids: list[str] = []
+    pos, sig = [], []
+    for n, row in numbered[1:]:
+        if len(row) != len(header):
+            raise NavigationError(f"{source}: row {n}: {len(row)} fields, the header has {len(header)}")
+        bid = row[col["id"]]
+        if not bid:
+            raise NavigationError(f"{source}: row {n}: empty id")
+        if bid in ids:
+            raise NavigationError(f"{source}: row {n}: beacon id {bid!r} repeated (first in an earlier row)")
+        values = []
+        for c in ("x_mm", "y_mm", "z_mm", "sigma_mm"):
+            if c not in col:
+                continue
+            cell = row[col[c]]
+            if c == "sigma_mm" and cell == "":
+                values.append(default_sigma_mm)
+                continue
+            try:
+                v = float(cell)
+            except ValueError:
+                raise NavigationError(f"{source}: row {n}: {c} is not a number: {cell[:40]!r}") from None
+            if not np.isfinite(v):
+                raise NavigationError(f"{source}: row {n}: {c} must be finite, got {cell[:40]!r}")
+            values.append(v)
+        if "sigma_mm" not in col:
+            values.append(default_sigma_mm)
+        if values[3] < 0:
+            raise NavigationError(f"{source}: row {n}: sigma_mm must be >= 0, got {values[3]:g}")
+        ids.append(bid)
+        pos.append(values[:3])
+        sig.append(values[3])
     if not ids:
-        raise NavigationError(f"{source}: no beacons")
+        raise NavigationError(f"{source}: no beacons (only a header)")
     return BeaconMap(tuple(ids), np.array(pos, float), np.array(sig, float))
 
 
 def load_beacons_csv(path: str | os.PathLike[str], default_sigma_mm: float = 0.0) -> BeaconMap:
+    """``parse_beacons_csv`` of a file: an unreadable or undecodable (binary) file is a one-line NavigationError."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        data = p.read_bytes()
     except OSError as exc:
         raise NavigationError(f"{p}: cannot read: {exc.strerror}") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise NavigationError(f"{p}: row {line}: not UTF-8 text (byte {data[exc.start]:#04x} at offset "
+                              f"{exc.start}); want a CSV id,x_mm,y_mm,z_mm[,sigma_mm]") from None
     return parse_beacons_csv(text, str(p), default_sigma_mm)
 
 
@@ -409,13 +476,26 @@ class Fit:
 
 def gls_fit(rig_cams: list[RigCamera], obs: Observations, beacons: BeaconMap, start: Pose,
             centroid_sigma_px: float = 0.05, include_calibration: bool = False, max_iter: int = 12,
-            tol: float = 1e-9) -> Fit:
+            tol: float = 1e-9, calibration_covariance: Array | None = None) -> Fit:
     """Pose by Gauss-Newton on the generalised least squares over all observations (>= 3).
 
     The residual covariance S is recomputed at each of the first three steps and then kept
     (it moves with the pose only through the projection's Jacobians); the covariance is
     (Jᵀ S⁻¹ J)⁻¹ at the last step, within 1e-9 rad and 1e-6 mm of the returned pose.
+    ``calibration_covariance``: a full covariance of the calibration parameters (layout as
+    ``calibration_covariance_blocks``); when given (and ``include_calibration``) it replaces
+    the cameras' diagonal 1σ, cross terms between cameras included.
     """
+
+    def covariance_at(proj: Projection, pose: Pose) -> Array:
+        if not include_calibration:
+            return observation_covariance(proj, obs, beacons, centroid_sigma_px, None)
+        if calibration_covariance is not None:
+            S = observation_covariance(proj, obs, beacons, centroid_sigma_px, None)
+            return S + calibration_full_term(rig_cams, obs, P, pose, calibration_covariance)
+        return observation_covariance(proj, obs, beacons, centroid_sigma_px,
+                                      _calibration_terms(rig_cams, obs, P, pose))
+
     P = beacons.positions_mm[obs.beacon_index]
     pose = start
     M = len(obs)
@@ -424,8 +504,7 @@ def gls_fit(rig_cams: list[RigCamera], obs: Observations, beacons: BeaconMap, st
     for it in range(1, max_iter + 1):
         proj = project_observations(rig_cams, obs.cam_index, P, pose)
         if it <= 3:
-            cal = _calibration_terms(rig_cams, obs, P, pose) if include_calibration else None
-            S = observation_covariance(proj, obs, beacons, centroid_sigma_px, cal)
+            S = covariance_at(proj, pose)
             L = np.linalg.cholesky(S)
         r = (obs.uv - proj.uv).reshape(2 * M)
         J = proj.J_pose.reshape(2 * M, 6)
@@ -436,8 +515,7 @@ def gls_fit(rig_cams: list[RigCamera], obs: Observations, beacons: BeaconMap, st
         if np.abs(dx[:3]).max() < tol and np.abs(dx[3:]).max() < tol * 1e3:  # 1e-9 rad, 1e-6 mm
             break
     if it > 3:   # S was kept from step 3: refresh it at the last pose for the covariance
-        cal = _calibration_terms(rig_cams, obs, P, pose) if include_calibration else None
-        S = observation_covariance(proj, obs, beacons, centroid_sigma_px, cal)
+        S = covariance_at(proj, pose)
         L = np.linalg.cholesky(S)
     Jw = np.linalg.solve(L, J)
     info = Jw.T @ Jw
@@ -469,6 +547,56 @@ def _calibration_terms(rig_cams: list[RigCamera], obs: Observations, P: Array, p
         for j, m in enumerate(sel):
             terms[m] = H[j]
     return terms
+
+
+EXTRINSIC_PARAMETERS = ("rot_x", "rot_y", "rot_z", "x", "y", "z")
+"""Per-camera parameters of an extrinsics-only calibration covariance: C_k^b = exp([ρ]x) C_k^b,0 (rad) and r_bk^b (mm)."""
+
+
+def calibration_covariance_blocks(n_cameras: int, size: int) -> tuple[str, ...]:
+    """The per-camera parameter names of a full calibration covariance of ``size`` x ``size``.
+
+    Layout: camera after camera in the rig's order (Rig.ids), each camera's block either
+    EXTRINSIC_PARAMETERS (size 6 K: rotation of C_k^b about the body axes, rad, then r_bk^b,
+    mm) or CALIBRATION_BLOCK (size 15 K: fx, fy, cx, cy px, k1, k2, p1, p2, k3, then those
+    six). Off-diagonal blocks are the cross terms between cameras.
+    """
+    if size == 6 * n_cameras:
+        return EXTRINSIC_PARAMETERS
+    if size == 15 * n_cameras:
+        return CALIBRATION_BLOCK
+    raise NavigationError(f"a calibration covariance for {n_cameras} cameras must be {6 * n_cameras} or "
+                          f"{15 * n_cameras} square (per camera: rotation rad + position mm, or all 15), got {size}")
+
+
+def _check_calibration_covariance(rig: Rig, cov: ArrayLike | None) -> Array | None:
+    if cov is None:
+        return None
+    S = np.asarray(cov, dtype=float)
+    if S.ndim != 2 or S.shape[0] != S.shape[1]:
+        raise NavigationError(f"calibration covariance must be square, got shape {S.shape}")
+    calibration_covariance_blocks(len(rig.ids), S.shape[0])
+    if not np.all(np.isfinite(S)) or not np.allclose(S, S.T, rtol=1e-9, atol=1e-18):
+        raise NavigationError("calibration covariance must be finite and symmetric")
+    w = np.linalg.eigvalsh(S)
+    if w.min() < -1e-9 * max(w.max(), 1e-30):
+        raise NavigationError(f"calibration covariance is not positive semi-definite (eigenvalue {w.min():.3g})")
+    return S
+
+
+def calibration_full_term(rig_cams: list[RigCamera], obs: Observations, P: Array, pose: Pose, cov: Array) -> Array:
+    """(2M, 2M) px² residual covariance from a full calibration covariance ``cov`` (cameras in ``rig_cams`` order)."""
+    names = calibration_covariance_blocks(len(rig_cams), cov.shape[0])
+    cols = np.array([CALIBRATION_BLOCK.index(n) for n in names])
+    n = len(cols)
+    M = len(obs)
+    H = np.zeros((2 * M, n * len(rig_cams)))
+    for k in np.unique(obs.cam_index):
+        sel = np.nonzero(obs.cam_index == k)[0]
+        Jk = calibration_jacobian(rig_cams[k], P[sel], pose)[:, :, cols]              # (m, 2, n)
+        for j, m in enumerate(sel):
+            H[2 * m:2 * m + 2, k * n:(k + 1) * n] = Jk[j]
+    return H @ cov @ H.T
 
 
 def calibration_terms(rig_cams: list[RigCamera], obs: Observations, P: Array, pose: Pose) -> list[Array] | None:
@@ -515,8 +643,12 @@ class NavigationResult:
         return sum(len(v) for v in self.beacons.values())
 
     def to_json(self) -> dict:
-        """The ``mfns navigate --json`` document (issue 7's keys, plus diagnostics)."""
-        return {
+        """The ``mfns navigate --json`` document (issue 7's keys, ``source``, plus diagnostics).
+
+        Strict JSON: a quantity that is not known (the 1σ and RMS of a pose from the prior) is
+        null, never NaN or Infinity.
+        """
+        return finite_json({
             "euler_213_deg": [float(x) for x in self.euler_213_deg],
             "position_mm": [float(x) for x in self.position_mm],
             "sigma": {"euler_213_deg": [float(x) for x in self.sigma_euler_213_deg],
@@ -529,7 +661,20 @@ class NavigationResult:
             "rejected": self.rejected,
             "missing": self.missing,
             "unidentified": self.unidentified,
-        }
+        })
+
+
+def finite_json(value: object) -> object:
+    """``value`` with every non-finite float (NaN, ±Infinity) replaced by None, recursively."""
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
 
 
 # --- matching -----------------------------------------------------------------------------------
@@ -601,7 +746,8 @@ class _Candidate:
 
 
 def _refine_from(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp], uv: Array, start: Pose,
-                 centroid_sigma_px: float, include_calibration: bool, gate_px: float) -> _Candidate | None:
+                 centroid_sigma_px: float, include_calibration: bool, gate_px: float,
+                 calibration_covariance: Array | None = None) -> _Candidate | None:
     """Match from ``start`` within ``gate_px``, fit, reject outliers, re-match with a σ-based gate, fit again."""
     cams = list(rig.cameras.values())
     pose = start
@@ -622,14 +768,16 @@ def _refine_from(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp], uv: 
         prev_assign = assign.copy()
         sel = new_sel
         obs = Observations(cam_index[sel], uv[sel], assign[sel])
-        fit = gls_fit(cams, obs, beacons, pose, centroid_sigma_px, include_calibration)
+        fit = gls_fit(cams, obs, beacons, pose, centroid_sigma_px, include_calibration,
+                      calibration_covariance=calibration_covariance)
         # outliers, worst first, while at least four remain (with three nothing can be judged)
         while len(sel) > 3 and fit.mahalanobis.max() > OUTLIER_SIGMA:
             w = int(np.argmax(fit.mahalanobis))
             rejected_blobs[int(sel[w])] = (float(fit.mahalanobis[w]), "outlier")
             sel = np.delete(sel, w)
             obs = Observations(cam_index[sel], uv[sel], assign[sel])
-            fit = gls_fit(cams, obs, beacons, fit.pose, centroid_sigma_px, include_calibration)
+            fit = gls_fit(cams, obs, beacons, fit.pose, centroid_sigma_px, include_calibration,
+                          calibration_covariance=calibration_covariance)
         pose = fit.pose
     if fit is None or obs is None:
         return None
@@ -812,14 +960,18 @@ def _blob_triples(cam_index: NDArray[np.intp], max_triples: int) -> list[tuple[i
 
 
 def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp], uv: Array,
-                      max_triples: int = 12, keep: int = 16, max_tilt_deg: float | None = None
-                      ) -> tuple[list[Pose], int]:
+                      max_triples: int = 12, keep: int = 16, max_tilt_deg: float | None = None,
+                      prior: Pose | None = None, prior_cov: Array | None = None,
+                      prior_gate: float | None = None) -> tuple[list[Pose], int]:
     """Candidate poses from minimal sets (three blobs x every ordered beacon triple), best first.
 
     At most ``max_triples`` triples of blobs (6 when there are six blobs or more) are tried.
     ``max_tilt_deg``: drop poses whose body Z axis leans more than this from the beacon
-    frame's Z (a body known to stand upright, as on the turntable). Returns up to ``keep``
-    poses with distinct blob-to-beacon assignments and the number of hypotheses scored.
+    frame's Z (a body known to stand upright, as on the turntable). ``prior``, ``prior_cov``
+    (6, 6: rad², mm²) and ``prior_gate``: drop poses farther than ``prior_gate`` (Mahalanobis)
+    from the prior, and among poses that explain the blobs equally, take the nearest first.
+    Returns up to ``keep`` poses with distinct blob-to-beacon assignments and the number of
+    hypotheses scored.
     """
     cams = list(rig.cameras.values())
     N = len(beacons)
@@ -845,6 +997,8 @@ def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp],
         ok = np.ones(len(C), bool)
         if max_tilt_deg is not None:
             ok &= C[:, 2, 2] >= np.cos(np.radians(max_tilt_deg))     # body Z in the beacon frame: row 3 of C_w^b
+        if prior is not None and prior_cov is not None and prior_gate is not None:
+            ok &= _batch_prior_distance(C, r, prior, prior_cov) <= prior_gate
         poses_C.append(C[ok])
         poses_r.append(r[ok])
     if not poses_C:
@@ -882,7 +1036,10 @@ def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp],
             assign[:, sel] = np.where(hit, best, -1)
             near = np.any(np.where(front[:, None, :], d, np.inf) < MATCH_GATE_PX, axis=1)
         missing += np.count_nonzero(inview & ~near, axis=1)
-    order = np.lexsort((dist_sum, missing, -explained))
+    if prior is not None and prior_cov is not None:
+        order = np.lexsort((dist_sum, _batch_prior_distance(C, r, prior, prior_cov), missing, -explained))
+    else:
+        order = np.lexsort((dist_sum, missing, -explained))
     out: list[Pose] = []
     seen: dict[tuple, list[Pose]] = {}
     for s in order:
@@ -899,11 +1056,56 @@ def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp],
     return out, scored
 
 
+def _batch_prior_distance(C: Array, r: Array, prior: Pose, prior_cov: Array) -> Array:
+    """Mahalanobis distances (S,) of poses C_w^b (S, 3, 3), r_wb^w (S, 3) from ``prior`` under ``prior_cov`` (6, 6)."""
+    d = np.concatenate([_batch_matrix_to_rotvec(C @ prior.C_w_b.T), r - prior.r_wb_w], axis=1)
+    W = np.linalg.inv(prior_cov)
+    return np.sqrt(np.clip(np.einsum("si,ij,sj->s", d, W, d), 0.0, None))
+
+
+def _batch_matrix_to_rotvec(R: Array) -> Array:
+    """Rotation vectors (S, 3) rad of rotation matrices (S, 3, 3) (angle in [0, π])."""
+    tr = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(tr)
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.sin(th)
+    out = np.where((s > 1e-6)[:, None], w * (th / np.where(s > 1e-6, 2.0 * s, 1.0))[:, None], 0.5 * w)
+    near_pi = th > np.pi - 1e-3
+    for i in np.nonzero(near_pi)[0]:
+        out[i] = matrix_to_rotvec(R[i])
+    return out
+
+
 # --- the entry point -----------------------------------------------------------------------------
 
 AMBIGUITY_SIGMA = 3.0
 """Two poses that explain the blobs equally well are distinct solutions (ambiguity) when they lie
 more than this many σ apart (Mahalanobis, with the pose covariance of the better one)."""
+PRIOR_SIGMA_DEG = 5.0
+"""Default 1σ (deg, about each body axis) of a prior attitude: covers a turntable whose zero is not the beacon frame's."""
+PRIOR_SIGMA_MM = 50.0
+"""Default 1σ (mm, per axis) of a prior position."""
+PRIOR_GATE_SIGMA = 4.0
+"""A pose farther than this (Mahalanobis, prior and pose covariance) from the prior is never returned."""
+AMBIGUITY_CHI2 = 9.21
+"""Two distinct hypotheses are ambiguous when their scores (χ² of the fit + squared Mahalanobis distance
+to the prior + MISSING_CHI2 per beacon predicted in view and not seen) differ by less than this (odds 100:1)."""
+MISSING_CHI2 = 16.0
+"""Score cost of a beacon a hypothesis predicts in view that no blob shows (as a 4σ misfit)."""
+
+
+def prior_covariance(sigma_deg: float = PRIOR_SIGMA_DEG, sigma_mm: float = PRIOR_SIGMA_MM) -> Array:
+    """(6, 6) covariance of a prior pose: δ about the body axes (rad², isotropic) then O_b (mm²)."""
+    if not (np.isfinite(sigma_deg) and np.isfinite(sigma_mm) and sigma_deg > 0 and sigma_mm > 0):
+        raise NavigationError(f"prior 1σ must be finite and > 0, got {sigma_deg} deg and {sigma_mm} mm")
+    return np.diag(np.r_[np.full(3, np.radians(sigma_deg) ** 2), np.full(3, float(sigma_mm) ** 2)])
+
+
+def prior_distance(pose: Pose, prior: Pose, prior_cov: Array, pose_cov: Array | None = None) -> float:
+    """Mahalanobis distance of ``pose`` from ``prior`` under prior_cov (+ pose_cov), both (6, 6) rad², mm²."""
+    S = prior_cov if pose_cov is None else prior_cov + pose_cov
+    d = np.r_[matrix_to_rotvec(pose.C_w_b @ prior.C_w_b.T), pose.r_wb_w - prior.r_wb_w]
+    return float(np.sqrt(max(d @ np.linalg.solve(S, d), 0.0)))
 
 
 def _separation(pose: Pose, fit: Fit) -> float:
@@ -921,52 +1123,75 @@ def _pose_distance(a: Pose, b: Pose) -> tuple[float, float]:
     return ang, float(np.linalg.norm(a.r_wb_w - b.r_wb_w))
 
 
+@dataclass
+class _Scored:
+    """A refined hypothesis with its score terms."""
+
+    cand: _Candidate
+    fit_chi2: float
+    """χ² of the fit plus MISSING_CHI2 per beacon in view unseen (what the blobs say)."""
+    prior_d: float
+    """Mahalanobis distance to the prior (0 without one)."""
+
+    @property
+    def score(self) -> float:
+        return self.fit_chi2 + self.prior_d ** 2
+
+    @property
+    def explained(self) -> int:
+        return len(self.cand.obs)
+
+
+def _describe(s: _Scored, beacons: BeaconMap, rig: Rig, prior: Pose | None) -> str:
+    e = matrix_to_euler213(s.cand.fit.pose.C_w_b)
+    p = s.cand.fit.pose.r_wb_w
+    used = {}
+    for k, n in zip(s.cand.obs.cam_index, s.cand.obs.beacon_index):
+        used.setdefault(rig.ids[int(k)], []).append(beacons.ids[int(n)])
+    text = (f"Euler ({e[0]:.1f}, {e[1]:.1f}, {e[2]:.1f})° at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm with beacons "
+            + " ".join(f"{k}:{','.join(v)}" for k, v in sorted(used.items())))
+    if prior is not None:
+        text += f", {s.prior_d:.1f}σ from the prior"
+    return text
+
+
+def _scored_json(s: _Scored, beacons: BeaconMap, rig: Rig) -> dict:
+    used: dict[str, list[str]] = {}
+    for k, n in zip(s.cand.obs.cam_index, s.cand.obs.beacon_index):
+        used.setdefault(rig.ids[int(k)], []).append(beacons.ids[int(n)])
+    return {**_pose_json(s.cand.fit.pose), "beacons": used, "prior_sigma": round(s.prior_d, 2),
+            "beacons_unseen": s.cand.n_missing}
+
+
 def navigate(detections: Mapping[str, ArrayLike], rig: Rig, beacons: BeaconMap, *, prior: Pose | None = None,
+             prior_sigma_deg: float = PRIOR_SIGMA_DEG, prior_sigma_mm: float = PRIOR_SIGMA_MM,
              centroid_sigma_px: float = 0.05, include_calibration: bool = True, fallback_to_prior: bool = True,
              gate_px: float = MATCH_GATE_PX, nominal_euler_deg: ArrayLike | None = None,
-             max_tilt_deg: float | None = None) -> NavigationResult:
+             max_tilt_deg: float | None = None, calibration_covariance: ArrayLike | None = None) -> NavigationResult:
     """The body's pose from blob centroids per camera (camera id -> (n, 2) px), beacons identified automatically.
 
-    ``prior``: a pose to match from (previous pose, turntable reading); without one the
-    minimal-set search runs. ``centroid_sigma_px``: 1σ of a centroid per coordinate.
-    Raises NavigationRefused when fewer than three beacons are identified (unless a prior is
-    given and ``fallback_to_prior``: the prior is returned, ``source="prior"``) or when the
-    search finds two poses that explain the blobs equally well (``reason="ambiguous"``).
-    ``max_tilt_deg``: the search keeps only poses whose body Z axis is within this angle of the
-    beacon frame's Z (no prior pose, just "the body stands upright"); None: any attitude.
+    Every hypothesis comes from the minimal-set search (with a prior: only poses within the
+    prior's gate) and from matching at the prior itself; each is refined (outliers beyond
+    OUTLIER_SIGMA of the centroid and survey σ rejected) and scored: the most blobs explained
+    first (consensus), then χ² of the fit + MISSING_CHI2 per beacon in view unseen + the
+    squared Mahalanobis distance to the prior (``prior_sigma_deg`` about each body axis,
+    ``prior_sigma_mm`` per axis).
+
+    Refusals (NavigationRefused): ``too_few`` (fewer than three beacons identified; with a
+    prior and ``fallback_to_prior`` the prior comes back instead, ``source="prior"``);
+    ``ambiguous`` (two distinct poses within AMBIGUITY_CHI2 of each other's score, both named
+    in the message and ``details["poses"]``); ``prior_mismatch`` (no pose within
+    PRIOR_GATE_SIGMA of the prior explains the blobs as well as one outside it: a pose beyond
+    the gate is never returned). ``max_tilt_deg``: only poses whose body Z axis is within this
+    angle of the beacon frame's Z. ``calibration_covariance``: a full covariance of the
+    calibration (see ``calibration_covariance_blocks``), used instead of the result's 1σ.
     """
     cam_index, uv, local = _flatten(detections, rig)
     seen = {cid: int(np.count_nonzero(cam_index == rig.ids.index(cid))) for cid in detections}
-    best: _Candidate | None = None
-    hypotheses = 0
-    matching = "prior"
-    if prior is not None and len(uv) >= 3:
-        best = _refine_from(rig, beacons, cam_index, uv, prior, centroid_sigma_px, include_calibration, gate_px)
-    if best is None and len(uv) >= 3:
-        # no prior, or the prior explains fewer than three blobs: minimal-set search; a prior then
-        # only chooses among poses that explain the blobs equally well
-        matching = "search"
-        starts, hypotheses = search_hypotheses(rig, beacons, cam_index, uv, max_tilt_deg=max_tilt_deg)
-        cands = [c for c in (_refine_from(rig, beacons, cam_index, uv, s, centroid_sigma_px, include_calibration,
-                                          gate_px) for s in starts) if c is not None]
-        if max_tilt_deg is not None:
-            cands = [c for c in cands if c.fit.pose.C_w_b[2, 2] >= np.cos(np.radians(max_tilt_deg))]
-        if cands:
-            cands.sort(key=lambda c: c.score, reverse=True)
-            top = [c for c in cands if c.score[:2] == cands[0].score[:2]]
-            if prior is not None:
-                top.sort(key=lambda c: _pose_distance(c.fit.pose, prior)[0] + _pose_distance(c.fit.pose, prior)[1] / 10)
-            best = top[0]
-            for other in top[1:]:
-                ang, dist = _pose_distance(other.fit.pose, best.fit.pose)
-                if prior is None and _separation(other.fit.pose, best.fit) > AMBIGUITY_SIGMA:
-                    raise NavigationRefused(
-                        f"ambiguous: two poses explain the {len(best.obs)} blobs equally well "
-                        f"({ang:.1f}° and {dist:.0f} mm apart; {best.n_missing} vs {other.n_missing} beacons in "
-                        "view unseen); give a prior pose or more beacons", "ambiguous", seen,
-                        {"poses": [_pose_json(best.fit.pose), _pose_json(other.fit.pose)]})
-    if best is None or len(best.obs) < 3:
-        n = 0 if best is None else len(best.obs)
+    prior_cov = prior_covariance(prior_sigma_deg, prior_sigma_mm) if prior is not None else None
+    cal_cov = _check_calibration_covariance(rig, calibration_covariance)
+
+    def too_few(n: int) -> NavigationResult:
         if prior is not None and fallback_to_prior:
             return _prior_result(rig, prior, seen, nominal_euler_deg)
         raise NavigationRefused(
@@ -974,7 +1199,65 @@ def navigate(detections: Mapping[str, ArrayLike], rig: Rig, beacons: BeaconMap, 
             f"({', '.join(f'{k}: {v}' for k, v in seen.items()) or 'no camera'}); a pose needs three beacons "
             "in total, over any cameras" + ("" if prior is not None else "; give a prior pose to get it back, "
                                              "marked as such"), "too_few", seen, {"identified": n})
-    return _result(rig, beacons, best, cam_index, uv, local, matching, hypotheses, nominal_euler_deg)
+
+    if len(uv) < 3:
+        return too_few(0)
+    refine = lambda start: _refine_from(rig, beacons, cam_index, uv, start, centroid_sigma_px,  # noqa: E731
+                                        include_calibration, gate_px, cal_cov)
+    starts, hypotheses = search_hypotheses(rig, beacons, cam_index, uv, max_tilt_deg=max_tilt_deg, prior=prior,
+                                           prior_cov=prior_cov,
+                                           prior_gate=None if prior is None else 2.0 * PRIOR_GATE_SIGMA)
+    cands = [c for c in (refine(s) for s in starts) if c is not None]
+    from_prior = refine(prior) if prior is not None else None
+    if from_prior is not None:
+        cands.append(from_prior)
+    if max_tilt_deg is not None:
+        cands = [c for c in cands if c.fit.pose.C_w_b[2, 2] >= np.cos(np.radians(max_tilt_deg))]
+    cands = [c for c in cands if len(c.obs) >= 3]
+    if not cands:
+        return too_few(0)
+    scored = []
+    for c in cands:
+        d = 0.0 if prior is None else prior_distance(c.fit.pose, prior, prior_cov, c.fit.covariance)
+        scored.append(_Scored(c, float(np.sum(c.fit.mahalanobis ** 2)) + MISSING_CHI2 * c.n_missing, d))
+    gated = [s for s in scored if s.prior_d <= PRIOR_GATE_SIGMA]
+    outside = [s for s in scored if s.prior_d > PRIOR_GATE_SIGMA]
+    if not gated:
+        near = min(outside, key=lambda s: s.prior_d)
+        raise NavigationRefused(
+            f"prior mismatch: no pose within {PRIOR_GATE_SIGMA:g}σ of the prior ({prior_sigma_deg:g}°, "
+            f"{prior_sigma_mm:g} mm) explains the blobs; the nearest that does is {_describe(near, beacons, rig, prior)}"
+            "; check the prior or give its true uncertainty", "prior_mismatch", seen,
+            {"poses": [_scored_json(near, beacons, rig)]})
+    n_best = max(s.explained for s in gated)
+    # equal scores (the same assignment reached from several starts): fewest rejections, then the search's first
+    top = sorted((s for s in gated if s.explained == n_best),
+                 key=lambda s: (round(s.score, 3), len(s.cand.rejected)))
+    best = top[0]
+    # the blobs themselves prefer a pose outside the gate: more of them explained, or clearly better
+    better_out = [s for s in outside if s.explained > n_best
+                  or (s.explained == n_best and s.fit_chi2 < best.fit_chi2 - AMBIGUITY_CHI2)]
+    if better_out:
+        o = min(better_out, key=lambda s: (-s.explained, s.fit_chi2))
+        raise NavigationRefused(
+            f"prior mismatch: the blobs are explained better ({o.explained} blobs, χ² {o.fit_chi2:.1f}) by "
+            f"{_describe(o, beacons, rig, prior)}, beyond the {PRIOR_GATE_SIGMA:g}σ gate, than by any pose within it "
+            f"({best.explained} blobs, χ² {best.fit_chi2:.1f}); check the prior", "prior_mismatch", seen,
+            {"poses": [_scored_json(best, beacons, rig), _scored_json(o, beacons, rig)]})
+    for other in top[1:]:
+        if other.score - best.score >= AMBIGUITY_CHI2:
+            break
+        if _separation(other.cand.fit.pose, best.cand.fit) > AMBIGUITY_SIGMA:
+            ang, dist = _pose_distance(other.cand.fit.pose, best.cand.fit.pose)
+            raise NavigationRefused(
+                f"ambiguous: two poses explain the {best.explained} blobs equally well "
+                f"({ang:.1f}° and {dist:.0f} mm apart): {_describe(best, beacons, rig, prior)}; and "
+                f"{_describe(other, beacons, rig, prior)}; "
+                + ("give a tighter prior or more beacons" if prior is not None else
+                   "give a prior pose, --max-tilt-deg or more beacons"), "ambiguous", seen,
+                {"poses": [_scored_json(best, beacons, rig), _scored_json(other, beacons, rig)]})
+    matching = "prior" if prior is not None else "search"
+    return _result(rig, beacons, best.cand, cam_index, uv, local, matching, hypotheses, nominal_euler_deg)
 
 
 def _pose_json(p: Pose) -> dict:
@@ -1099,6 +1382,8 @@ def visible_beacons(rig: Rig, beacons: BeaconMap, pose: Pose, margin_px: float =
 
 __all__ = [
     "BeaconMap", "NavigationError", "NavigationRefused", "NavigationResult", "Pose", "Rig", "RigCamera",
+    "AMBIGUITY_CHI2", "PRIOR_GATE_SIGMA", "PRIOR_SIGMA_DEG", "PRIOR_SIGMA_MM", "calibration_covariance_blocks",
+    "calibration_full_term", "finite_json", "prior_covariance", "prior_distance",
     "beacons_csv", "error_table", "generalised_p3p", "grunert_p3p", "gls_fit", "load_beacons_csv", "navigate", "parse_beacons_csv",
     "calibration_terms", "observation_covariance", "predicted_covariance", "project_all", "search_hypotheses", "visible_beacons",
 ]

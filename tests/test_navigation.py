@@ -231,7 +231,7 @@ def test_beacons_csv_round_trip_and_errors(tmp_path):
     assert parse_beacons_csv(beacons_csv(m)).positions_mm.tolist() == m.positions_mm.tolist()
     with pytest.raises(ValueError, match="header"):
         parse_beacons_csv("n,x,y,z\n1,2,3,4\n")
-    with pytest.raises(ValueError, match="line 2"):
+    with pytest.raises(ValueError, match="row 2"):
         parse_beacons_csv("id,x_mm,y_mm,z_mm\nA,1,two,3\n")
 
 
@@ -260,7 +260,8 @@ def test_cli_navigate_json_shape(station, tmp_path):
     out = CliRunner().invoke(app, args + ["--json"])
     assert out.exit_code == 0, out.output
     doc = json.loads(out.stdout)
-    assert set(doc) == {"euler_213_deg", "position_mm", "sigma", "beacons", "rms_px"}
+    assert set(doc) == {"euler_213_deg", "position_mm", "sigma", "beacons", "rms_px", "source"}
+    assert doc["source"] == "beacons"
     assert set(doc["sigma"]) == {"euler_213_deg", "rotation_deg", "position_mm"}
     assert all(len(doc[k]) == 3 for k in ("euler_213_deg", "position_mm"))
     assert all(len(v) == 3 for v in doc["sigma"].values())

@@ -52,7 +52,7 @@ def test_calibrate_then_navigate_over_a_full_turn(station, tmp_path):
         if r["status"] == "ok":
             assert sum(len(v) for v in r["beacons"].values()) >= 3
         else:
-            assert r["status"] in ("too_few", "ambiguous") and r["message"], r
+            assert r["status"] in ("too_few", "ambiguous", "prior_mismatch") and r["message"], r
     # against the truth: the paper's Table 5 level (its SDs: 0.15-0.17 deg, 1.6-1.8 mm)
     for axis in ("phi_deg", "theta_deg", "psi_deg"):
         assert abs(table["mean"][axis]) < 0.5 and all(abs(r["error"][axis]) < 1.0 for r in ok), axis
