@@ -569,6 +569,16 @@ def calibration_covariance_blocks(n_cameras: int, size: int) -> tuple[str, ...]:
                           f"{15 * n_cameras} square (per camera: rotation rad + position mm, or all 15), got {size}")
 
 
+def diagonal_calibration_covariance(rig: Rig, extrinsics_only: bool = False) -> Array:
+    """The cameras' own 1σ (RigCamera.sigma) as a full calibration covariance without cross terms.
+
+    (15 K, 15 K) in CALIBRATION_BLOCK order per camera, or (6 K, 6 K) of EXTRINSIC_PARAMETERS
+    (rad², mm²) with ``extrinsics_only``; cameras in Rig.ids order.
+    """
+    cols = [CALIBRATION_BLOCK.index(n) for n in (EXTRINSIC_PARAMETERS if extrinsics_only else CALIBRATION_BLOCK)]
+    return np.diag(np.concatenate([rig.cameras[c].sigma[cols] ** 2 for c in rig.ids]))
+
+
 def _check_calibration_covariance(rig: Rig, cov: ArrayLike | None) -> Array | None:
     if cov is None:
         return None
@@ -1344,10 +1354,13 @@ def error_table(errors: ArrayLike) -> dict[str, list[float]]:
 
 
 def predicted_covariance(rig: Rig, beacons: BeaconMap, pose: Pose, visible: Mapping[str, Iterable[object]],
-                         centroid_sigma_px: float = 0.05, include_calibration: bool = False) -> Array:
+                         centroid_sigma_px: float = 0.05, include_calibration: bool = False,
+                         calibration_covariance: ArrayLike | None = None) -> Array:
     """The pose covariance (6, 6: δ rad, O_b mm) the solver would report for beacons ``visible`` per camera.
 
     No images: the observations sit at their predictions. For layout design and propagation.
+    ``calibration_covariance`` (with ``include_calibration``): a full covariance of the
+    calibration, layout as ``calibration_covariance_blocks``, instead of the cameras' 1σ.
     """
     ids = rig.ids
     cam_index, b_index = [], []
@@ -1361,8 +1374,13 @@ def predicted_covariance(rig: Rig, beacons: BeaconMap, pose: Pose, visible: Mapp
     ci, bi = np.array(cam_index, dtype=np.intp), np.array(b_index, dtype=np.intp)
     proj = project_observations(cams, ci, beacons.positions_mm[bi], pose)
     obs = Observations(ci, proj.uv, bi)
-    cal = _calibration_terms(cams, obs, beacons.positions_mm[bi], pose) if include_calibration else None
-    S = observation_covariance(proj, obs, beacons, centroid_sigma_px, cal)
+    full = _check_calibration_covariance(rig, calibration_covariance)
+    if include_calibration and full is not None:
+        S = observation_covariance(proj, obs, beacons, centroid_sigma_px, None)
+        S = S + calibration_full_term(cams, obs, beacons.positions_mm[bi], pose, full)
+    else:
+        cal = _calibration_terms(cams, obs, beacons.positions_mm[bi], pose) if include_calibration else None
+        S = observation_covariance(proj, obs, beacons, centroid_sigma_px, cal)
     J = proj.J_pose.reshape(-1, 6)
     info = J.T @ np.linalg.solve(S, J)
     if np.linalg.cond(info) > 1e14:   # e.g. three beacons on one line of sight: the pose is not determined
@@ -1383,7 +1401,7 @@ def visible_beacons(rig: Rig, beacons: BeaconMap, pose: Pose, margin_px: float =
 __all__ = [
     "BeaconMap", "NavigationError", "NavigationRefused", "NavigationResult", "Pose", "Rig", "RigCamera",
     "AMBIGUITY_CHI2", "PRIOR_GATE_SIGMA", "PRIOR_SIGMA_DEG", "PRIOR_SIGMA_MM", "calibration_covariance_blocks",
-    "calibration_full_term", "finite_json", "prior_covariance", "prior_distance",
+    "calibration_full_term", "diagonal_calibration_covariance", "finite_json", "prior_covariance", "prior_distance",
     "beacons_csv", "error_table", "generalised_p3p", "grunert_p3p", "gls_fit", "load_beacons_csv", "navigate", "parse_beacons_csv",
     "calibration_terms", "observation_covariance", "predicted_covariance", "project_all", "search_hypotheses", "visible_beacons",
 ]

@@ -254,3 +254,38 @@ def test_a_bad_beacons_csv_is_one_line_naming_file_and_row(cli, content, row, wh
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and str(bad) in lines[0] and f"row {row}" in lines[0] and what in lines[0], out.stderr
     assert "Traceback" not in out.output
+
+
+# --- a full calibration covariance ------------------------------------------------------------------
+
+def test_a_full_calibration_covariance_matches_the_diagonal_path_and_carries_cross_terms(station):
+    from solver.dataset import CameraSigma
+    from solver.navigation import diagonal_calibration_covariance, predicted_covariance
+
+    sc, _, listed, _, _, blobs = station
+    doc = sc.truth_result()
+    for c in doc.cameras.values():
+        c.sigma = CameraSigma(rotation_body_deg=(0.02, 0.02, 0.02), position_in_body_mm=(0.3, 0.3, 0.3))
+    rig = Rig.from_result(doc)
+    visible = {"x": ["7"], "y": ["5", "4"], "z": ["9"]}
+    pose = truth(30.0)
+    diag = predicted_covariance(rig, listed, pose, visible, include_calibration=True)
+    for extr in (False, True):
+        full = diagonal_calibration_covariance(rig, extrinsics_only=extr)
+        assert full.shape == ((18, 18) if extr else (45, 45))
+        same = predicted_covariance(rig, listed, pose, visible, include_calibration=True, calibration_covariance=full)
+        np.testing.assert_allclose(same, diag, rtol=1e-9)
+    # the three cameras' rotation about body Z fully correlated: a common turn of the rig, which the pose
+    # absorbs whole, so the heading's σ grows beyond the independent case's (where it partly averages out)
+    full = diagonal_calibration_covariance(rig, extrinsics_only=True)
+    z = [6 * k + 2 for k in range(3)]
+    full[np.ix_(z, z)] = np.radians(0.02) ** 2
+    corr = predicted_covariance(rig, listed, pose, visible, include_calibration=True, calibration_covariance=full)
+    assert corr[2, 2] > diag[2, 2] and np.sqrt(corr[2, 2]) >= np.radians(0.02)
+    # and the solver takes it from a rendered capture, refusing a covariance of the wrong size
+    r_diag = navigate(blobs[30.0], rig, listed)
+    r_full = navigate(blobs[30.0], rig, listed, calibration_covariance=full)
+    np.testing.assert_allclose(r_full.pose.r_wb_w, r_diag.pose.r_wb_w, atol=0.5)
+    assert r_full.sigma_rotation_deg[2] > r_diag.sigma_rotation_deg[2]
+    with pytest.raises(ValueError, match="18 or 45"):
+        navigate(blobs[30.0], rig, listed, calibration_covariance=np.eye(7))
