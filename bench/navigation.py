@@ -6,17 +6,21 @@ Z_t through the scenario's headings (36 of 10°) at aux 0; every heading is rend
 three cameras, blobs detected (solver/beacons.py) and the pose solved (solver/navigation.py)
 from the listed beacons:
 
-* ``prior``: matched from the turntable reading (ψ = main, O_b = 0), as a station would;
-* ``search``: no prior at all, minimal-set hypotheses (ambiguous captures are counted);
+* priors with an error, as a turntable whose zero is not the beacon frame's would give: for
+  each heading error SD of ``--levels`` (default 0.5, 2, 5, 10°) a prior ψ + N(0, SD), O_b +
+  N(0, 30 mm) per axis, passed to the solver with that 1σ; counted: wrong poses (target zero
+  at every level), headings with >= 3 beacons solved right (target >= 95 % at 5°), refusals
+  by reason;
+* ``search``: no prior at all, minimal-set hypotheses, any attitude / body Z within 10° / 3°;
 * ``ideal``: the same listed beacons and correspondences, exact centroids (the true
   beacons' exact projections), the same estimator: what a perfect detector would give.
 
-Prints: coverage (headings with >= 3 beacons, poses, refusals, matching), the Table 5-style
-table (mean error and SD per axis over headings) beside the paper's, the ideal-solver
-comparison (targets: SD of the difference <= 0.05 mm and <= 0.005° per axis), σ honesty
+Prints: coverage and correspondence per prior level, the Table 5-style table (mean error and
+SD per axis over the right poses at 5°) beside the paper's, per level the ideal-solver
+comparison (targets: SD of the difference <= 0.05 mm and <= 0.005° per axis) and σ honesty
 (RMS of error / reported σ, target 0.7..1.3), and the pose time after detection.
 
-    .venv/bin/python bench/navigation.py [--draws 10] [--workers 2] [--result result.json]
+    .venv/bin/python bench/navigation.py [--draws 10] [--workers 2] [--levels 0.5,2,5,10] [--result result.json]
 """
 
 from __future__ import annotations
@@ -50,9 +54,16 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 
-def run_draw(args: tuple[int, str | None, float]) -> list[dict]:
-    """All headings of one beacon error draw: a record per heading."""
-    draw, result_path, centroid_sigma = args
+PRIOR_LEVELS_DEG = (0.5, 2.0, 5.0, 10.0)
+"""Heading error SD of the priors (a turntable whose zero is not the beacon frame's); position SD PRIOR_POSITION_MM."""
+PRIOR_POSITION_MM = 30.0
+RIGHT_DEG, RIGHT_MM = 1.0, 10.0
+"""A pose is right when its beacons are the ones in view and it is within these of the truth (poses are ~0.15°, ~1.5 mm)."""
+
+
+def run_draw(args: tuple[int, str | None, float, tuple[float, ...]]) -> list[dict]:
+    """All headings of one beacon error draw: a record per heading (rendered once, solved under every prior level)."""
+    draw, result_path, centroid_sigma, levels = args
     sc = load_scenario("paper-navigation")
     doc = load_result(result_path) if result_path else sc.truth_result()
     rig = Rig.from_result(doc, {c.id: (c.width, c.height) for c in sc.cameras})
@@ -61,8 +72,10 @@ def run_draw(args: tuple[int, str | None, float]) -> list[dict]:
     true_map = BeaconMap(listed.ids, true, listed.sigma_mm)
     renderer = Renderer(sc)
     rng = np.random.default_rng([draw, 99])
+    prior_rng = np.random.default_rng([draw, 7])
     cams = list(rig.cameras.values())
     truth_rig = Rig.from_result(sc.truth_result(), {c.id: (c.width, c.height) for c in sc.cameras})
+    truth_cams = [truth_rig.cameras[c] for c in rig.ids]
     records = []
     for psi in sc.navigation.headings_deg:
         truth = Pose.from_euler([0.0, 0.0, psi], [0.0, 0.0, 0.0])
@@ -74,45 +87,51 @@ def run_draw(args: tuple[int, str | None, float]) -> list[dict]:
                                   exposure=sc.navigation.exposure)
             blobs[cid] = np.array([b.uv for b in detect_blobs(img)]).reshape(-1, 2)
         rec: dict = {"draw": draw, "psi": psi, "n_true": n_true, "visible": visible,
-                     "n_blobs": sum(len(v) for v in blobs.values())}
-        prior = Pose.from_euler([0.0, 0.0, psi], [0.0, 0.0, 0.0])
-        t0 = time.perf_counter()
-        try:
-            nav = navigate(blobs, rig, listed, prior=prior, centroid_sigma_px=centroid_sigma, fallback_to_prior=False)
-            rec["pose_s"] = time.perf_counter() - t0
-            rec["ours"] = _pose_record(nav, psi)
-            rec["ids"] = {k: list(v) for k, v in nav.beacons.items()}
-            # the ideal solver: exact centroids of the same beacons, same correspondences and estimator
-            ci, bi = [], []
-            for cid, ids in nav.beacons.items():
-                for b in ids:
-                    ci.append(rig.ids.index(cid))
-                    bi.append(listed.index(b))
-            ci, bi = np.array(ci), np.array(bi)
-            truth_cams = [truth_rig.cameras[c] for c in rig.ids]
-            exact = project_observations(truth_cams, ci, true[bi], truth).uv
-            fit = gls_fit(cams, Observations(ci, exact, bi), listed, prior, centroid_sigma,
-                          include_calibration=False)
-            rec["ideal"] = {"euler": fit.pose.euler_213_deg().tolist(), "pos": fit.pose.r_wb_w.tolist()}
-        except NavigationRefused as exc:
-            rec["pose_s"] = time.perf_counter() - t0
-            rec["refused"] = exc.reason
-        t0 = time.perf_counter()
-        try:
-            blind = navigate(blobs, rig, listed, centroid_sigma_px=centroid_sigma, fallback_to_prior=False)
-            rec["search"] = {"ids": {k: list(v) for k, v in blind.beacons.items()}, **_pose_record(blind, psi)}
-        except NavigationRefused as exc:
-            rec["search"] = {"refused": exc.reason}
-        rec["search_s"] = time.perf_counter() - t0
-        try:
-            up = navigate(blobs, rig, listed, centroid_sigma_px=centroid_sigma, fallback_to_prior=False,
-                          max_tilt_deg=10.0)
-            rec["upright"] = {"ids": {k: list(v) for k, v in up.beacons.items()}, **_pose_record(up, psi)}
-        except NavigationRefused as exc:
-            rec["upright"] = {"refused": exc.reason}
+                     "n_blobs": sum(len(v) for v in blobs.values()), "priors": {}}
+        for level in levels:
+            prior_err = np.r_[prior_rng.normal(0.0, level), prior_rng.normal(0.0, PRIOR_POSITION_MM, 3)]
+            prior = Pose.from_euler([0.0, 0.0, psi + prior_err[0]], prior_err[1:])
+            out: dict = {"prior_err": prior_err.tolist()}
+            t0 = time.perf_counter()
+            try:
+                nav = navigate(blobs, rig, listed, prior=prior, prior_sigma_deg=level,
+                               prior_sigma_mm=PRIOR_POSITION_MM, centroid_sigma_px=centroid_sigma,
+                               fallback_to_prior=False)
+                out["pose_s"] = time.perf_counter() - t0
+                out.update(_pose_record(nav, psi))
+                out["ids"] = {k: list(v) for k, v in nav.beacons.items()}
+                out["right"] = _right(out, visible)
+                # the ideal solver: exact centroids of the same beacons, same correspondences and estimator
+                ci = np.array([rig.ids.index(c) for c, ids in nav.beacons.items() for _ in ids])
+                bi = np.array([listed.index(b) for ids in nav.beacons.values() for b in ids])
+                exact = project_observations(truth_cams, ci, true[bi], truth).uv
+                fit = gls_fit(cams, Observations(ci, exact, bi), listed, nav.pose, centroid_sigma,
+                              include_calibration=False)
+                out["ideal"] = {"euler": fit.pose.euler_213_deg([0.0, 0.0, psi]).tolist(),
+                                "pos": fit.pose.r_wb_w.tolist()}
+            except NavigationRefused as exc:
+                out["pose_s"] = time.perf_counter() - t0
+                out["refused"] = exc.reason
+                out["message"] = str(exc)
+            rec["priors"][level] = out
+        for key, kw in (("search", {}), ("upright", {"max_tilt_deg": 10.0}), ("level3", {"max_tilt_deg": 3.0})):
+            t0 = time.perf_counter()
+            try:
+                nav = navigate(blobs, rig, listed, centroid_sigma_px=centroid_sigma, fallback_to_prior=False, **kw)
+                rec[key] = {"ids": {k: list(v) for k, v in nav.beacons.items()}, **_pose_record(nav, psi)}
+                rec[key]["right"] = _right(rec[key], visible)
+            except NavigationRefused as exc:
+                rec[key] = {"refused": exc.reason}
+            rec[key + "_s"] = time.perf_counter() - t0
         rec["blobs"] = {k: v.tolist() for k, v in blobs.items()}
         records.append(rec)
     return records
+
+
+def _right(out: dict, visible: dict[str, list[str]]) -> bool:
+    ids_ok = all(set(out["ids"].get(k, [])) <= set(v) for k, v in visible.items())
+    err = np.asarray(out["err"])
+    return bool(ids_ok and np.all(np.abs(err[:3]) < RIGHT_DEG) and np.all(np.abs(err[3:]) < RIGHT_MM))
 
 
 def _pose_record(nav, psi: float) -> dict:  # noqa: ANN001
@@ -133,9 +152,12 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--result", default=None, help="calibration result.json (default: the scenario's truth)")
     ap.add_argument("--centroid-sigma", type=float, default=0.05)
+    ap.add_argument("--levels", default=",".join(f"{x:g}" for x in PRIOR_LEVELS_DEG),
+                    help="prior heading error SDs, deg, comma-separated")
     a = ap.parse_args()
+    levels = tuple(float(x) for x in a.levels.split(","))
     t0 = time.perf_counter()
-    jobs = [(d, a.result, a.centroid_sigma) for d in range(1, a.draws + 1)]
+    jobs = [(d, a.result, a.centroid_sigma, levels) for d in range(1, a.draws + 1)]
     if a.workers > 1:
         with ProcessPoolExecutor(a.workers) as ex:
             per_draw = list(ex.map(run_draw, jobs))
@@ -147,92 +169,90 @@ def main() -> None:
     print(f"paper-navigation: {a.draws} beacon error draws x {n_head} headings, rendered and detected; "
           f"calibration: {a.result or 'the truth'}; {elapsed:.0f} s\n")
 
-    # (a) coverage and matching
+    # (a) coverage and correspondence under priors with an error
     enough = [r for r in recs if r["n_true"] >= 3]
     few = [r for r in recs if r["n_true"] < 3]
-    posed = [r for r in enough if "ours" in r]
-    correct = [r for r in posed if all(set(r["ids"].get(k, [])) <= set(v) for k, v in r["visible"].items())]
-    complete = [r for r in posed if all(set(r["ids"].get(k, [])) == set(v) for k, v in r["visible"].items())]
-    refused_few = [r for r in few if r.get("refused") == "too_few"]
     counts = np.bincount([r["n_true"] for r in recs], minlength=6)
     print("(a) coverage, per draw and heading (truth: beacons inside an image)")
     print("    beacons in view:  " + "  ".join(f"{n}: {c}" for n, c in enumerate(counts) if c))
-    print(f"    >= 3 beacons: {len(enough)} of {len(recs)} ({len(enough) / a.draws:.1f} of {n_head} headings per draw);"
-          f" pose with the turntable prior on {len(posed)}, matching right on {len(correct)} "
-          f"(all visible beacons used on {len(complete)})")
-    print(f"    < 3 beacons: {len(few)}; refused ('too_few') on {len(refused_few)}; "
-          f"a pose anyway on {sum('ours' in r for r in few)}")
-    for key, label in (("search", "no prior, any attitude"), ("upright", "no prior, body Z within 10° of vertical")):
-        s_ok = [r for r in enough if "euler" in r[key]]
-        # right: the correct beacons and the pose the prior-matched solver gets (same data, same estimator)
-        s_right = [r for r in s_ok if all(set(r[key]["ids"].get(k, [])) <= set(v) for k, v in r["visible"].items())
-                   and "ours" in r and np.all(np.abs(wrap(np.subtract(r[key]["euler"], r["ours"]["euler"]))) < 1e-3)
-                   and np.all(np.abs(np.subtract(r[key]["pos"], r["ours"]["pos"])) < 1e-2)]
+    print(f"    >= 3 beacons: {len(enough)} of {len(recs)} ({len(enough) / a.draws:.1f} of {n_head} headings per draw)")
+    print(f"    priors: heading error ~ N(0, SD), position error ~ N(0, {PRIOR_POSITION_MM:g} mm) per axis, "
+          f"passed as the prior's 1σ; right = the beacons in view and within {RIGHT_DEG:g}° / {RIGHT_MM:g} mm")
+    print(f"    {'prior SD':>9} {'wrong poses':>12} {'right (>=3)':>14} {'refused (>=3)':>24} {'< 3 beacons':>24}")
+    for level in levels:
+        got = [r["priors"][level] for r in recs]
+        wrong = sum("err" in g and not g["right"] for g in got)
+        right = sum("err" in r["priors"][level] and r["priors"][level]["right"] for r in enough)
+        reasons: dict[str, int] = {}
+        for r in enough:
+            why = r["priors"][level].get("refused")
+            if why:
+                reasons[why] = reasons.get(why, 0) + 1
+        few_posed = sum("err" in r["priors"][level] for r in few)
+        print(f"    {level:8g}° {wrong:12d} {right:6d} ({100 * right / max(len(enough), 1):5.1f} %) "
+              f"{', '.join(f'{k} {v}' for k, v in sorted(reasons.items())) or '-':>24} "
+              f"{'refused ' + str(len(few) - few_posed) + ', posed ' + str(few_posed):>24}")
+    for key, label in (("search", "no prior, any attitude"), ("upright", "no prior, body Z within 10° of vertical"),
+                       ("level3", "no prior, body Z within 3° of vertical")):
+        s_ok = [r for r in enough if "err" in r[key]]
+        s_right = [r for r in s_ok if r[key]["right"]]
         s_amb = [r for r in enough if r[key].get("refused") == "ambiguous"]
         by_n = {}
         for r in enough:
             v = by_n.setdefault(r["n_true"], [0, 0, 0])
             v[0] += 1
-            v[1] += "euler" in r[key]
+            v[1] += "err" in r[key]
             v[2] += r[key].get("refused") == "ambiguous"
         print(f"    search ({label}): pose on {len(s_ok)} of {len(enough)} (right on {len(s_right)}, "
-              f"wrong on {len(s_ok) - len(s_right)}), reported ambiguous on {len(s_amb)}; by beacons in view: "
+              f"wrong on {len(s_ok) - len(s_right)}), ambiguous on {len(s_amb)}; by beacons in view: "
               + ", ".join(f"{n}: {v[1]} posed / {v[2]} ambiguous of {v[0]}" for n, v in sorted(by_n.items())))
 
+    ref = 5.0 if 5.0 in levels else levels[0]
+    posed = [dict(r["priors"][ref], draw=r["draw"]) for r in enough if r["priors"][ref].get("right")]
+
     # (d) Table 5
-    errs = np.array([r["ours"]["err"] for r in posed])
+    errs = np.array([p["err"] for p in posed])
     mean, sd = table5(errs)
-    sds = np.array([table5(np.array([r["ours"]["err"] for r in posed if r["draw"] == d]))[1]
-                    for d in range(1, a.draws + 1) if sum(r["draw"] == d for r in posed) > 2])
-    print(f"\n(d) Table 5-style: error against the truth over {len(posed)} poses (all draws pooled), "
-          "and the spread of the per-draw SD")
+    sds = np.array([table5(np.array([p["err"] for p in posed if p["draw"] == d]))[1]
+                    for d in range(1, a.draws + 1) if sum(p["draw"] == d for p in posed) > 2]).reshape(-1, 6)
+    print(f"\n(d) Table 5-style, prior SD {ref:g}°: error against the truth over {len(posed)} right poses "
+          "(all draws pooled), and the spread of the per-draw SD")
     print(f"    {'':8} {'mean':>9} {'SD':>8}   {'SD per draw min..max':>22}   {'paper mean':>10} {'paper SD':>9}")
     for i, ax in enumerate(AXES):
-        print(f"    {ax:8} {mean[i]:9.4f} {sd[i]:8.4f}   {sds[:, i].min():10.4f} .. {sds[:, i].max():7.4f}"
+        lo, hi = (sds[:, i].min(), sds[:, i].max()) if len(sds) else (np.nan, np.nan)
+        print(f"    {ax:8} {mean[i]:9.4f} {sd[i]:8.4f}   {lo:10.4f} .. {hi:7.4f}"
               f"   {PAPER_TABLE5['mean'][i]:10.4f} {PAPER_TABLE5['sd'][i]:9.4f}")
 
-    # (b) ideal solver
-    diff = np.array([np.r_[wrap(np.subtract(r["ours"]["euler"], r["ideal"]["euler"])),
-                           np.subtract(r["ours"]["pos"], r["ideal"]["pos"])] for r in posed])
-    dsd = diff.std(axis=0, ddof=1)
-    print(f"\n(b) against the ideal solver (exact centroids, same listed beacons), {len(posed)} poses: "
-          "SD of the difference per axis")
-    print("    " + "   ".join(f"{ax} {v:.5f}" for ax, v in zip(AXES, dsd)))
-    ok_b = bool(np.all(dsd[:3] <= 0.005) and np.all(dsd[3:] <= 0.05))
-    print(f"    target <= 0.005 deg and <= 0.05 mm: {'met' if ok_b else 'NOT met'}")
+    # (b) ideal solver, (c) σ honesty: per prior level
+    print("\n(b) against the ideal solver (exact centroids, same listed beacons and correspondences): SD of the "
+          "difference per axis; (c) σ honesty: RMS of error / reported σ per axis (target 0.7..1.3)")
+    for level in levels:
+        pl = [r["priors"][level] for r in enough if r["priors"][level].get("right")]
+        if len(pl) < 3:
+            print(f"    prior SD {level:g}°: {len(pl)} poses, too few")
+            continue
+        diff = np.array([np.r_[wrap(np.subtract(p["euler"], p["ideal"]["euler"])),
+                               np.subtract(p["pos"], p["ideal"]["pos"])] for p in pl])
+        dsd = diff.std(axis=0, ddof=1)
+        ok_b = bool(np.all(dsd[:3] <= 0.005) and np.all(dsd[3:] <= 0.05))
+        z = np.array([np.divide(p["err"], p["sigma"]) for p in pl])
+        zr = np.sqrt(np.mean(z ** 2, axis=0))
+        ok_c = bool(np.all((zr > 0.7) & (zr < 1.3)))
+        print(f"    prior SD {level:4g}°, {len(pl)} poses: (b) " + " ".join(f"{v:.5f}" for v in dsd)
+              + f" [{'met' if ok_b else 'NOT met'}]   (c) " + " ".join(f"{v:.3f}" for v in zr)
+              + f" [{'met' if ok_c else 'NOT met'}]")
+    print("    axes: " + ", ".join(AXES) + f"; mean reported σ (prior SD {ref:g}°): "
+          + "  ".join(f"{v:.4f}" for v in np.mean([p["sigma"] for p in posed], axis=0)))
 
-    # (c) sigma honesty
-    z = np.array([np.divide(r["ours"]["err"], r["ours"]["sigma"]) for r in posed])
-    zr = np.sqrt(np.mean(z ** 2, axis=0))
-    print(f"\n(c) σ honesty: RMS of error / reported σ per axis over {len(posed)} poses (σ with the survey error)")
-    print("    " + "   ".join(f"{ax} {v:.3f}" for ax, v in zip(AXES, zr)))
-    print(f"    target 0.7..1.3: {'met' if np.all((zr > 0.7) & (zr < 1.3)) else 'NOT met'}; mean reported σ: "
-          + "  ".join(f"{v:.4f}" for v in np.mean([r["ours"]["sigma"] for r in posed], axis=0)))
-
-    # timing: a separate single-process pass over the detected blobs (the sweep above shares the cores)
-    sc = load_scenario("paper-navigation")
-    doc = load_result(a.result) if a.result else sc.truth_result()
-    rig = Rig.from_result(doc, {c.id: (c.width, c.height) for c in sc.cameras})
-    listed = BeaconMap.from_arrays(sc.beacons_w, sc.beacon_sigma_mm, [b.id for b in sc.beacons])
-    tp = []
-    for r in posed:
-        blobs = {k: np.asarray(v).reshape(-1, 2) for k, v in r["blobs"].items()}
-        prior = Pose.from_euler([0.0, 0.0, r["psi"]], [0.0, 0.0, 0.0])
-        runs = []
-        for _ in range(7):
-            t1 = time.perf_counter()
-            navigate(blobs, rig, listed, prior=prior, centroid_sigma_px=a.centroid_sigma, fallback_to_prior=False)
-            runs.append(time.perf_counter() - t1)
-        tp.append(np.median(runs))
-    tp = np.array(tp) * 1e3
+    # timing: from the sweep (the workers share the cores, so these are upper figures)
+    tp = np.array([r["priors"][ref]["pose_s"] for r in enough]) * 1e3
     ts = np.array([r["search_s"] for r in enough]) * 1e3
-    print(f"\npose after detection, turntable prior (median of 7 runs per capture, one process): median "
-          f"{np.median(tp):.2f} ms, 95th percentile {np.percentile(tp, 95):.2f} ms, max {tp.max():.2f} ms "
-          f"({len(tp)} captures; target < 5 ms)")
-    print(f"search without a prior: median {np.median(ts):.1f} ms, max {ts.max():.1f} ms")
-    rej = sum(r["ours"]["rejected"] for r in posed)
-    print(f"observations rejected as outliers: {rej}; reprojection RMS median "
-          f"{np.median([r['ours']['rms_px'] for r in posed]):.3f} px")
+    print(f"\npose after detection with a prior (SD {ref:g}°), from the sweep: median {np.median(tp):.0f} ms, "
+          f"95th percentile {np.percentile(tp, 95):.0f} ms, max {tp.max():.0f} ms ({len(tp)} captures)")
+    print(f"search without a prior: median {np.median(ts):.0f} ms, max {ts.max():.0f} ms")
+    rej = sum(p["rejected"] for p in posed)
+    print(f"observations rejected as outliers (prior SD {ref:g}°): {rej}; reprojection RMS median "
+          f"{np.median([p['rms_px'] for p in posed]):.3f} px")
 
 
 if __name__ == "__main__":
