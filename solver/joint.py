@@ -2,8 +2,8 @@
 
 Intrinsics of all cameras, C_k^b and r_bk^b, C_t^w and r_wt^w, a reading correction per
 turntable frame under the turntable's accuracy prior, and a free pose per free frame
-(solver/model.py). Sparse Jacobian by grouped finite differences (forward for the steps, central for the
-covariance), Levenberg-Marquardt on the normal
+(solver/model.py). Exact sparse Jacobian by the chain rule (``ParameterLayout.jacobian``; the
+grouped finite differences here remain for checking it), Levenberg-Marquardt on the normal
 equations with a Huber loss (as iteratively reweighted least squares), outlier corners reported, σ of the corners estimated from the residuals, 1σ of every parameter
 from the covariance at the optimum, and an observability check at the start point that
 names what the frames leave undetermined.
@@ -98,10 +98,13 @@ def huber_cost(r: Array, k: float = HUBER_K) -> float:
     return float(np.sum(np.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k)))
 
 
-def levenberg_marquardt(fun: Callable[[Array], Array], jac: Callable[[Array], csr_matrix], x0: Array,
+def levenberg_marquardt(fun: Callable[[Array], Array],
+                        normal: Callable[[Array, Array, Array], tuple[Array, Array]], x0: Array,
                         max_iterations: int = 50, rtol: float = 1e-10) -> Fit:
     """Robust Levenberg-Marquardt on the normal equations (J^T W J + λ diag) δ = -J^T W r.
 
+    ``normal(x, w, r)`` returns (J^T W² J, J^T W² r) for residual weights ``w`` (the Huber loss's
+    IRLS weights) and residuals ``r`` at ``x``.
     Why not scipy.optimize.least_squares: on the paper capture (297 parameters, 11,088
     corner residuals) its trf/lsmr did not converge in 100 evaluations and trf/exact spent
     a dense SVD per step (91 s measured); with J sparse and only a few hundred parameters
@@ -112,11 +115,7 @@ def levenberg_marquardt(fun: Callable[[Array], Array], jac: Callable[[Array], cs
     cost = huber_cost(r)
     lam, evaluations = 1e-3, 1
     for it in range(1, max_iterations + 1):
-        J = jac(x)
-        w = huber_weights(r)
-        Jw = J.multiply(w[:, None]).tocsr()
-        A = (Jw.T @ Jw).toarray()
-        g = Jw.T @ (w * r)
+        A, g = normal(x, huber_weights(r), r)
         diag = np.maximum(np.diag(A), 1e-12)
         while True:
             step = np.linalg.solve(A + lam * np.diag(diag), -g)
@@ -157,6 +156,11 @@ class JointSolution:
 
 
 def check_observability(layout: ParameterLayout, J: csr_matrix, threshold: float = 1e-7) -> float:
+    """``check_observability_of_normal`` with the normal matrix J^T J of the Jacobian ``J``."""
+    return check_observability_of_normal(layout, (J.T @ J).toarray(), threshold)
+
+
+def check_observability_of_normal(layout: ParameterLayout, A: Array, threshold: float = 1e-7) -> float:
     """Refuse when the Jacobian at the start point is rank deficient; returns its condition number.
 
     Columns are scaled to unit norm first, so the test is on geometry, not on units; the
@@ -164,7 +168,6 @@ def check_observability(layout: ParameterLayout, J: csr_matrix, threshold: float
     ``threshold`` is taken as rank deficient). The parameters that dominate the null
     direction are named.
     """
-    A = (J.T @ J).toarray()
     norms = np.sqrt(np.diag(A))
     names = layout.names()
     dead = [names[i] for i in np.nonzero(norms == 0)[0]]
@@ -189,6 +192,21 @@ def _per_frame_rms(layout: ParameterLayout, misfit_px: Array) -> dict[str, float
     return {f.frame_id: float(np.sqrt(sq[i] / max(n[i], 1) / 2.0)) for i, f in enumerate(layout.frames)}
 
 
+def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float, inlier: Array) -> Array:
+    """(J^T J)^-1 at ``x`` from the inlier corners and the reading priors, corners weighed at ``sigma_px``.
+
+    Built from the exact Jacobian frame by frame (``ParameterLayout.normal_equations``): only the
+    small normal matrix (parameters x parameters) is dense, so memory grows with the parameters,
+    not with the corners. Columns are scaled to unit
+    norm before the inverse, so the units (px, rad, mm, arcsec) do not spoil its conditioning.
+    """
+    keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
+    A, _ = layout.normal_equations(x, sigma_px, keep.astype(float))
+    norms = np.sqrt(np.diag(A))
+    norms[norms == 0] = 1.0
+    return np.linalg.inv(A / np.outer(norms, norms)) / np.outer(norms, norms)
+
+
 def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
                 progress: Callable[[str], None] | None = None) -> JointSolution:
     """Fit every parameter at once from the start ``x0`` (from solver/initial.py and Zhang).
@@ -197,11 +215,7 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     first's residuals, so the reading priors are weighed against the corners correctly.
     """
     say = progress or (lambda _msg: None)
-    S, groups = layout.sparsity(), column_groups(layout)
-    steps = lambda x: finite_difference_steps(layout, x)  # noqa: E731
-
-    jac0 = SparseJacobian(lambda x: layout.residuals(x, sigma_px0), S, groups, steps, central=False)
-    condition = check_observability(layout, jac0(x0))
+    condition = check_observability_of_normal(layout, layout.normal_equations(x0, sigma_px0)[0])
     warnings = []
     if condition > 1e7:
         warnings.append(f"poorly conditioned: the scaled Jacobian's condition number is {condition:.2g}")
@@ -209,8 +223,9 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     x, sigma_px, nfev, message = x0.copy(), sigma_px0, 0, ""
     for pass_no in (1, 2):
         fun = lambda p, s=sigma_px: layout.residuals(p, s)  # noqa: E731
+        normal = lambda p, w, r, s=sigma_px: layout.normal_equations(p, s, w, r)  # noqa: E731
         say(f"joint solve, pass {pass_no}: {layout.size} parameters, {2 * layout.n_corners} corner residuals")
-        fit = levenberg_marquardt(fun, SparseJacobian(fun, S, groups, steps, central=False), x)
+        fit = levenberg_marquardt(fun, normal, x)
         x, nfev, message = fit.x, nfev + fit.evaluations, fit.message
         if not fit.converged:
             warnings.append(f"joint solve pass {pass_no}: {fit.message}")
@@ -220,15 +235,7 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         dof = max(2 * int(inlier.sum()) - layout.size + 2 * len(layout.tt_frames), 1)
         sigma_px = float(np.sqrt(np.sum(misfit[inlier] ** 2) / dof))
 
-    # Covariance at the optimum from the inlier corners and the priors, at the final σ.
-    fun = lambda p: layout.residuals(p, sigma_px)  # noqa: E731
-    J = SparseJacobian(fun, S, groups, steps)(x).toarray()
-    keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
-    Jk = J[keep]
-    norms = np.linalg.norm(Jk, axis=0)
-    norms[norms == 0] = 1.0
-    covariance = np.linalg.inv((Jk / norms).T @ (Jk / norms)) / np.outer(norms, norms)
-
+    covariance = inlier_covariance(layout, x, sigma_px, inlier)
     outliers: dict[str, int] = {}
     for c in np.nonzero(~inlier)[0]:
         fid = layout.frames[layout.corner_frame[c]].frame_id
@@ -247,4 +254,5 @@ def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float
     return {lay.frames[i].frame_id: (float(d[n, 0]), float(d[n, 1])) for n, i in enumerate(lay.tt_frames)}
 
 
-__all__ = ["JointSolution", "solve_joint", "check_observability", "reading_corrections_arcsec"]
+__all__ = ["JointSolution", "solve_joint", "check_observability", "check_observability_of_normal",
+           "inlier_covariance", "reading_corrections_arcsec"]

@@ -9,9 +9,10 @@ import pytest
 from simulators.capture import simulated_corners
 from simulators.scene import load_scenario
 from solver.calibrate import calibrate_joint
-from solver.dataset import Dataset
+from solver.dataset import Dataset, Gauge
 from solver.frames import C_b_t, Kinematics, rotation_error_body_deg
-from solver.model import distort_project, rodrigues
+from solver.joint import SparseJacobian, column_groups, finite_difference_steps, levenberg_marquardt
+from solver.model import ModelOptions, ParameterLayout, distort_project, rodrigues
 
 
 def _solve(scenario, seed=3, **kw):
@@ -84,3 +85,79 @@ def test_no_prealignment_needed(name):
     err = rotation_error_body_deg(np.array(result.turntable.rotation_tt_to_world),
                                   np.array(truth.turntable.rotation_tt_to_world))
     assert np.linalg.norm(err) < 0.1
+
+
+# --- the exact Jacobian --------------------------------------------------------------------
+
+def _layout_variant(solution, *, caliper: bool, nonorthogonality: bool):
+    """The solution's layout with the other gauge and/or ε as a parameter, and a point off the optimum
+    where every rotation parameter is far from zero (so SO(3)'s left Jacobian is not the identity)."""
+    lay = solution.layout
+    x = solution.x.copy()
+    gauge = lay.gauge
+    if caliper:
+        # the caliper value that gives the same h: b_z = r_wt_z + C_t^w[2, 2] h
+        gauge = Gauge(body_origin_world_z_mm=float(lay.r_wt_w(x)[2] + lay.C_t_w(x)[2, 2] * lay.mount_height(x)))
+    options = ModelOptions(kinematics=lay.options.kinematics, reading_sigma_arcsec=lay.options.reading_sigma_arcsec,
+                           estimate_nonorthogonality=nonorthogonality)
+    variant = ParameterLayout(camera_ids=lay.camera_ids, frames=lay.frames, gauge=gauge, options=options,
+                              C_k_b0=lay.C_k_b0, C_t_w0=lay.C_t_w0)
+    if nonorthogonality:
+        x = np.insert(x, lay.o_nonorth, 0.3)   # deg
+    rng = np.random.default_rng(5)
+    for k in range(len(lay.camera_ids)):
+        o = variant.camera_offset(k) + 9
+        x[o:o + 3] += rng.normal(0.0, 0.05, 3)
+    x[variant.o_turntable:variant.o_turntable + 3] += rng.normal(0.0, 0.05, 3)
+    x[variant.o_readings:variant.o_free] += rng.normal(0.0, 20.0, variant.o_free - variant.o_readings)
+    return variant, x
+
+
+def _finite_difference_jacobian(layout, x, sigma_px):
+    fun = lambda p: layout.residuals(p, sigma_px)  # noqa: E731
+    return SparseJacobian(fun, layout.sparsity(), column_groups(layout),
+                          lambda p: finite_difference_steps(layout, p))(x).toarray()
+
+
+@pytest.mark.parametrize("kinematics", ["paper", "outer-main-z"])
+def test_exact_jacobian_matches_central_differences(kinematics):
+    """Every column of the chain-rule Jacobian agrees with central differences on the paper station to
+    1e-6 of the column's largest entry (measured: at most 2e-7, the differences' own O(h²) error),
+    with either gauge, with ε estimated or not, and for both kinematic chains; and it has no entry
+    outside the declared sparsity."""
+    sc = load_scenario("paper")
+    if kinematics == "outer-main-z":
+        sc = sc.model_copy(update={"cameras": [c for c in sc.cameras if c.id != "x"],
+                                   "turntable": sc.turntable.model_copy(update={"kinematics": Kinematics.OUTER_MAIN_Z})})
+    _, _, solution = _solve(sc)
+    for caliper, nonorth in [(False, False), (True, False), (False, True), (True, True)]:
+        layout, x = _layout_variant(solution, caliper=caliper, nonorthogonality=nonorth)
+        exact = layout.jacobian(x, 0.1).toarray()
+        numeric = _finite_difference_jacobian(layout, x, 0.1)
+        scale = np.maximum(np.abs(numeric).max(axis=0), 1e-12)
+        worst = np.max(np.abs(exact - numeric) / scale)
+        assert worst < 1e-6, (caliper, nonorth, worst)
+        assert not np.any(exact[layout.sparsity().toarray() == 0])
+        A, g = layout.normal_equations(x, 0.1, r=layout.residuals(x, 0.1))
+        np.testing.assert_allclose(A, exact.T @ exact, rtol=1e-9, atol=1e-9 * np.abs(A).max())
+        np.testing.assert_allclose(g, exact.T @ layout.residuals(x, 0.1), rtol=1e-9, atol=1e-9 * np.abs(g).max())
+
+
+def test_solution_is_the_one_finite_differences_give():
+    """Levenberg-Marquardt with the exact Jacobian lands where the same solver with finite-difference
+    Jacobians lands (the estimator before the exact Jacobian), to 1e-4 σ of every parameter."""
+    _, _, solution = _solve(load_scenario("paper"))
+    layout = solution.layout
+    fun = lambda p: layout.residuals(p, solution.sigma_px)  # noqa: E731
+    fd = SparseJacobian(fun, layout.sparsity(), column_groups(layout), lambda p: finite_difference_steps(layout, p))
+
+    def fd_normal(p, w, r):
+        Jw = fd(p).multiply(w[:, None]).tocsr()
+        return (Jw.T @ Jw).toarray(), Jw.T @ (w * r)
+
+    start = solution.x + 1e-3 * solution.sigma() * np.random.default_rng(1).standard_normal(layout.size) * 100
+    exact = levenberg_marquardt(fun, lambda p, w, r: layout.normal_equations(p, solution.sigma_px, w, r), start)
+    numeric = levenberg_marquardt(fun, fd_normal, start)
+    assert exact.converged and numeric.converged
+    assert np.max(np.abs(exact.x - numeric.x) / solution.sigma()) < 1e-4
+    assert np.max(np.abs(exact.x - solution.x) / solution.sigma()) < 1e-4
