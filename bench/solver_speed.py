@@ -1,61 +1,197 @@
-"""Wall time of detection and of the joint solve for 3 cameras x 21 frames at 1280 x 1024.
+"""Whole-process wall time and peak memory of ``mfns solve`` beside OpenCV's pipeline, same frames, one run.
 
-Renders the paper capture (or takes a folder), then times board detection over all 63
-frames (parallel, one thread per core), the joint solve, and the paper method, and prints
-the process's peak memory. Targets: detection plus solve under 10 s, the solve stage under
-2 s, peak memory under 1 GiB.
+Stations (rendered once into bench/out/, then reused; delete the folder to render again):
+- ``paper``: the paper's capture, 3 cameras x (11 turntable + 10 free) = 63 frames, 1280 x 1024;
+- ``paper-201``: the same station with 3 x (34 turntable + 33 free) = 201 frames.
 
-    .venv/bin/python bench/solver_speed.py [--dataset DIR] [--repeat 3]
+For each station, each repeat runs as its own process (what a user waits for):
+- ``mfns solve --method joint`` (detection, Zhang, closed-form start, joint solve, result files);
+- the OpenCV pipeline a user would write (``--opencv-pipeline``): per camera, every frame read
+  and detected serially with findChessboardCorners + cornerSubPix (the same flags and subpixel
+  window as solver/detection.py), calibrateCamera on all its frames, solvePnP per turntable frame,
+  calibrateRobotWorldHandEye on the turntable frames with the recorded readings.
+Also ``mfns --help`` (start-up alone), and one in-process breakdown per station: detection,
+Zhang + closed-form start, and the joint solve itself (solver/joint.py's solve_joint).
+
+Targets (issue 15): ``mfns solve`` of the 63-frame station at or under the OpenCV pipeline's wall
+time; ``mfns --help`` under 0.5 s; the joint solve well under 1 s; the 201-frame station under
+3x the 63-frame time and under 500 MB peak. Medians are printed; the machine is shared, so
+figures move with its load.
+
+    .venv/bin/python bench/solver_speed.py [--repeat 5] [--stations paper paper-201]
 """
 
 from __future__ import annotations
 
 import argparse
-import resource
+import os
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+OUT = ROOT / "bench" / "out"
 
-from simulators.capture import write_capture  # noqa: E402
-from simulators.scene import load_scenario  # noqa: E402
-from solver.dataset import load_dataset  # noqa: E402
-from solver.pipeline import detect_dataset, solve_joint_dataset, solve_paper_dataset  # noqa: E402
+STATIONS = {"paper": (11, 10), "paper-201": (34, 33)}
+"""Station name -> (turntable frames, free frames) per camera."""
+
+
+# --- the peer: OpenCV's pipeline ----------------------------------------------------------
+
+def opencv_pipeline(folder: Path) -> None:
+    """Detection, calibrateCamera, solvePnP and calibrateRobotWorldHandEye per camera, serial, as a user writes it."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from solver.detection import _CLASSIC_FLAGS, DEFAULT_SUBPIX_EPS, _subpix_half_window
+    from solver.frames import C_b_t
+
+    manifest = json.loads((folder / "manifest.json").read_text())
+    board = manifest["board"]
+    cols, rows = board["inner_corners"] if "inner_corners" in board else (board["columns"], board["rows"])
+    square = board["square_mm"]
+    obj = np.zeros((cols * rows, 3), np.float32)
+    obj[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * square
+    h = manifest["gauge"].get("mount_height_mm") or 0.0
+    kinematics = manifest["turntable"]["kinematics"]
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, DEFAULT_SUBPIX_EPS)
+    for cam in manifest["cameras"]:
+        frames = [f for f in manifest["frames"] if f["camera"] == cam["id"]]
+        obj_pts, img_pts, used = [], [], []
+        for f in frames:
+            gray = cv2.imread(str(folder / f["file"]), cv2.IMREAD_GRAYSCALE)
+            found, corners = cv2.findChessboardCorners(gray, (cols, rows), flags=_CLASSIC_FLAGS)
+            if not found:
+                continue
+            half = _subpix_half_window(corners.reshape(rows, cols, 2).astype(np.float64))
+            corners = cv2.cornerSubPix(gray, corners, (half, half), (-1, -1), criteria)
+            obj_pts.append(obj)
+            img_pts.append(corners)
+            used.append(f)
+        rms, K, dist, _, _ = cv2.calibrateCamera(obj_pts, img_pts, (cam["width"], cam["height"]), None, None)
+        R_w2c, t_w2c, R_b2g, t_b2g = [], [], [], []
+        for f, o, p in zip(used, obj_pts, img_pts):
+            if f["kind"] != "turntable":
+                continue
+            _, rvec, tvec = cv2.solvePnP(o, p, K, dist)
+            R_w2c.append(cv2.Rodrigues(rvec)[0])
+            t_w2c.append(tvec)
+            C = C_b_t(f["turntable_deg"]["main"], f["turntable_deg"]["aux"], kinematics)   # body -> turntable
+            R_b2g.append(C.T)
+            t_b2g.append((-C.T @ (C @ np.array([0.0, 0.0, h]))).reshape(3, 1))
+        R_bw, t_bw, R_gc, t_gc = cv2.calibrateRobotWorldHandEye(R_w2c, t_w2c, R_b2g, t_b2g)
+        print(f"camera {cam['id']}: {len(used)} frames, RMS {rms:.3f} px, camera in body "
+              f"{np.round((-R_gc.T @ t_gc).ravel(), 2)} mm")
+
+
+# --- stations -----------------------------------------------------------------------------
+
+def station(name: str) -> Path:
+    """The rendered capture folder of a station, rendered on first use."""
+    folder = OUT / name
+    if (folder / "manifest.json").exists():
+        return folder
+    from simulators.capture import write_capture
+    from simulators.scene import load_scenario
+
+    tt, free = STATIONS[name]
+    sc = load_scenario("paper", 1)
+    sc = sc.model_copy(update={"capture": sc.capture.model_copy(update={"turntable_frames": tt, "free_frames": free})})
+    t = time.perf_counter()
+    write_capture(sc, folder, seed=1)
+    print(f"rendered {name} into {folder} in {time.perf_counter() - t:.0f} s")
+    return folder
+
+
+def run_process(cmd: list[str]) -> tuple[float, float]:
+    """Wall time (s) and peak resident memory (MB) of one child process; raises if it fails."""
+    t = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    err = proc.stderr.read().decode(errors="replace")
+    proc.stderr.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {err[-2000:]}")
+    return wall, usage.ru_maxrss / 1024.0
+
+
+def mfns() -> list[str]:
+    script = Path(sys.executable).parent / "mfns"
+    return [str(script)] if script.exists() else [sys.executable, "-m", "cli.main"]
+
+
+def in_process_breakdown(folder: Path) -> tuple[float, float, float, int]:
+    """Seconds of detection, of Zhang + closed-form start, and of the joint solve; the frame count."""
+    import solver.calibrate as calibrate
+    from solver.dataset import load_dataset
+    from solver.pipeline import detect_dataset, solve_joint_dataset
+
+    ds = load_dataset(folder)
+    t0 = time.perf_counter()
+    detected = detect_dataset(ds)
+    t1 = time.perf_counter()
+    joint_s = []
+    inner = calibrate.solve_joint
+
+    def timed(*a, **kw):  # noqa: ANN002, ANN003, ANN202
+        t = time.perf_counter()
+        out = inner(*a, **kw)
+        joint_s.append(time.perf_counter() - t)
+        return out
+
+    calibrate.solve_joint = timed
+    try:
+        solve_joint_dataset(ds, detected)
+    finally:
+        calibrate.solve_joint = inner
+    t2 = time.perf_counter()
+    return t1 - t0, t2 - t1 - joint_s[0], joint_s[0], len(ds.manifest.frames)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", type=Path, help="capture folder (default: render the paper capture)")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--stations", nargs="+", default=list(STATIONS), choices=list(STATIONS))
+    ap.add_argument("--opencv-pipeline", type=Path, metavar="FOLDER", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = args.dataset
-        if folder is None:
-            folder = Path(tmp) / "paper"
-            t = time.perf_counter()
-            write_capture(load_scenario("paper", 1), folder, seed=1)
-            print(f"rendered the paper capture (63 frames) in {time.perf_counter() - t:.1f} s")
-        ds = load_dataset(folder)
-        rows = []
-        for _ in range(args.repeat):
-            t0 = time.perf_counter()
-            detected = detect_dataset(ds)
-            t1 = time.perf_counter()
-            solve_joint_dataset(ds, detected)
-            t2 = time.perf_counter()
-            solve_paper_dataset(ds, detected)
-            t3 = time.perf_counter()
-            rows.append((t1 - t0, t2 - t1, t3 - t2))
-    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"{len(ds.manifest.frames)} frames, {len(detected.observations)} detected")
-    print(f"{'run':>4} {'detection s':>12} {'joint solve s':>14} {'paper method s':>15} {'detect+joint s':>15}")
-    for n, (d, j, p) in enumerate(rows, 1):
-        print(f"{n:>4} {d:12.2f} {j:14.2f} {p:15.2f} {d + j:15.2f}")
-    best = min(rows, key=lambda r: r[0] + r[1])
-    print(f"best: detection {best[0]:.2f} s + joint solve {best[1]:.2f} s = {best[0] + best[1]:.2f} s "
-          f"(targets: < 10 s, solve < 2 s); peak memory {peak_mib:.0f} MiB (target < 1024)")
+    if args.opencv_pipeline:
+        opencv_pipeline(args.opencv_pipeline)
+        return
+    folders = {name: station(name) for name in args.stations}
+    help_s = [run_process(mfns() + ["--help"])[0] for _ in range(args.repeat)]
+    print(f"mfns --help: median {statistics.median(help_s):.2f} s over {args.repeat} (target < 0.5 s)")
+    medians = {}
+    for name, folder in folders.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = []
+            for _ in range(args.repeat):      # interleaved, so load changes hit both alike
+                rows.append((run_process(mfns() + ["solve", str(folder), "--method", "joint", "--out", tmp]),
+                             run_process([sys.executable, __file__, "--opencv-pipeline", str(folder)])))
+        ours = statistics.median(r[0][0] for r in rows)
+        peer = statistics.median(r[1][0] for r in rows)
+        ours_mb = max(r[0][1] for r in rows)
+        peer_mb = max(r[1][1] for r in rows)
+        detect_s, start_s, joint_s, n_frames = in_process_breakdown(folder)
+        medians[name] = (ours, n_frames)
+        print(f"{name} ({n_frames} frames), whole process, median of {args.repeat}:")
+        print(f"  mfns solve --method joint  {ours:6.2f} s  peak {ours_mb:5.0f} MB   "
+              f"(runs: {', '.join(f'{r[0][0]:.2f}' for r in rows)})")
+        print(f"  OpenCV pipeline            {peer:6.2f} s  peak {peer_mb:5.0f} MB   "
+              f"(runs: {', '.join(f'{r[1][0]:.2f}' for r in rows)})")
+        print(f"  mfns / OpenCV: {ours / peer:.2f} (target <= 1)")
+        print(f"  in process: detection {detect_s:.2f} s, Zhang + start {start_s:.2f} s, "
+              f"joint solve {joint_s:.2f} s (target well under 1 s)")
+    if "paper" in medians and "paper-201" in medians:
+        (t63, n63), (t201, n201) = medians["paper"], medians["paper-201"]
+        print(f"{n201} vs {n63} frames: {t201 / t63:.2f}x the time for {n201 / n63:.2f}x the frames (target < 3x)")
 
 
 if __name__ == "__main__":

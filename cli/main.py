@@ -1,29 +1,96 @@
-"""The ``mfns`` command line: thin; each subcommand parses its arguments and calls one room."""
+"""The ``mfns`` command line: thin; each subcommand parses its arguments and calls one room.
+
+Start-up is kept short by importing a subcommand's module (and with it OpenCV, SciPy, FastAPI,
+pymodbus, ...) only when that subcommand runs: ``mfns --help`` lists the commands from the
+modules' source (their ``register`` functions and the commands' docstrings, read with ``ast``)
+without importing them.
+"""
 
 from __future__ import annotations
 
-import typer
+import ast
+import importlib
+import os
+from functools import lru_cache
+from pathlib import Path
 
-from cli import (analysis_commands, dataset_commands, intrinsics_commands, navigate_commands, run_commands,
-                 serve_commands, sim_commands, solve_commands)
+# The solver's dense matrices are a few hundred wide: OpenBLAS threads buy nothing there and, on
+# a machine whose cores are busy, spin: eigh of a 300 x 300 matrix measured 25-50 ms on one
+# thread and 180-900 ms on two at load 9. Set before NumPy loads; the user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-app = typer.Typer(no_args_is_help=True, add_completion=False,
-                  help="MFNS calibration station (CPC method, Sensors 2017, 17, 655).")
+import typer  # noqa: E402
+from typer.core import TyperCommand, TyperGroup  # noqa: E402
+
+COMMAND_MODULES = ("dataset_commands", "intrinsics_commands", "solve_commands", "run_commands",
+                   "analysis_commands", "navigate_commands", "sim_commands", "serve_commands")
+"""The modules of ``cli/`` whose ``register(app)`` adds subcommands, in the order of ``mfns --help``."""
+
+HELP = "MFNS calibration station (CPC method, Sensors 2017, 17, 655)."
+
+
+def _registered_in(source: str) -> list[tuple[str, str]]:
+    """(command name, function name) of every ``app.command("name")(function)`` in ``register``."""
+    tree = ast.parse(source)
+    out = []
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef) and node.name == "register":
+            for call in ast.walk(node):
+                if (isinstance(call, ast.Call) and isinstance(call.func, ast.Call)
+                        and isinstance(call.func.func, ast.Attribute) and call.func.func.attr == "command"
+                        and call.func.args and isinstance(call.func.args[0], ast.Constant)
+                        and call.args and isinstance(call.args[0], ast.Name)):
+                    out.append((call.func.args[0].value, call.args[0].id))
+    return out
+
+
+@lru_cache(maxsize=1)
+def declared_commands() -> dict[str, tuple[str, str | None]]:
+    """{command name: (module, the command function's docstring)}, read from source, nothing imported."""
+    here = Path(__file__).resolve().parent
+    commands: dict[str, tuple[str, str | None]] = {}
+    for module in COMMAND_MODULES:
+        source = (here / f"{module}.py").read_text(encoding="utf-8")
+        tree = ast.parse(source)
+        docs = {n.name: ast.get_docstring(n) for n in tree.body if isinstance(n, ast.FunctionDef)}
+        for name, function in _registered_in(source):
+            commands[name] = (module, docs.get(function))
+    return commands
+
+
+def load_command(name: str) -> typer.core.click.Command:
+    """The real command: its module imported and registered on a scratch app."""
+    module = importlib.import_module(f"cli.{declared_commands()[name][0]}")
+    scratch = typer.Typer(add_completion=False)
+    module.register(scratch)
+
+    @scratch.callback()
+    def _group() -> None:  # a group even for a module with one command
+        """scratch"""
+
+    return typer.main.get_group(scratch).commands[name]
+
+
+class LazyCommands(TyperGroup):
+    """A group that lists placeholders (name and help only) and loads a command when it is invoked."""
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().__init__(*args, **kwargs)
+        for name, (_, doc) in declared_commands().items():
+            self.commands[name] = TyperCommand(name=name, help=doc, callback=None)
+
+    def resolve_command(self, ctx, args):  # noqa: ANN001, ANN201
+        if args and args[0] in declared_commands():
+            return args[0], load_command(args[0]), args[1:]
+        return super().resolve_command(ctx, args)
+
+
+app = typer.Typer(cls=LazyCommands, no_args_is_help=True, add_completion=False, help=HELP)
 
 
 @app.callback()
 def _main() -> None:
     """MFNS calibration station (CPC method, Sensors 2017, 17, 655)."""
-
-
-dataset_commands.register(app)
-intrinsics_commands.register(app)
-solve_commands.register(app)
-run_commands.register(app)
-analysis_commands.register(app)
-navigate_commands.register(app)
-sim_commands.register(app)
-serve_commands.register(app)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,111 @@
+"""What keeps ``mfns`` fast, checked by structure, never by a clock (timings are in bench/solver_speed.py).
+
+- ``import cli.main`` and ``mfns --help`` load no heavy module: a subcommand's module, and with it
+  OpenCV, SciPy, NumPy, FastAPI, pymodbus or harvesters, is imported only when it runs;
+- the lazy listing is exactly what the modules register (names, order, help), and every command
+  still resolves and parses its own options;
+- parallel detection gives the serial result, bit for bit.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from cli.main import COMMAND_MODULES, app, declared_commands
+from solver.dataset import load_dataset
+from solver.detection import detect_many
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("cv2", "scipy", "numpy", "fastapi", "uvicorn", "pymodbus", "harvesters", "serial", "pydantic",
+         "solver", "drivers", "procedures", "service", "simulators")
+
+
+def _heavy_modules_after(code: str) -> list[str]:
+    """Top-level packages of HEAVY loaded by a fresh interpreter after running ``code``."""
+    probe = (f"import sys\n{code}\n"
+             f"print('MODULES=' + __import__('json').dumps(sorted({{m.split('.')[0] for m in sys.modules}})))")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    loaded = json.loads(out.rsplit("MODULES=", 1)[1])
+    return [m for m in HEAVY if m in loaded]
+
+
+def test_importing_the_cli_loads_no_heavy_module():
+    assert _heavy_modules_after("import cli.main") == []
+
+
+def test_help_loads_no_heavy_module_and_lists_every_command():
+    code = ("from cli.main import app\ntry:\n    app(['--help'], prog_name='mfns')\nexcept SystemExit as e:\n"
+            "    assert e.code == 0, e.code")
+    assert _heavy_modules_after(code) == []
+
+
+def test_a_subcommand_loads_what_it_needs_and_no_more():
+    """``mfns validate`` needs the dataset models, not OpenCV's detectors or the web service."""
+    code = ("from cli.main import app\ntry:\n    app(['validate', '--help'], prog_name='mfns')\n"
+            "except SystemExit as e:\n    assert e.code == 0, e.code")
+    loaded = _heavy_modules_after(code)
+    assert "pydantic" in loaded and "solver" in loaded
+    assert not {"fastapi", "uvicorn", "pymodbus", "harvesters", "simulators", "service"} & set(loaded)
+
+
+def _eager_app() -> typer.Typer:
+    """The app as it was before the lazy listing: every module imported and registered."""
+    eager = typer.Typer(no_args_is_help=True, add_completion=False,
+                        help="MFNS calibration station (CPC method, Sensors 2017, 17, 655).")
+
+    @eager.callback()
+    def _main() -> None:
+        """MFNS calibration station (CPC method, Sensors 2017, 17, 655)."""
+
+    for module in COMMAND_MODULES:
+        importlib.import_module(f"cli.{module}").register(eager)
+    return eager
+
+
+def test_the_lazy_listing_is_what_the_modules_register():
+    eager = typer.main.get_group(_eager_app())
+    assert list(declared_commands()) == list(eager.commands)
+    for name, command in eager.commands.items():
+        assert declared_commands()[name][1] == command.help, name
+    runner = CliRunner()
+    lazy_help = runner.invoke(app, ["--help"], prog_name="mfns")
+    eager_help = runner.invoke(_eager_app(), ["--help"], prog_name="mfns")
+    assert lazy_help.exit_code == 0 and lazy_help.output == eager_help.output
+
+
+@pytest.mark.parametrize("name", list(declared_commands()))
+def test_every_command_resolves_with_its_own_options(name):
+    runner = CliRunner()
+    lazy = runner.invoke(app, [name, "--help"], prog_name="mfns")
+    eager = runner.invoke(_eager_app(), [name, "--help"], prog_name="mfns")
+    assert lazy.exit_code == 0, lazy.output
+    assert lazy.output == eager.output
+
+
+def test_a_mistyped_command_is_refused_with_a_suggestion():
+    result = CliRunner().invoke(app, ["slove"], prog_name="mfns")
+    assert result.exit_code == 2 and "No such command" in result.output and "solve" in result.output
+
+
+def test_parallel_detection_equals_serial(rendered_capture):
+    """Threads (OpenCV releases the GIL in findChessboardCorners and cornerSubPix) change nothing:
+    the same corners to the last bit and the same verdicts, in the same order."""
+    ds = load_dataset(rendered_capture("paper", 1))
+    frames = ds.manifest.frames[::4]
+    sources = [(f.id, (lambda f=f: ds.load_image(f))) for f in frames]
+    serial = detect_many(sources, ds.manifest.board, workers=1)
+    parallel = detect_many(sources, ds.manifest.board, workers=4)
+    assert list(serial) == list(parallel) == [f.id for f in frames]
+    for fid, s in serial.items():
+        p = parallel[fid]
+        assert s.ok and p.ok and s.reason == p.reason and s.sharpness == p.sharpness
+        assert np.array_equal(s.image_points, p.image_points) and np.array_equal(s.ids, p.ids)
