@@ -155,7 +155,7 @@ def _summary(result, spec: CheckerboardSpec, method: str, n_images: int, rejecte
     s = result.sigma or {}
 
     def pm(key: str, digits: int = 3) -> str:
-        return f" ± {s[key]:.{digits}f}" if key in s and s[key] > 0 else ""
+        return f" ± {s[key]:.{digits}f}" if s.get(key) is not None else ""  # None: not estimated
 
     w, h = result.image_size
     lines = [

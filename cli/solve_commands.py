@@ -28,17 +28,16 @@ def summary_table(result: ResultDocument) -> str:
     """Euler angles (deg) and positions (mm) with 1σ per camera, and the turntable, as text."""
 
     def fmt(values, sigmas) -> str:  # noqa: ANN001
-        if sigmas is None:
+        if sigmas is None:  # not estimated (null in result.json)
             return "  ".join(f"{v:10.4f}" for v in values)
-        return "  ".join(f"{v:10.4f} ±{s:7.4f}" for v, s in zip(values, sigmas))
+        return "  ".join(f"{v:10.4f}" + ("" if s is None else f" ±{s:7.4f}") for v, s in zip(values, sigmas))
 
     lines = [f"method={result.method}   corner RMS {result.residuals.rms_px:.4f} px per coordinate"]
     lines.append(f"{'':10}{'Euler 2-1-3 phi, theta, psi (deg)':^62}   {'position in body (mm)':^62}")
     for cid, cam in result.cameras.items():
         s = cam.sigma
-        has_extrinsic_sigma = s is not None and any(s.position_in_body_mm)
-        lines.append(f"camera {cid:3} {fmt(cam.euler_213_deg, s.euler_213_deg if has_extrinsic_sigma else None)}   "
-                     f"{fmt(cam.position_in_body_mm, s.position_in_body_mm if has_extrinsic_sigma else None)}")
+        lines.append(f"camera {cid:3} {fmt(cam.euler_213_deg, s.euler_213_deg if s else None)}   "
+                     f"{fmt(cam.position_in_body_mm, s.position_in_body_mm if s else None)}")
     tt = result.turntable
     ts = tt.sigma
     lines.append(f"C_t^w      {fmt(tt.euler_213_deg, ts.euler_213_deg if ts else None)}   "

@@ -236,15 +236,35 @@ class Intrinsics(_Model):
         return np.asarray(self.dist, dtype=float)
 
 
+OptionalVector3 = tuple[float | None, float | None, float | None] | None
+
+
 class CameraSigma(_Model):
-    fx: float = 0.0
-    fy: float = 0.0
-    cx: float = 0.0
-    cy: float = 0.0
-    dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    euler_213_deg: Vector3 = (0.0, 0.0, 0.0)
-    rotation_body_deg: Vector3 = (0.0, 0.0, 0.0)
-    position_in_body_mm: Vector3 = (0.0, 0.0, 0.0)
+    """1σ of a camera's parameters, in their units (px, unitless, deg, mm).
+
+    A σ that was not estimated (a fixed term, or a method that gives none, as method=paper for
+    the extrinsics) is null, never 0: 0 would claim perfect knowledge. Result files written before
+    this rule may hold 0 for such terms; readers take 0 and null alike as "unknown".
+    """
+
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    dist: tuple[float | None, float | None, float | None, float | None, float | None] | None = None
+    euler_213_deg: OptionalVector3 = None
+    rotation_body_deg: OptionalVector3 = None
+    position_in_body_mm: OptionalVector3 = None
+
+    def vector(self) -> np.ndarray:
+        """(15,) fx, fy, cx, cy, k1, k2, p1, p2, k3 (px, unitless), rotation about body X, Y, Z (rad),
+        position (mm): navigation's CALIBRATION_BLOCK order; NaN where not estimated."""
+        def part(values: Any, n: int, scale: float = 1.0) -> list[float]:
+            if values is None:
+                return [np.nan] * n
+            return [np.nan if v is None else float(v) * scale for v in values]
+        return np.array(part([self.fx, self.fy, self.cx, self.cy], 4) + part(self.dist, 5)
+                        + part(self.rotation_body_deg, 3, np.pi / 180.0) + part(self.position_in_body_mm, 3))
 
 
 class CameraResult(_Model):
@@ -256,8 +276,10 @@ class CameraResult(_Model):
 
 
 class TurntableSigma(_Model):
-    euler_213_deg: Vector3 = (0.0, 0.0, 0.0)
-    origin_in_world_mm: Vector3 = (0.0, 0.0, 0.0)
+    """1σ of C_t^w (deg) and r_wt^w (mm); null where not estimated."""
+
+    euler_213_deg: OptionalVector3 = None
+    origin_in_world_mm: OptionalVector3 = None
 
 
 class TurntableResult(_Model):
@@ -446,7 +468,16 @@ def decode_png(data: bytes) -> np.ndarray:
 
 
 def to_json(model: BaseModel) -> bytes:
-    return (model.model_dump_json(indent=2, exclude_none=True) + "\n").encode()
+    """JSON of a manifest or result, keys without a value left out; but a result's σ blocks keep
+    their nulls, so a σ not estimated reads as null (DATASET.md), not as a missing key."""
+    data = model.model_dump(mode="json", exclude_none=True)
+    if isinstance(model, ResultDocument):
+        for cid, cam in model.cameras.items():
+            if cam.sigma is not None:
+                data["cameras"][cid]["sigma"] = cam.sigma.model_dump(mode="json")
+        if model.turntable.sigma is not None:
+            data["turntable"]["sigma"] = model.turntable.sigma.model_dump(mode="json")
+    return (json.dumps(data, indent=2, ensure_ascii=False, allow_nan=False) + "\n").encode()
 
 
 class DatasetWriter:

@@ -42,7 +42,7 @@ class IntrinsicsResult:
     rvecs: dict[str, np.ndarray]         # per view: OpenCV world(board)-to-camera rotation vector, rad
     tvecs: dict[str, np.ndarray]         # per view: translation, mm
     image_size: tuple[int, int]          # (width, height)
-    sigma: dict[str, float] | None       # 1σ of fx, fy, cx, cy, k1, k2, p1, p2, k3 (0 for a fixed term)
+    sigma: dict[str, float | None] | None  # 1σ of fx, fy, cx, cy, k1, k2, p1, p2, k3 (None for a fixed term)
     flags: int = 0                       # the OpenCV flags used
 
     @property
@@ -95,7 +95,7 @@ def _check_view(name: str, obj: np.ndarray, img: np.ndarray) -> tuple[np.ndarray
     return obj, img
 
 
-def _check_constrained(sigma: dict[str, float], K: np.ndarray, width: int, height: int) -> None:
+def _check_constrained(sigma: dict[str, float | None], K: np.ndarray, width: int, height: int) -> None:
     """Refuse a solution the views do not pin down (e.g. all views alike): its σ says so."""
     for key, value in (("fx", K[0, 0]), ("fy", K[1, 1])):
         if sigma[key] > MAX_REL_SIGMA_FOCAL * value:
@@ -163,6 +163,10 @@ def calibrate_intrinsics(views: Mapping[str, tuple[np.ndarray, np.ndarray]], ima
         if fix_aspect_ratio:            # fx = aspect·fy: OpenCV reports fy's σ only (fx's slot is 0)
             s_fy = max(sigma["fx"] * K[1, 1] / K[0, 0], sigma["fy"])
             sigma["fy"], sigma["fx"] = s_fy, s_fy * K[0, 0] / K[1, 1]
+        if fix_k3:
+            sigma["k3"] = None          # fixed, not estimated: no σ (0 would claim perfect knowledge)
+        if zero_tangent:
+            sigma["p1"] = sigma["p2"] = None
         _check_constrained(sigma, K, width, height)
     per_view = np.asarray(per_view, dtype=np.float64).ravel()
     return IntrinsicsResult(

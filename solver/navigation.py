@@ -127,10 +127,7 @@ class Rig:
         for cid, c in result.cameras.items():
             w, h = (sizes or {}).get(cid, default_size)
             s = c.sigma
-            sig = np.zeros(15)
-            if s is not None:
-                sig = np.r_[s.fx, s.fy, s.cx, s.cy, np.asarray(s.dist, float), np.radians(s.rotation_body_deg),
-                            np.asarray(s.position_in_body_mm, float)]
+            sig = np.zeros(15) if s is None else np.nan_to_num(s.vector(), nan=0.0)  # null σ: unknown, as 0 here
             cams[cid] = RigCamera(cid, PinholeCamera.from_intrinsics(c.intrinsics, w, h),
                                   np.asarray(c.rotation_cam_to_body, float), np.asarray(c.position_in_body_mm, float),
                                   sig)

@@ -136,13 +136,14 @@ def solve_paper_dataset(dataset: Dataset, detected: Detected, progress: Progress
             rotation_cam_to_body=tuple(map(tuple, sol.C_k_b[c].tolist())),
             euler_213_deg=tuple(matrix_to_euler213(sol.C_k_b[c], nominal[c]).tolist()),
             position_in_body_mm=tuple(sol.r_bk_b[c].tolist()),
-            sigma=CameraSigma(fx=s.get("fx", 0.0), fy=s.get("fy", 0.0), cx=s.get("cx", 0.0), cy=s.get("cy", 0.0),
-                              dist=tuple(s.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3"))),
+            # Zhang's σ for the intrinsics; the chain gives none for the extrinsics: null, never 0.
+            sigma=CameraSigma(fx=s.get("fx"), fy=s.get("fy"), cx=s.get("cx"), cy=s.get("cy"),
+                              dist=tuple(s.get(k) for k in ("k1", "k2", "p1", "p2", "k3"))),
         )
     # Residuals per coordinate, as method=joint reports them (OpenCV's are per point).
     per_frame = {name: err / np.sqrt(2.0) for z in zhang.values() for name, err in z.per_view_rms_px.items()}
     rms = float(np.sqrt(np.mean([z.rms_px**2 for z in zhang.values()]) / 2.0))
-    warnings = list(sol.warnings) + ["method=paper gives no σ for the extrinsics; their sigma blocks hold only Zhang's intrinsic σ"]
+    warnings = list(sol.warnings) + ["method=paper gives no σ for the extrinsics: their σ are null; the sigma blocks hold only Zhang's intrinsic σ"]
     return ResultDocument(
         method="paper",
         cameras=cameras,

@@ -100,7 +100,7 @@ def test_reproduces_zhang_1998():
     assert r.dist[0] == pytest.approx(-0.228601, abs=2e-3) and r.dist[1] == pytest.approx(0.190353, abs=5e-3)
     assert r.dist[2] == r.dist[3] == r.dist[4] == 0.0
     assert r.rms_px == pytest.approx(0.3369, abs=1e-3)                 # computed_results_opencv.txt
-    assert r.sigma["p1"] == r.sigma["k3"] == 0.0 and 0 < r.sigma["fx"] < 3
+    assert r.sigma["p1"] is r.sigma["k3"] is None and 0 < r.sigma["fx"] < 3     # fixed: no σ, never 0
     np.testing.assert_allclose(r.tvecs["data1"], [-3.84019, 3.65164, 12.791], atol=0.05)   # inches, as given
     full = calibrate_intrinsics(_zhang_views(), (640, 480))
     assert full.fx == pytest.approx(832.5, rel=1e-3) and full.fy == pytest.approx(832.53, rel=1e-3)

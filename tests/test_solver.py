@@ -120,6 +120,32 @@ def test_paper_method_is_close_but_less_accurate(paper_dataset, detected, joint)
     assert max(joint_err) < max(paper_err)
 
 
+def test_paper_method_claims_no_extrinsic_sigma_it_did_not_estimate(paper_dataset, detected, tmp_path):
+    """method=paper estimates no σ for the extrinsics: they are null in result.json, never 0, and
+    every reader (the result model, navigation's rig, the CLI summary) takes null as unknown."""
+    from cli.solve_commands import summary_table
+    from solver.dataset import to_json
+    from solver.navigation import Rig
+
+    paper = solve_paper_dataset(paper_dataset, detected)
+    path = tmp_path / "result-paper.json"
+    path.write_bytes(to_json(paper))
+    raw = json.loads(path.read_text())
+    for cid, cam in raw["cameras"].items():
+        sig = cam["sigma"]
+        assert sig["euler_213_deg"] is None and sig["rotation_body_deg"] is None and sig["position_in_body_mm"] is None
+        assert all(sig[k] > 0 for k in ("fx", "fy", "cx", "cy")) and all(v > 0 for v in sig["dist"])
+    back = load_result(path)
+    assert back.cameras["x"].sigma.position_in_body_mm is None
+    rig = Rig.from_result(back)
+    assert np.all(rig.cameras["x"].sigma[9:] == 0) and np.all(rig.cameras["x"].sigma[:4] > 0)
+    vec = back.cameras["x"].sigma.vector()
+    assert np.isnan(vec[9:]).all() and np.isfinite(vec[:9]).all()
+    table = summary_table(back)
+    line = next(ln for ln in table.splitlines() if ln.startswith("camera x "))
+    assert "±" not in line and "nan" not in table.lower()
+
+
 def test_gauge_by_caliper_gives_the_same_rig(paper_dataset, detected, joint):
     result, _ = joint
     b_z = result.body_origin_in_world_mm[2]
