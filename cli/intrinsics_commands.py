@@ -18,7 +18,8 @@ import typer
 
 from solver.dataset import CheckerboardSpec
 from solver.detection import DEFAULT_MIN_SHARPNESS, detect_many, require_orientable
-from solver.intrinsics import CalibrationError, calibrate_intrinsics
+from solver.intrinsics import SIGMA_NAMES, CalibrationError, calibrate_intrinsics, intrinsics_covariance
+from solver.uncertainty import DEFAULT_THRESHOLD_PX, ProjectionUncertainty, mean_frames_projection_uncertainty
 
 
 class Method(str, Enum):
@@ -83,6 +84,10 @@ def intrinsics(
     min_sharpness: float = typer.Option(DEFAULT_MIN_SHARPNESS, "--min-sharpness",
                                         help="reject images whose sharpness (1 / edge width, 1/px) is lower"),
     workers: int = typer.Option(0, "--workers", help="detection threads (0: one per core)"),
+    distance: float = typer.Option(0.0, "--distance", help="depth (mm) of the projection uncertainty; "
+                                                           "0: the boards' median depth"),
+    valid_threshold: float = typer.Option(DEFAULT_THRESHOLD_PX, "--valid-threshold",
+                                          help="valid-intrinsics region: projection 1σ at most this, px"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
 ) -> None:
     """Calibrate a plain camera's intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3) from board images."""
@@ -140,15 +145,37 @@ def intrinsics(
             typer.echo(f"  rejected {n}: {why}", err=True)
         raise typer.Exit(1) from None
 
+    covariance, projection = projection_uncertainty(result, views, distance, valid_threshold)
     if as_json:
         typer.echo(json.dumps({
             "fx": result.fx, "fy": result.fy, "cx": result.cx, "cy": result.cy,
             "dist": [float(v) for v in result.dist], "rms_px": result.rms_px,
             "per_view_rms_px": result.per_view_rms_px, "rejected": rejected,
             "image_size": [width, height], "sigma": result.sigma,
-        }))
+            "covariance": covariance, "projection_uncertainty": projection.to_json(),
+        }, allow_nan=False))
         return
     typer.echo(_summary(result, spec, method.value, len(images), rejected))
+    p = projection.summary()
+    typer.echo(f"projection 1σ at {p['distance_mm']:.0f} mm depth: median {p['median_observed_px']:.3f} px, "
+               f"max {p['max_observed_px']:.3f} px where the boards were; valid-intrinsics region "
+               f"(1σ <= {p['threshold_px']:g} px): {100 * p['valid_fraction']:.0f} % of the image")
+
+
+def projection_uncertainty(result, views, distance_mm: float, threshold_px: float  # noqa: ANN001
+                           ) -> tuple[dict, ProjectionUncertainty]:
+    """The estimated intrinsics' covariance (fixed terms left out) and the projection uncertainty
+    over the image, mrcal's mean-frames reference (solver/uncertainty.py)."""
+    cov, names = intrinsics_covariance(result, views)
+    w, h = result.image_size
+    depth = distance_mm if distance_mm > 0 else float(np.median([result.tvecs[n][2] for n in names]))
+    intr = np.r_[result.fx, result.fy, result.cx, result.cy, result.dist]
+    projection = mean_frames_projection_uncertainty(
+        intr, [result.rvecs[n] for n in names], [result.tvecs[n] for n in names], cov, w, h, depth,
+        [views[n][1] for n in names], threshold_px)
+    free = [i for i in range(9) if cov[i, i] > 0]
+    return {"parameters": [SIGMA_NAMES[i] for i in free], "units": ["px" if i < 4 else "1" for i in free],
+            "matrix": cov[np.ix_(free, free)].tolist()}, projection
 
 
 def _summary(result, spec: CheckerboardSpec, method: str, n_images: int, rejected: dict[str, str]) -> str:

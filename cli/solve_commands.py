@@ -15,6 +15,7 @@ from solver.initial import ObservabilityError
 from solver.intrinsics import CalibrationError
 from solver.paper_method import PaperMethodError
 from solver.pipeline import solve_dataset
+from solver.uncertainty import write_covariance_beside
 
 
 def _detection_progress(done: int, total: int) -> None:
@@ -74,8 +75,9 @@ def solve(
     for cid, (w, h) in sizes.items():
         write_atomic(out / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
     write_atomic(out / "camchain.yaml", kalibr_camchain(result, sizes).encode())
+    sidecar = write_covariance_beside(out, result, sizes)
     typer.echo(summary_table(result))
-    typer.echo(f"wrote {out / 'result.json'}, camera-*.yml, camchain.yaml")
+    typer.echo(f"wrote {out / 'result.json'}, camera-*.yml, camchain.yaml" + (", covariance.json" if sidecar else ""))
 
 
 def crlb(

@@ -43,6 +43,7 @@ from solver.paper_method import PaperMethodError
 from solver.exports import kalibr_camchain, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
+from solver.uncertainty import write_covariance_beside
 from solver.planning import order_for_travel, plan_camera
 
 MAX_ADJUSTMENTS = 12
@@ -474,6 +475,7 @@ class Solve(Step):
             for cid, (w, h) in sizes.items():
                 write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
             write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
+            write_covariance_beside(ctx.folder, result, sizes)  # covariance.json (docs/FORMATS.md)
         paper_note = None
         try:  # the baseline is for the record: whatever it does, it cannot fail the run
             paper = await asyncio.to_thread(solve_dataset, dataset, "paper")

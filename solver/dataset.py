@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from solver.frames import Kinematics
 
@@ -305,6 +305,9 @@ class ResultDocument(_Model):
     residuals: Residuals = Field(default_factory=Residuals)
     rejected_frames: dict[str, str] = Field(default_factory=dict)
     warnings: list[str] = Field(default_factory=list)
+    # The estimator's solution behind a freshly solved document (never serialised): what the
+    # covariance sidecar (solver/uncertainty.py) is computed from. None for a document read from disk.
+    _solution: Any = PrivateAttr(default=None)
 
 
 class TruthFrame(_Model):

@@ -185,3 +185,48 @@ def reprojection_errors(result: IntrinsicsResult, views: Mapping[str, tuple[np.n
                                     result.tvecs[name], result.K, result.dist)
         out[name] = np.asarray(img, np.float64).reshape(-1, 2) - proj.reshape(-1, 2)
     return out
+
+
+def intrinsics_covariance(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                          sigma_px: float | None = None) -> tuple[np.ndarray, list[str]]:
+    """Full covariance of (fx, fy, cx, cy, k1, k2, p1, p2, k3, then per view in ``result``'s order
+    rvec (rad) and tvec (mm)), σ_corner² (JᵀJ)⁻¹ from the reprojection Jacobian at the solution.
+
+    ``sigma_px``: the corner 1σ per coordinate; by default the residuals' (Σr² / (2N - P), as
+    OpenCV's own σ). Terms the flags fixed have zero rows and columns (not estimated); with a fixed
+    aspect ratio fx and fy move together. Returns the matrix and the view names in order.
+    """
+    names = [n for n in result.rvecs if n in views]
+    V = len(names)
+    blocks, residuals = [], []
+    for v, name in enumerate(names):
+        obj = np.asarray(views[name][0], np.float64).reshape(-1, 3)
+        img = np.asarray(views[name][1], np.float64).reshape(-1, 2)
+        proj, jac = cv2.projectPoints(obj, result.rvecs[name], result.tvecs[name], result.K, result.dist)
+        residuals.append((img - proj.reshape(-1, 2)).ravel())
+        J = np.zeros((2 * len(obj), 9 + 6 * V))
+        J[:, 0:4] = jac[:, 6:10]                  # fx, fy, cx, cy
+        J[:, 4:9] = jac[:, 10:15]                 # k1, k2, p1, p2, k3
+        J[:, 9 + 6 * v:15 + 6 * v] = jac[:, 0:6]  # rvec, tvec
+        blocks.append(J)
+    J = np.vstack(blocks)
+    r = np.concatenate(residuals)
+    free = np.ones(9 + 6 * V, dtype=bool)
+    T = np.eye(9 + 6 * V)                          # full parameters = T @ free parameters
+    flags = result.flags
+    if flags & cv2.CALIB_FIX_K3:
+        free[8] = False
+    if flags & cv2.CALIB_ZERO_TANGENT_DIST:
+        free[6:8] = False
+    if flags & cv2.CALIB_FIX_ASPECT_RATIO:        # fx = a·fy: fy is the parameter
+        T[0, 1], T[0, 0] = result.fx / result.fy, 0.0
+        free[0] = False
+    Tf = T[:, free]
+    Jf = J @ Tf
+    if sigma_px is None:
+        sigma_px = float(np.sqrt(r @ r / max(len(r) - Jf.shape[1], 1)))
+    norms = np.linalg.norm(Jf, axis=0)
+    norms[norms == 0] = 1.0
+    A = (Jf / norms).T @ (Jf / norms)
+    cov_free = np.linalg.inv(A) / np.outer(norms, norms) * sigma_px ** 2
+    return Tf @ cov_free @ Tf.T, names

@@ -166,8 +166,9 @@ def solve_dataset(dataset: Dataset, method: str = "joint", *, detector: str | No
         raise ValueError(f"unknown method {method!r}; use joint or paper")
     detected = detect_dataset(dataset, method=detector, workers=workers, progress=detection_progress)
     if method == "joint":
-        result, _ = solve_joint_dataset(dataset, detected, estimate_nonorthogonality=estimate_nonorthogonality,
-                                        progress=progress)
+        result, solution = solve_joint_dataset(dataset, detected, estimate_nonorthogonality=estimate_nonorthogonality,
+                                               progress=progress)
+        result._solution = solution  # for the covariance sidecar (solver/uncertainty.py)
     else:
         result = solve_paper_dataset(dataset, detected, progress=progress)
     manifest_sha = hashlib.sha256((dataset.root / "manifest.json").read_bytes()).hexdigest()
