@@ -51,6 +51,9 @@ def sim(
     modbus_port: int = typer.Option(5020, help="Modbus TCP port on 127.0.0.1 (0: any free port)"),
     control_port: int = typer.Option(8765, help="the simulator's HTTP port on 127.0.0.1 (0: any free port)"),
     rtu: bool = typer.Option(False, help="also serve the turntable as Modbus RTU on a pseudo-terminal"),
+    turntable_profile: str = typer.Option("mfns", "--turntable-profile",
+                                          help="the turntable's register map: a profile in drivers/profiles/ "
+                                               "(mfns, float-coils, counts-per-axis, target-write) or a path"),
 ) -> None:
     """Run the simulated station (turntable, accelerometer, cameras) on 127.0.0.1 until interrupted."""
     import asyncio
@@ -59,15 +62,23 @@ def sim(
     from drivers.station_file import dump_station
     from simulators.station import SimulatedStation
 
+    from drivers.turntable_profile import ProfileError, load_profile
+
     station_truth = scenario_or_exit(scenario, seed)
+    try:
+        load_profile(turntable_profile)
+    except ProfileError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
 
     async def serve() -> None:
         async with SimulatedStation(station_truth, seed, modbus_port=modbus_port, control_port=control_port,
-                                    rtu=rtu) as station:
+                                    rtu=rtu, turntable_profile=turntable_profile) as station:
             station_file.parent.mkdir(parents=True, exist_ok=True)
             station_file.write_text(dump_station(station.station_file()), encoding="utf-8")
             typer.echo(f"simulated station {station_truth.name!r} running")
             typer.echo(f"turntable (Modbus TCP): {station.modbus_tcp_url}")
+            typer.echo(f"turntable profile: {turntable_profile}")
             if station.modbus_rtu_url:
                 typer.echo(f"turntable (Modbus RTU): {station.modbus_rtu_url}")
             typer.echo(f"accelerometer (serial): {station.accelerometer.url}")

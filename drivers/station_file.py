@@ -15,6 +15,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from drivers.turntable_profile import DEFAULT_PROFILE, ProfileError, load_profile
 from drivers.urls import parse_device_url
 from solver.camera import PinholeCamera
 from solver.dataset import BoardSpec, Intrinsics
@@ -41,12 +42,27 @@ DeviceUrlText = Annotated[str, AfterValidator(_url)]
 """A device URL, checked by drivers.urls.parse_device_url."""
 
 
+def _profile(value: str) -> str:
+    try:
+        load_profile(value)
+    except ProfileError as exc:
+        raise ValueError(str(exc)) from None
+    return value
+
+
+ProfileText = Annotated[str, AfterValidator(_profile)]
+"""A turntable profile: a shipped profile's name (drivers/profiles/NAME.toml) or a path to a .toml file."""
+
+
 MAIN_LIMIT_DEG = 3600.0
 """The main axis's limits may span ten turns at most (DATASET.md's readings stop there)."""
 
 
 class TurntableConfig(_Strict):
     url: DeviceUrlText
+    profile: ProfileText = DEFAULT_PROFILE
+    """The controller's register map (drivers/turntable_profile.py): ``mfns`` (HARDWARE.md), another
+    shipped profile's name, or a path to a profile file (relative to the station file)."""
     kinematics: Kinematics = Kinematics.OUTER_AUX_X
     mount_height_mm: Annotated[float, Field(gt=0, lt=1000)]
     accuracy_arcsec: Annotated[float, Field(gt=0, le=3600)] = 8.0
@@ -68,6 +84,15 @@ class TurntableConfig(_Strict):
         if not (-MAIN_LIMIT_DEG <= self.main_limits_deg[0] and self.main_limits_deg[1] <= MAIN_LIMIT_DEG):
             raise ValueError(f"main_limits_deg must lie within -{MAIN_LIMIT_DEG:g}..{MAIN_LIMIT_DEG:g} "
                              "(ten turns; a reading beyond is no dataset's)")
+        own = load_profile(self.profile).limits
+        for name, (lo, hi) in (("main_limits_deg", own.main_deg), ("aux_limits_deg", own.aux_deg)):
+            mine = getattr(self, name)
+            if not (lo <= mine[0] and mine[1] <= hi):
+                raise ValueError(f"{name}: {list(mine)} exceeds the controller's limits [{lo:g}, {hi:g}] "
+                                 f"(profile {self.profile})")
+        if self.max_speed_deg_s > own.max_speed_deg_s:
+            raise ValueError(f"max_speed_deg_s: {self.max_speed_deg_s:g} exceeds the controller's "
+                             f"{own.max_speed_deg_s:g} deg/s (profile {self.profile})")
         return self
 
 
@@ -150,6 +175,10 @@ def load_station(path: str | Path) -> StationFile:
         raise StationFileError(f"{p}: no such station file") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise StationFileError(f"{p}: not a readable TOML file: {exc}") from None
+    turntable = data.get("turntable")
+    profile = turntable.get("profile") if isinstance(turntable, dict) else None
+    if isinstance(profile, str) and (profile.endswith(".toml") or "/" in profile) and not Path(profile).is_absolute():
+        turntable["profile"] = str((p.parent / profile).resolve())  # a profile path is relative to the station file
     return parse_station(data, str(p))
 
 

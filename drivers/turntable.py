@@ -39,22 +39,13 @@ from drivers.errors import (
     LimitError,
     ProtocolError,
 )
+from drivers.turntable_profile import TurntableProfile, load_profile, read_plan, write_plan
 from drivers.turntable_protocol import (
     DEFAULT_BAUD,
     DEFAULT_UNIT,
-    MODEL_902E,
-    MODEL_SIMULATOR,
-    MOTION_INPUT_COUNT,
-    Coil,
-    Command,
     FaultCode,
-    Holding,
-    Input,
     InputImage,
     StatusBit,
-    decode_angle,
-    decode_inputs,
-    encode_motion_setpoint,
     fault_text,
     firmware_text,
     model_name,
@@ -128,6 +119,8 @@ def profile_time(distance_deg: float, speed_deg_s: float, accel_deg_s2: float) -
 class TurntableIdentity:
     model_id: int
     firmware: int
+    profile: str = "mfns"
+    firmware_format: str = "major_minor_bytes"
 
     @property
     def model_name(self) -> str:
@@ -135,17 +128,21 @@ class TurntableIdentity:
 
     @property
     def firmware_version(self) -> str:
+        if self.firmware_format == "major_minor_hundreds":
+            return f"{self.firmware // 100}.{self.firmware % 100}"
         return firmware_text(self.firmware)
 
 
 @dataclass(frozen=True)
 class TurntableStatus:
-    """One read of input registers 0-5: flags, fault and encoder readings (degrees)."""
+    """One read of positions, status and fault code: the project's flags (StatusBit) and fault codes
+    (FaultCode) whatever the controller's profile; ``raw_fault_code`` is the controller's own number."""
 
     main_deg: float
     aux_deg: float
     bits: StatusBit
     fault_code: int
+    raw_fault_code: int | None = None
 
     @classmethod
     def from_image(cls, image: InputImage) -> TurntableStatus:
@@ -322,16 +319,19 @@ class Turntable:
     """The two-axis turntable controller. Construct with ``from_url``; ``await connect()`` first."""
 
     def __init__(self, link: ModbusLink, limits: TurntableLimits, *, unit: int = DEFAULT_UNIT,
-                 expected_models: Iterable[int] = (MODEL_902E, MODEL_SIMULATOR),
+                 profile: TurntableProfile | str | None = None,
+                 expected_models: Iterable[int] | None = None,
                  min_firmware: int | tuple[int, int] | None = None,
                  request_timeout_s: float = 0.5, connect_timeout_s: float = 2.0,
                  retries: int = 3, retry_budget_s: float = 5.0, backoff_s: float = 0.05, backoff_max_s: float = 1.0,
                  poll_interval_s: float = 0.02, timeout_factor: float = 1.5, timeout_margin_s: float = 2.0,
-                 name: str = "turntable") -> None:
+                 position_tolerance_deg: float = 0.05, name: str = "turntable") -> None:
         self.link, self.limits, self.unit, self.name = link, limits, unit, name
-        self.expected_models = tuple(expected_models)
+        self.profile = load_profile(profile)
+        self.expected_models = tuple(self.profile.identity.model_ids if expected_models is None else expected_models)
+        self.position_tolerance_deg = position_tolerance_deg
         if isinstance(min_firmware, tuple):
-            min_firmware = min_firmware[0] * 256 + min_firmware[1]
+            min_firmware = self.profile.firmware_number(*min_firmware)
         self.min_firmware = min_firmware
         self.request_timeout_s, self.connect_timeout_s = request_timeout_s, connect_timeout_s
         self.retries, self.retry_budget_s = retries, retry_budget_s
@@ -346,16 +346,19 @@ class Turntable:
         self._in_flight: asyncio.Task | None = None  # the request on the wire, failed at once if the link drops
 
     @classmethod
-    def from_url(cls, url: str, limits: TurntableLimits, *,
-                 expected_models: Iterable[int] = (MODEL_902E, MODEL_SIMULATOR),
+    def from_url(cls, url: str, limits: TurntableLimits, *, profile: TurntableProfile | str | None = None,
+                 expected_models: Iterable[int] | None = None,
                  min_firmware: int | tuple[int, int] | None = None, **options: Any) -> Turntable:
         """``modbus-tcp://HOST:PORT?unit=1`` or ``modbus-rtu:///dev/ttyUSB0?baud=115200&unit=1`` (8N1 unless
-        ``parity``/``stopbits``/``bytesize`` say otherwise). ``options`` are the constructor's."""
+        ``parity``/``stopbits``/``bytesize`` say otherwise). ``profile``: a TurntableProfile, a shipped
+        profile's name or a path (default ``mfns``); ``expected_models`` defaults to the profile's model ids.
+        ``options`` are the constructor's."""
         link, unit = link_from_url(url)
-        return cls(link, limits, unit=unit, expected_models=expected_models, min_firmware=min_firmware, **options)
+        return cls(link, limits, unit=unit, profile=profile, expected_models=expected_models,
+                   min_firmware=min_firmware, **options)
 
     def __repr__(self) -> str:
-        return f"Turntable({self.link}, unit={self.unit})"
+        return f"Turntable({self.link}, unit={self.unit}, profile={self.profile.name})"
 
     async def __aenter__(self) -> Turntable:
         await self.connect()
@@ -370,18 +373,22 @@ class Turntable:
         """Open the transport and check the model id (and firmware): IdentityError if not expected."""
         self._open = True
         try:
-            model_id, firmware = await self._read_input("read identity", Input.MODEL_ID, 2)
+            values = await self._read_fields("read identity", ("model_id", "firmware"))
+            model_id, firmware = int(values["model_id"]), int(values["firmware"])
+            identity = TurntableIdentity(model_id, firmware, self.profile.name, self.profile.identity.firmware_format)
             if model_id not in self.expected_models:
                 expected = ", ".join(f"0x{m:04X}" for m in self.expected_models)
                 raise IdentityError(self.name, f"{self.link} answers model 0x{model_id:04X} ({model_name(model_id)}), "
-                                               f"expected one of {expected}", code=model_id)
+                                               f"expected one of {expected} (profile {self.profile.name})",
+                                    code=model_id)
             if self.min_firmware is not None and firmware < self.min_firmware:
-                raise IdentityError(self.name, f"firmware {firmware_text(firmware)} is older than the required "
-                                               f"{firmware_text(self.min_firmware)}", code=firmware)
+                minimum = TurntableIdentity(0, self.min_firmware, firmware_format=identity.firmware_format)
+                raise IdentityError(self.name, f"firmware {identity.firmware_version} is older than the required "
+                                               f"{minimum.firmware_version}", code=firmware)
         except BaseException:
             await self.close()
             raise
-        self.identity = TurntableIdentity(model_id, firmware)
+        self.identity = identity
         logger.info("%s: %s, firmware %s, on %s unit %d", self.name, self.identity.model_name,
                     self.identity.firmware_version, self.link, self.unit)
         return self.identity
@@ -536,59 +543,151 @@ class Turntable:
                                  function_code=1, count=count)
         return list(reply.bits[:count])
 
+    async def _read_discrete(self, what: str, address: int, count: int) -> list[bool]:
+        reply = await self._call(what, lambda c: c.read_discrete_inputs(address, count=count, device_id=self.unit),
+                                 function_code=2, count=count)
+        return list(reply.bits[:count])
+
+    async def _read_table(self, what: str, table: str, address: int, count: int) -> list[int]:
+        """One read of ``count`` registers (or bits, as 0/1) of a Modbus table."""
+        if table == "input":
+            return await self._read_input(what, address, count)
+        if table == "holding":
+            return await self._read_holding(what, address, count)
+        if table == "coil":
+            return [int(b) for b in await self._read_coils(what, address, count)]
+        return [int(b) for b in await self._read_discrete(what, address, count)]
+
+    async def _read_fields(self, what: str, names: Iterable[str]) -> dict[str, Any]:
+        """Read the named fields of the profile in as few requests as the map allows.
+
+        Numbers come back decoded (degrees, degree/s, or the raw integer of a code); ``status`` as the
+        controller's status word (bits of a coil/discrete status packed as bit n = address + n)."""
+        names = tuple(names)
+        got: dict[tuple[str, int], int] = {}
+        for table, address, count in read_plan(self.profile, names):
+            values = await self._read_table(what, table, address, count)
+            got.update({(table, address + i): v for i, v in enumerate(values)})
+        out: dict[str, Any] = {}
+        for name in names:
+            spec = self.profile.field(name)
+            if name == "status" and spec.bit:
+                out[name] = sum(got[(spec.table, spec.address + i)] << i for i in range(self.profile.status_bit_count))
+                continue
+            regs = [got[(spec.table, a)] for a in spec.span]
+            if spec.bit:
+                out[name] = regs[0]
+            elif spec.unit:
+                out[name] = spec.decode(regs)
+            else:
+                out[name] = int(spec.decode_raw(regs))
+        return out
+
+    async def _write_field(self, what: str, name: str, value: int, *, retries: int | None = None) -> None:
+        """Write an integer (or a bit) to one field: a coil, or one or two holding registers."""
+        spec = self.profile.field(name)
+        if spec.table == "coil":
+            await self._call(what, lambda c: c.write_coil(spec.address, bool(value), device_id=self.unit),
+                             function_code=5, retries=retries)
+            return
+        regs = spec.encode_raw(int(value))
+        if len(regs) == 1:
+            await self._write_register(what, spec.address, regs[0], retries=retries)
+        else:
+            await self._write_registers(what, spec.address, regs)
+
     # --- reads ------------------------------------------------------------------------------
 
     async def read_position(self) -> tuple[float, float]:
-        """(main_deg, aux_deg): the encoder readings, input registers 0-3, read now (raises if the read fails)."""
-        regs = await self._read_input("read position", Input.POSITION_MAIN, 4)
-        return decode_angle(regs[0:2]), decode_angle(regs[2:4])
+        """(main_deg, aux_deg): the encoder readings, read now (raises if the read fails)."""
+        values = await self._read_fields("read position", ("position_main", "position_aux"))
+        return values["position_main"], values["position_aux"]
 
     async def read_status(self) -> TurntableStatus:
-        """Flags, fault code and positions from one read of input registers 0-5."""
-        regs = await self._read_input("read status", Input.POSITION_MAIN, MOTION_INPUT_COUNT)
-        return TurntableStatus.from_image(decode_inputs(regs))
+        """Flags, fault code and positions, read now (one request on the mfns map)."""
+        values = await self._read_fields("read status", ("position_main", "position_aux", "status", "fault_code"))
+        raw_fault = int(values["fault_code"])
+        kind = self.profile.fault_kind(raw_fault)
+        return TurntableStatus(values["position_main"], values["position_aux"],
+                               self.profile.decode_status(int(values["status"])),
+                               int(kind) if kind is not None else raw_fault, raw_fault)
 
     async def read_input_registers(self, address: int, count: int = 1) -> list[int]:
         """Raw input registers (diagnostics, benchmarks): the same request path as every other read."""
         return await self._read_input(f"read input registers {address}..{address + count - 1}", address, count)
 
     async def laser_on(self) -> bool:
-        """Coil 0, read back."""
-        return (await self._read_coils("read laser", Coil.LASER, 1))[0]
+        """The laser output (the profile's ``laser`` field, coil 0 on mfns), read back."""
+        return bool((await self._read_fields("read laser", ("laser",)))["laser"])
 
     # --- commands ---------------------------------------------------------------------------
 
     async def set_laser(self, on: bool) -> None:
-        await self._write_coil("laser " + ("on" if on else "off"), Coil.LASER, bool(on))
+        await self._write_field("laser " + ("on" if on else "off"), "laser", int(bool(on)))
 
     async def emergency_stop(self) -> None:
-        """Latch the controller's emergency stop (coil 1); only reset_fault() clears it."""
+        """Latch the controller's emergency stop (the profile's ``estop`` field, coil 1 on mfns); only
+        reset_fault() clears it."""
         logger.warning("%s: emergency stop", self.name)
-        await self._write_coil("emergency stop", Coil.EMERGENCY_STOP, True)
+        if self.profile.fields.estop is None:
+            raise DeviceError(self.name, f"profile {self.profile.name} names no emergency-stop output: "
+                                         "use the controller's button")
+        await self._write_field("emergency stop", "estop", 1)
 
     async def stop(self) -> None:
-        """Decelerate both axes to rest (command 3)."""
-        await self._command(Command.STOP)
+        """Decelerate both axes to rest."""
+        await self._command("stop")
 
     async def reset_fault(self) -> TurntableStatus:
-        """Clear the fault and the e-stop latch (command 4); DeviceFault if the controller still reports one."""
-        await self._command(Command.RESET_FAULT)
+        """Clear the fault and the e-stop latch; DeviceFault if the controller still reports one."""
+        await self._command("reset_fault")
         status = await self.read_status()
         self._raise_if_faulted(status, "reset fault")
         return status
 
-    async def _command(self, code: Command) -> None:
-        """Write the command register and check the controller accepted it (the sequence register moved)."""
-        (seq_before,) = await self._read_holding("read sequence", Holding.SEQUENCE, 1)
-        await self._write_register(f"command {code.name.lower()}", Holding.COMMAND, int(code),
-                                   limit_check=code == Command.MOVE)
-        last, seq_after = await self._read_holding("read command and sequence", Holding.COMMAND, 2)
-        if seq_after != seq_before and last == code:
+    def _action_writes(self, action: str) -> list[tuple[str, int, str]]:
+        """(field or ``coil``, value or coil address, label) writes that give ``action`` per the profile."""
+        c = self.profile.commands
+        per_axis_home = action == "home" and self.profile.homing == "per_axis"
+        if c.scheme == "coils":
+            keys = ["home_main", "home_aux"] if per_axis_home else [action]
+            return [("coil", c.coils[k], k) for k in keys]
+        if c.scheme == "register":
+            keys = ["home_main", "home_aux"] if per_axis_home else [action]
+            return [("command", c.codes[k], k) for k in keys]
+        return [(f"command_{axis}", c.codes[action], f"{action} {axis}") for axis in ("main", "aux")]
+
+    async def _send_action(self, action: str, *, limit_check: bool = False, retries: int | None = None) -> None:
+        for target, value, label in self._action_writes(action):
+            if target == "coil":
+                await self._call(f"command {label}", lambda cl, a=value: cl.write_coil(a, True, device_id=self.unit),
+                                 function_code=5, retries=retries)
+            else:
+                spec = self.profile.field(target)
+                (reg,) = spec.encode_raw(value)
+                await self._write_register(f"command {label}", spec.address, reg, limit_check=limit_check,
+                                           retries=retries)
+
+    async def _command(self, action: str) -> None:
+        """Give a command (move, home, stop, reset_fault) per the profile's scheme; with a sequence register,
+        check the controller accepted it (the sequence moved and the command registers read back)."""
+        has_sequence = self.profile.fields.sequence is not None
+        seq_before = (await self._read_fields("read sequence", ("sequence",)))["sequence"] if has_sequence else None
+        await self._send_action(action, limit_check=action == "move")
+        if not has_sequence:
+            return
+        writes = self._action_writes(action)
+        readback = [t for t, _, _ in writes if t != "coil"]
+        values = await self._read_fields("read command and sequence", (*dict.fromkeys(readback), "sequence"))
+        seq_after = values["sequence"]
+        last = {t: v for t, v, _ in writes}  # the last value written to each register
+        if seq_after != seq_before and all(values[t] == v for t, v in last.items() if t != "coil"):
             return
         status = await self.read_status()
-        self._raise_if_faulted(status, f"command {code.name.lower()} refused")
-        raise DeviceFault(self.name, f"the controller did not accept command {int(code)} ({code.name.lower()}): "
-                                     f"sequence {seq_before} -> {seq_after}, command register {last}")
+        self._raise_if_faulted(status, f"command {action} refused")
+        shown = ", ".join(f"{t} {values[t]}" for t in dict.fromkeys(readback))
+        raise DeviceFault(self.name, f"the controller did not accept command {action}: "
+                                     f"sequence {seq_before} -> {seq_after}" + (f", {shown}" if shown else ""))
 
     def _raise_if_faulted(self, status: TurntableStatus, what: str, *, allow: tuple[int, ...] = ()) -> None:
         if status.estop_latched:
@@ -611,14 +710,24 @@ class Turntable:
                 timeout_s: float | None = None) -> MoveStatus:
         """Move both axes (degrees) at ``speed_deg_s`` (default: the limits' maximum).
 
-        The limits are checked here, before anything is sent (LimitError). The returned MoveStatus
-        writes targets, speeds and command 1, checks the controller accepted it, then completes when
-        the controller reports in position with both axes at rest. Its timeout (unless given) is the
+        The limits (the station's and the profile's) are checked here, before anything is sent
+        (LimitError). The returned MoveStatus writes speeds and targets and gives the move command (unless
+        the profile's target write starts the move), checks the controller accepted it (with a sequence
+        register), then completes when the controller reports in position with both axes at rest, within
+        ``position_tolerance_deg`` of the target (else DeviceFault: the move was not made). Its timeout (unless given) is the
         longer axis's trapezoidal time plus settle, times ``timeout_factor``, plus ``timeout_margin_s``;
         when it fires the table is stopped and DeviceTimeout raised. A fault raises DeviceFault.
         """
         speed = self.limits.max_speed_deg_s if speed_deg_s is None else speed_deg_s
         self.limits.check(self.name, main, aux, speed)
+        own = self.profile.limits
+        for axis, value, (lo, hi) in (("main", main, own.main_deg), ("aux", aux, own.aux_deg)):
+            if not lo <= value <= hi:
+                raise LimitError(self.name, f"{axis} target {value:g} deg is outside the controller's limit "
+                                            f"[{lo:g}, {hi:g}] deg (profile {self.profile.name})")
+        if speed > own.max_speed_deg_s:
+            raise LimitError(self.name, f"speed {speed:g} deg/s is above the controller's "
+                                        f"{own.max_speed_deg_s:g} deg/s (profile {self.profile.name})")
         return self._launch("move", (main, aux), lambda status: self._move(status, main, aux, speed, timeout_s))
 
     def _launch(self, what: str, target: tuple[float, float],
@@ -635,10 +744,10 @@ class Turntable:
         status._task.add_done_callback(self._motions.discard)  # type: ignore[union-attr]
         return status
 
-    async def _start_motion(self, code: Command, what: str) -> None:
-        """Send a motion command; if the link fails once it may have been accepted, stop the table."""
+    async def _start_motion(self, start: Callable[[], Awaitable[None]], what: str) -> None:
+        """Send what starts a motion; if the link fails once it may have been accepted, stop the table."""
         try:
-            await self._command(code)
+            await start()
         except (DeviceFault, LimitError):
             raise  # refused by the controller: nothing moves
         except BaseException:
@@ -649,15 +758,39 @@ class Turntable:
                     timeout_s: float | None) -> TurntableStatus:
         start = await self.read_status()
         self._raise_if_faulted(start, f"move to ({main:g}, {aux:g}) refused")
-        await self._write_registers("write targets and speeds", Holding.TARGET_MAIN,
-                                    encode_motion_setpoint(main, aux, speed, speed), limit_check=True)
-        await self._start_motion(Command.MOVE, "move")
+        await self._write_setpoint(main, aux, speed)
+        if self.profile.commands.move == "command":
+            await self._start_motion(lambda: self._command("move"), "move")
         status.timeout_s = timeout_s if timeout_s is not None else self._motion_timeout(
             main - start.main_deg, aux - start.aux_deg, speed)
         logger.info("%s: move to main %.4f aux %.4f deg at %g deg/s (timeout %.1f s)", self.name, main, aux, speed,
                     status.timeout_s)
-        return await self._follow(status, status.timeout_s, "move",
-                                  lambda s: s.in_position and not s.moving)
+        final = await self._follow(status, status.timeout_s, "move", lambda s: s.in_position and not s.moving)
+        off = max(abs(final.main_deg - main), abs(final.aux_deg - aux))
+        if off > self.position_tolerance_deg:
+            raise DeviceFault(self.name, f"the controller reports in position at ({final.main_deg:.4f}, "
+                                         f"{final.aux_deg:.4f}) deg, {off:.4f} deg from the target ({main:g}, {aux:g}): "
+                                         "the move was not made")
+        return final
+
+    async def _write_setpoint(self, main: float, aux: float, speed: float) -> None:
+        """Speeds then targets, in as few writes as the map allows. With ``move = "target_write"`` the
+        target write starts the move, so it is guarded like a command."""
+        p = self.profile
+        try:
+            values = {"speed_main": p.field("speed_main").encode(speed), "speed_aux": p.field("speed_aux").encode(speed),
+                      "target_main": p.field("target_main").encode(main), "target_aux": p.field("target_aux").encode(aux)}
+        except ValueError as exc:
+            raise LimitError(self.name, f"move to ({main:g}, {aux:g}) at {speed:g} deg/s: {exc}") from None
+        for chunk in write_plan(p, values):
+            has_target = any(n.startswith("target_") for n in chunk.names)
+            write = (lambda ch=chunk, t=has_target: self._write_registers(
+                "write " + " and ".join(n.replace("_", " ") for n in ch.names), ch.address, ch.values,
+                limit_check=t))
+            if has_target and p.commands.move == "target_write":
+                await self._start_motion(write, "move")
+            else:
+                await write()
 
     async def home(self) -> TurntableStatus:
         """Home both axes and wait until homed and in position. Already homed: nothing is sent."""
@@ -669,7 +802,7 @@ class Turntable:
             logger.debug("%s: already homed", self.name)
             return status
         self._raise_if_faulted(status, "home refused", allow=(FaultCode.NOT_HOMED,))
-        await self._start_motion(Command.HOME, "home")
+        await self._start_motion(lambda: self._command("home"), "home")
         motion.timeout_s = self._full_range_timeout()
         logger.info("%s: homing (timeout %.1f s)", self.name, motion.timeout_s)
         return await self._follow(motion, motion.timeout_s, "home",
@@ -728,11 +861,11 @@ class Turntable:
             raise
 
     async def _stop_after_failure(self, what: str) -> None:
-        """Best effort, one attempt: command 3 (stop) after a motion failed or was abandoned."""
+        """Best effort, one attempt: the stop command after a motion failed or was abandoned."""
         try:
-            await asyncio.wait_for(self._write_register("stop after failure", Holding.COMMAND, int(Command.STOP),
-                                                        retries=0),
-                                   timeout=self.request_timeout_s + self.connect_timeout_s)
+            writes = len(self._action_writes("stop"))
+            await asyncio.wait_for(self._send_action("stop", retries=0),
+                                   timeout=writes * (self.request_timeout_s + self.connect_timeout_s))
             logger.warning("%s: %s abandoned, table stopped", self.name, what)
         except (Exception, asyncio.CancelledError) as exc:
             logger.error("%s: %s abandoned and the stop command failed: %s", self.name, what, exc)

@@ -86,7 +86,7 @@ def turntable_limits(station: StationFile) -> TurntableLimits:
 @asynccontextmanager
 async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
     """Open and identify every device of the station; close them all on the way out, whatever happened."""
-    turntable = Turntable.from_url(station.turntable.url, turntable_limits(station),
+    turntable = Turntable.from_url(station.turntable.url, turntable_limits(station), profile=station.turntable.profile,
                                    expected_models=tuple(station.turntable.expected_models))
     cameras: dict[str, Camera] = {}
     accelerometer = None

@@ -391,7 +391,7 @@ class StationWorker:
             await devices.turntable.stop()
             return
         turntable = Turntable.from_url(self.station.turntable.url, turntable_limits(self.station),
-                                       expected_models=tuple(self.station.turntable.expected_models))
+                                       profile=self.station.turntable.profile, expected_models=tuple(self.station.turntable.expected_models))
         try:
             await turntable.connect()
             await turntable.stop()

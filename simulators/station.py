@@ -1,7 +1,8 @@
 """One process that stands in for the whole station, over the devices' own wire protocols.
 
 - the turntable: a Modbus server on TCP 127.0.0.1 (and, when asked, RTU on a pseudo-terminal),
-  per HARDWARE.md's register map (simulators/turntable_server.py around turntable_model.py);
+  per HARDWARE.md's register map or any turntable profile (simulators/turntable_server.py around
+  turntable_model.py);
 - the accelerometer: its ASCII protocol on a pseudo-terminal (simulators/accelerometer_sim.py),
   reading where the simulated technician put it;
 - the cameras: rendered from the lab's truth at the turntable's true angles, served with the
@@ -24,7 +25,7 @@ import uvicorn
 from drivers.station_file import (
     AccelerometerConfig, BoardPlacement, CameraConfig, StationFile, TurntableConfig,
 )
-from drivers.turntable_protocol import SIMULATOR_MODEL_ID
+from drivers.turntable_profile import DEFAULT_PROFILE, load_profile
 from simulators.accelerometer_sim import SimulatedAccelerometer
 from simulators.control_api import create_app
 from simulators.lab import Lab
@@ -53,7 +54,7 @@ class SimulatedStation:
     """The simulated station; use as ``async with SimulatedStation(scenario) as station: ...``."""
 
     def __init__(self, scenario: Scenario, seed: int = 1, *, host: str = "127.0.0.1", modbus_port: int = 0,
-                 control_port: int = 0, rtu: bool = False) -> None:
+                 control_port: int = 0, rtu: bool = False, turntable_profile: str = DEFAULT_PROFILE) -> None:
         if host != "127.0.0.1":
             raise ValueError("the simulated station serves on 127.0.0.1 only")
         self.scenario, self.host = scenario, host
@@ -64,10 +65,18 @@ class SimulatedStation:
         lit = scenario.beacons and scenario.navigation.beacons_lit
         self._true_beacons_n = scenario.true_beacons_w(seed) if lit else None
         tt = scenario.turntable
+        self.turntable_profile = turntable_profile
+        own = load_profile(turntable_profile).limits
+        # the controller's limits: the scenario's within the profile's
+        self.main_limits_deg = (max(tt.main_limits_deg[0], own.main_deg[0]), min(tt.main_limits_deg[1], own.main_deg[1]))
+        self.aux_limits_deg = (max(tt.aux_limits_deg[0], own.aux_deg[0]), min(tt.aux_limits_deg[1], own.aux_deg[1]))
+        self.max_speed_deg_s = min(tt.max_speed_deg_s, own.max_speed_deg_s)
         self.turntable = TurntableModel(
-            main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg, max_speed_deg_s=tt.max_speed_deg_s,
+            main_limits_deg=self.main_limits_deg, aux_limits_deg=self.aux_limits_deg,
+            max_speed_deg_s=self.max_speed_deg_s,
             accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s, reading_sigma_arcsec=tt.accuracy_arcsec, seed=seed)
-        self.turntable_server = TurntableServer(self.turntable, host=host, tcp_port=modbus_port, rtu=rtu)
+        self.turntable_server = TurntableServer(self.turntable, profile=turntable_profile, host=host,
+                                                tcp_port=modbus_port, rtu=rtu)
         self.accelerometer = SimulatedAccelerometer(seed=seed)
         self.accelerometer.set_gravity_source(lambda: self.lab.specific_force(*self.true_angles()))
         self._control_port = control_port
@@ -246,10 +255,11 @@ class SimulatedStation:
             name=f"sim-{sc.name}-{port}",  # unique per running simulator: runs of two never mix in a store
             simulator=self.control_url,
             turntable=TurntableConfig(
-                url=self.modbus_tcp_url, kinematics=tt.kinematics, mount_height_mm=tt.mount_height_mm,
-                accuracy_arcsec=tt.accuracy_arcsec, main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg,
-                max_speed_deg_s=tt.max_speed_deg_s, accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s,
-                expected_models=[SIMULATOR_MODEL_ID]),
+                url=self.modbus_tcp_url, profile=self.turntable_profile, kinematics=tt.kinematics,
+                mount_height_mm=tt.mount_height_mm, accuracy_arcsec=tt.accuracy_arcsec,
+                main_limits_deg=self.main_limits_deg, aux_limits_deg=self.aux_limits_deg,
+                max_speed_deg_s=self.max_speed_deg_s, accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s,
+                expected_models=[self.turntable_server.model_id]),
             accelerometer=AccelerometerConfig(url=self.accelerometer.url),
             cameras=cameras,
             board=sc.board.spec,

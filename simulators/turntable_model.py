@@ -175,8 +175,8 @@ class TurntableModel:
         self._axes = {name: _Axis(float(x), t) for name, x in zip(AXES, initial_deg)}
         for axis in self._axes.values():
             axis.error_deg = self._draw_error()
-        self.homed = homed
-        self._homing = False
+        self.homed_axes: set[str] = set(AXES) if homed else set()
+        self._homing_axes: set[str] = set()
         self.fault_code = FaultCode.NONE
         self.estop_latched = False
         self.laser_on = False
@@ -187,10 +187,25 @@ class TurntableModel:
 
     # --- time and state ---------------------------------------------------------------------
 
+    @property
+    def homed(self) -> bool:
+        """Both axes homed."""
+        return self.homed_axes == set(AXES)
+
+    @homed.setter
+    def homed(self, value: bool) -> None:
+        self.homed_axes = set(AXES) if value else set()
+
+    @property
+    def _homing(self) -> bool:
+        return bool(self._homing_axes)
+
     def _now(self) -> float:
         t = self.clock()
-        if self._homing and not any(a.moving(t) for a in self._axes.values()):
-            self._homing, self.homed = False, True
+        for name in list(self._homing_axes):
+            if not self._axes[name].moving(t):
+                self._homing_axes.discard(name)
+                self.homed_axes.add(name)
         return t
 
     def _draw_error(self) -> float:
@@ -314,18 +329,41 @@ class TurntableModel:
             self._axes[name].error_deg = self._draw_error()
         return self._accept(Command.MOVE)
 
-    def home(self) -> bool:
-        """Move both axes to 0 and set homed when they get there. Refused while an e-stop or a fault
-        other than 'not homed' is latched; clears 'not homed'."""
+    def move_axis(self, axis: str, target: float, speed: float | None = None) -> bool:
+        """Move one axis (a controller with a command register per axis); the other keeps its plan.
+        Recorded in ``move_requests`` with the other axis's current target."""
+        t = self._now()
+        other = "aux" if axis == "main" else "main"
+        self.move_requests.append((target, self._axes[other].target) if axis == "main"
+                                  else (self._axes[other].target, target))
+        try:
+            self.check_target(axis, target)
+            v = self._speed(speed)
+        except CommandRefused:
+            self.commands.append((Command.MOVE, False))
+            raise
+        if self.estop_latched or self.fault_code != FaultCode.NONE:
+            return self._refuse(Command.MOVE)
+        if axis not in self.homed_axes or axis in self._homing_axes:
+            return self._refuse(Command.MOVE, FaultCode.NOT_HOMED)
+        self._axes[axis].plan(t, target, v, self.config.accel_deg_s2)
+        self._axes[axis].error_deg = self._draw_error()
+        return self._accept(Command.MOVE)
+
+    def home(self, axes: tuple[str, ...] = AXES) -> bool:
+        """Move the axes (both by default) to 0 and set each homed when it gets there. Refused while an
+        e-stop or a fault other than 'not homed' is latched; clears 'not homed'."""
         t = self._now()
         if self.estop_latched or self.fault_code not in (FaultCode.NONE, FaultCode.NOT_HOMED):
             return self._refuse(Command.HOME)
         self.fault_code = FaultCode.NONE
         speed = self.config.home_speed_deg_s or self.config.max_speed_deg_s
-        for axis in self._axes.values():
+        for name in axes:
+            axis = self._axes[name]
             axis.plan(t, 0.0, speed, self.config.accel_deg_s2)
             axis.error_deg = self._draw_error()
-        self.homed, self._homing = False, True
+            self.homed_axes.discard(name)
+            self._homing_axes.add(name)
         return self._accept(Command.HOME)
 
     def stop(self) -> bool:
@@ -333,7 +371,7 @@ class TurntableModel:
         t = self._now()
         for axis in self._axes.values():
             axis.decelerate(t, self.config.accel_deg_s2)
-        self._homing = False
+        self._homing_axes.clear()
         return self._accept(Command.STOP)
 
     def reset_fault(self) -> bool:
@@ -348,7 +386,7 @@ class TurntableModel:
         t = self._now()
         for axis in self._axes.values():
             axis.halt(t)
-        self._homing = False
+        self._homing_axes.clear()
         self.fault_code = fault
 
     def latch_estop(self) -> None:

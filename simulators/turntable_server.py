@@ -1,5 +1,6 @@
-"""A Modbus server around TurntableModel: the register map of HARDWARE.md over Modbus TCP on 127.0.0.1
-and, when asked, Modbus RTU on a pseudo-terminal pair made by ``socat``.
+"""A Modbus server around TurntableModel: any turntable profile's register map (drivers/profiles/, the
+project's own ``mfns`` of HARDWARE.md by default) over Modbus TCP on 127.0.0.1 and, when asked, Modbus
+RTU on a pseudo-terminal pair made by ``socat``. Same motion model, different wire.
 
 pymodbus 3.16 (``ModbusTcpServer`` / ``ModbusSerialServer`` with a ``pymodbus.simulator.SimDevice``):
 each server builds its own copy of the device's registers, so the registers are not the truth here.
@@ -32,37 +33,37 @@ from pymodbus.pdu import ModbusPDU
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from drivers.turntable_protocol import (
-    COIL_COUNT,
-    DEFAULT_BAUD,
-    DEFAULT_UNIT,
-    HOLDING_COUNT,
-    INPUT_COUNT,
-    Coil,
-    Command,
-    Holding,
-    decode_angle,
-    decode_speed,
-    encode_angle,
-    encode_speed,
-)
-from simulators.turntable_model import CommandRefused, TargetRefused, TurntableModel
+from drivers.turntable_profile import BIT_TABLES, TurntableProfile, load_profile
+from drivers.turntable_protocol import DEFAULT_BAUD, DEFAULT_UNIT, FaultCode
+from simulators.turntable_model import AXES, CommandRefused, TargetRefused, TurntableModel
 
 logger = logging.getLogger(__name__)
 
-_BLOCK_OF_FUNCTION = {1: "c", 5: "c", 15: "c", 2: "d", 4: "i", 3: "h", 6: "h", 16: "h", 22: "h", 23: "h"}
+_TABLE_OF_FUNCTION = {1: "coil", 5: "coil", 15: "coil", 2: "discrete", 4: "input", 3: "holding", 6: "holding",
+                      16: "holding", 22: "holding", 23: "holding"}
 _PTY_WAIT_S = 5.0
 
 
-def _device(unit: int, action) -> SimDevice:
-    """Coils 0-15 (0-1 used), no discrete inputs worth reading, holding 0-9, input 0-7."""
+def table_sizes(profile: TurntableProfile) -> dict[str, int]:
+    """Registers (or bits, a multiple of 16) each table must hold to serve the profile's fields and coils."""
+    ends = {"coil": 16, "discrete": 16, "holding": 1, "input": 1}
+    for name, spec in profile.fields.items():
+        end = spec.span.stop if not (name == "status" and spec.bit) else spec.address + profile.status_bit_count
+        ends[spec.table] = max(ends[spec.table], end)
+    for address in profile.commands.coils.values():
+        ends["coil"] = max(ends["coil"], address + 1)
+    return {t: (-(-n // 16) * 16 if t in BIT_TABLES else n) for t, n in ends.items()}
+
+
+def _device(unit: int, action, sizes: dict[str, int]) -> SimDevice:
+    """The four tables, sized to the profile; every request goes through ``action``."""
     return SimDevice(
         id=unit,
         simdata=(
-            [SimData(0, values=[False] * 16, datatype=DataType.BITS)],
-            [SimData(0, values=[False] * 16, datatype=DataType.BITS)],
-            [SimData(0, count=HOLDING_COUNT, datatype=DataType.REGISTERS)],
-            [SimData(0, count=INPUT_COUNT, datatype=DataType.REGISTERS)],
+            [SimData(0, values=[False] * sizes["coil"], datatype=DataType.BITS)],
+            [SimData(0, values=[False] * sizes["discrete"], datatype=DataType.BITS)],
+            [SimData(0, count=sizes["holding"], datatype=DataType.REGISTERS)],
+            [SimData(0, count=sizes["input"], datatype=DataType.REGISTERS)],
         ),
         action=action,
     )
@@ -75,9 +76,12 @@ class TurntableServer:
     ``server.rtu_url`` are the station-file URLs of the two ends.
     """
 
-    def __init__(self, model: TurntableModel, *, host: str = "127.0.0.1", tcp_port: int = 0, rtu: bool = False,
+    def __init__(self, model: TurntableModel, *, profile: TurntableProfile | str | None = None,
+                 host: str = "127.0.0.1", tcp_port: int = 0, rtu: bool = False,
                  unit: int = DEFAULT_UNIT, baudrate: int = DEFAULT_BAUD) -> None:
         self.model = model
+        self.profile = load_profile(profile)
+        self._sizes = table_sizes(self.profile)
         self.host, self.unit, self.baudrate = host, unit, baudrate
         self._requested_port, self._rtu_wanted = tcp_port, rtu
         self.tcp_port: int | None = None
@@ -91,9 +95,11 @@ class TurntableServer:
         self._drop_pending = 0  # requests still to be dropped unanswered (their connection closed)
         self._mid_move: list = []  # injections armed for the next accepted move
         self._mid_move_handles: list[asyncio.TimerHandle] = []
-        main, aux = model.targets()
-        speed = encode_speed(model.config.max_speed_deg_s)
-        self._holding = [*encode_angle(main), *encode_angle(aux), *speed, *speed]  # registers 0-7
+        self._targets = list(model.targets())  # degrees, as last written (physical: any profile's codec)
+        self._speeds = [model.config.max_speed_deg_s] * 2  # degree/s
+        self._last_code: dict[str, int] = {}  # command register(s): the last accepted code
+        self._raw_holding: dict[int, int] = {}  # holding registers no field maps: kept as written
+        self.model_id_override: int | None = None  # a wrong model id, for commissioning tests
         self.request_count = 0  # every request PDU received, answered or not
         self.written_targets: list[tuple[str, float]] = []  # every target register write, refused or not
         self.served_positions: deque[tuple[float, float]] = deque(maxlen=100_000)  # every position answered
@@ -110,7 +116,8 @@ class TurntableServer:
 
     async def start(self) -> None:
         try:
-            self._tcp = ModbusTcpServer(_device(self.unit, self._action), address=(self.host, self._requested_port),
+            self._tcp = ModbusTcpServer(_device(self.unit, self._action, self._sizes),
+                                        address=(self.host, self._requested_port),
                                         trace_pdu=self._trace_pdu, trace_connect=self._trace_connect)
             await self._tcp.serve_forever(background=True)
             self.tcp_port = self._tcp.transport.sockets[0].getsockname()[1]
@@ -119,7 +126,8 @@ class TurntableServer:
         except BaseException:
             await self.stop()
             raise
-        logger.info("turntable simulator on %s%s", self.tcp_url, f" and {self.rtu_url}" if self.rtu_device else "")
+        logger.info("turntable simulator (profile %s) on %s%s", self.profile.name, self.tcp_url,
+                    f" and {self.rtu_url}" if self.rtu_device else "")
 
     async def _start_rtu(self) -> None:
         if shutil.which("socat") is None:
@@ -136,7 +144,7 @@ class TurntableServer:
             if self._socat.poll() is not None or loop.time() > deadline:
                 raise RuntimeError(f"socat did not make the pty pair: {(self._pty_dir / 'socat.log').read_text()}")
             await asyncio.sleep(0.01)
-        self._rtu = ModbusSerialServer(_device(self.unit, self._action), port=str(controller),
+        self._rtu = ModbusSerialServer(_device(self.unit, self._action, self._sizes), port=str(controller),
                                        baudrate=self.baudrate, trace_pdu=self._trace_pdu,
                                        trace_connect=self._trace_connect)
         await self._rtu.serve_forever(background=True)
@@ -248,9 +256,64 @@ class TurntableServer:
         self.request_count += 1
         return None if self._silent else pdu  # None: the handler drops the request unanswered
 
+    @property
+    def model_id(self) -> int:
+        """What the identity register answers: the model's id if the profile names it, else the profile's first."""
+        if self.model_id_override is not None:
+            return self.model_id_override
+        ids = self.profile.identity.model_ids
+        return self.model.config.model_id if self.model.config.model_id in ids else ids[0]
+
+    def _firmware(self) -> int:
+        fw = self.model.config.firmware  # major*256 + minor
+        return self.profile.firmware_number(fw >> 8, fw & 0xFF)
+
+    def _field_values(self) -> dict[str, float | int]:
+        """Every field's value now, physical (angles, speeds) or integer (codes, counts, bits)."""
+        m, p = self.model, self.profile
+        main, aux = m.readings()
+        fault = FaultCode(m.fault_code)
+        values: dict[str, float | int] = {
+            "target_main": self._targets[0], "target_aux": self._targets[1],
+            "speed_main": self._speeds[0], "speed_aux": self._speeds[1],
+            "position_main": main, "position_aux": aux,
+            "status": p.encode_status(m.status(), m.homed_axes),
+            "fault_code": p.faults.none if fault == FaultCode.NONE else p.fault_code_of(fault),
+            "model_id": self.model_id, "firmware": self._firmware(),
+            "laser": int(m.laser_on), "estop": int(m.estop_latched), "sequence": m.sequence,
+        }
+        for name in ("command", "command_main", "command_aux"):
+            values[name] = self._last_code.get(name, 0)
+        return values
+
+    def image(self, table: str) -> dict[int, int]:
+        """What a client reads in ``table`` now: address -> register value (or bit 0/1)."""
+        values = self._field_values()
+        out: dict[int, int] = dict(self._raw_holding) if table == "holding" else {}
+        for name, spec in self.profile.fields.items():
+            if spec.table != table:
+                continue
+            value = values[name]
+            if name == "status" and spec.bit:
+                for i in range(self.profile.status_bit_count):
+                    out[spec.address + i] = (int(value) >> i) & 1
+            elif spec.bit:
+                out[spec.address] = int(bool(value))
+            elif spec.unit:
+                out.update(zip(spec.span, spec.encode(float(value))))
+            else:
+                out.update(zip(spec.span, spec.encode_raw(int(value))))
+        return out
+
     def holding_registers(self) -> list[int]:
-        """Holding registers 0-9 as a client reads them."""
-        return [*self._holding, self.model.last_command, self.model.sequence]
+        """The holding table as a client reads it (on mfns: registers 0-9)."""
+        img = self.image("holding")
+        return [img.get(a, 0) for a in range(self._sizes["holding"])]
+
+    def _note_positions(self, table: str, img: dict[int, int]) -> None:
+        pm, pa = self.profile.field("position_main"), self.profile.field("position_aux")
+        if pm.table == table:
+            self.served_positions.append((pm.decode([img[a] for a in pm.span]), pa.decode([img[a] for a in pa.span])))
 
     async def _action(self, function_code: int, _start: int, address: int, _count: int,
                       registers: list[int], values: list[int] | list[bool] | None) -> ExcCodes | None:
@@ -259,58 +322,143 @@ class TurntableServer:
             self.drop_connections()
         if self._exception is not None:
             return self._exception
-        block = _BLOCK_OF_FUNCTION.get(function_code)
-        if block == "h":
-            if values is not None and (rc := self._write_holding(address, [int(v) for v in values])):
-                return rc
-            registers[0:HOLDING_COUNT] = self.holding_registers()
-        elif block == "i":
-            registers[0:INPUT_COUNT] = self.model.inputs().to_registers()
-            self.served_positions.append((decode_angle(registers[0:2]), decode_angle(registers[2:4])))
-        elif block == "c":
-            if values is not None:
-                if address + len(values) > COIL_COUNT:
-                    return ExcCodes.ILLEGAL_ADDRESS
-                self._write_coils(address, [bool(v) for v in values])
-            registers[0] = int(self.model.laser_on) | int(self.model.estop_latched) << 1
-        else:
+        table = _TABLE_OF_FUNCTION.get(function_code)
+        if table is None:
             return ExcCodes.ILLEGAL_ADDRESS
+        if values is not None:
+            rc = (self._write_holding(address, [int(v) for v in values]) if table == "holding"
+                  else self._write_coils(address, [bool(v) for v in values]))
+            if rc:
+                return rc
+        img = self.image(table)
+        if table in BIT_TABLES:
+            for k in range(len(registers)):
+                registers[k] = sum(img.get(16 * k + i, 0) << i for i in range(16))
+        else:
+            for k in range(len(registers)):
+                registers[k] = img.get(k, 0)
+            self._note_positions(table, img)
         return None
 
-    def _write_coils(self, address: int, bits: list[bool]) -> None:
+    # --- writes -----------------------------------------------------------------------------
+
+    def _coil_actions(self) -> dict[int, str]:
+        return {a: k for k, a in self.profile.commands.coils.items()} if self.profile.commands.scheme == "coils" else {}
+
+    def _write_coils(self, address: int, bits: list[bool]) -> ExcCodes | None:
+        f = self.profile.fields
+        known = {spec.address: name for name, spec in f.items() if spec.table == "coil"}
+        actions = self._coil_actions()
+        if any(a not in known and a not in actions for a in range(address, address + len(bits))):
+            return ExcCodes.ILLEGAL_ADDRESS
         for coil, on in enumerate(bits, start=address):
-            if coil == Coil.LASER:
+            name = known.get(coil)
+            if name == "laser":
                 self.model.set_laser(on)
-            elif coil == Coil.EMERGENCY_STOP and on:
-                self.model.latch_estop()  # writing 0 does not clear the latch; command 4 does
+            elif name == "estop" and on:
+                self.model.latch_estop()  # writing 0 does not clear the latch; reset does
+            elif coil in actions and on:  # the controller acts and clears the coil
+                action = actions[coil]
+                if action.startswith("home_"):
+                    self._execute("home", (action[5:],))
+                else:
+                    self._execute(action)
+        return None
+
+    def _execute(self, action: str, axes: tuple[str, ...] = AXES) -> bool:
+        """Carry out an action on the model with the targets and speeds as last written."""
+        m = self.model
+        if action == "move":
+            if len(axes) == 2:
+                accepted = m.move(self._targets[0], self._targets[1], self._speeds[0], self._speeds[1])
+            else:
+                i = AXES.index(axes[0])
+                accepted = m.move_axis(axes[0], self._targets[i], self._speeds[i])
+            if accepted:
+                self._arm_mid_move()
+            return accepted
+        if action == "home":
+            return m.home(axes)
+        if action == "stop":
+            return m.stop()
+        return m.reset_fault()
 
     def _write_holding(self, address: int, values: list[int]) -> ExcCodes | None:
-        span = range(address, address + len(values))
-        new = self.holding_registers()
-        for reg, value in zip(span, values):
-            new[reg] = value
-        for axis, reg in (("main", Holding.TARGET_MAIN), ("aux", Holding.TARGET_AUX)):
-            if reg in span or reg + 1 in span:
-                deg = decode_angle(new[reg:reg + 2])
-                self.written_targets.append((axis, deg))
-                if reg in span and reg + 1 in span:
+        p = self.profile
+        span = set(range(address, address + len(values)))
+        new = self.image("holding")
+        new.update(zip(range(address, address + len(values)), values))
+        touched = {name: spec for name, spec in p.fields.items() if spec.table == "holding" and span & set(spec.span)}
+        decoded: dict[str, float | int] = {}
+        for name, spec in touched.items():
+            regs = [new.get(a, 0) for a in spec.span]
+            decoded[name] = spec.decode(regs) if spec.unit else int(spec.decode_raw(regs))
+        for axis in AXES:
+            name = f"target_{axis}"
+            if name in touched:
+                self.written_targets.append((axis, float(decoded[name])))
+                if set(touched[name].span) <= span:
                     try:
-                        self.model.check_target(axis, deg)
+                        self.model.check_target(axis, float(decoded[name]))
                     except TargetRefused as exc:
                         logger.info("refused: %s", exc)
                         return ExcCodes.ILLEGAL_VALUE
-        for reg in (Holding.SPEED_MAIN, Holding.SPEED_AUX):
-            if reg in span and reg + 1 in span and decode_speed(new[reg:reg + 2]) <= 0:
+        for axis in AXES:
+            name = f"speed_{axis}"
+            if name in touched and set(touched[name].span) <= span and float(decoded[name]) <= 0:
                 return ExcCodes.ILLEGAL_VALUE
-        self._holding[0:8] = new[0:8]
-        if Holding.COMMAND in span:  # the sequence register (9) is the controller's: writes are ignored
-            try:
-                accepted = self.model.command(new[Holding.COMMAND],
-                                              target=(decode_angle(new[0:2]), decode_angle(new[2:4])),
-                                              speed=(decode_speed(new[4:6]), decode_speed(new[6:8])))
-            except CommandRefused as exc:
-                logger.info("refused: %s", exc)
-                return ExcCodes.ILLEGAL_VALUE
-            if accepted and new[Holding.COMMAND] == Command.MOVE:
-                self._arm_mid_move()
+        # commit what was written
+        mapped = {a for _, spec in p.fields.items() if spec.table == "holding" for a in spec.span}
+        self._raw_holding.update({a: v for a, v in zip(range(address, address + len(values)), values)
+                                  if a not in mapped})
+        for i, axis in enumerate(AXES):
+            if f"target_{axis}" in decoded:
+                self._targets[i] = float(decoded[f"target_{axis}"])
+            if f"speed_{axis}" in decoded:
+                self._speeds[i] = float(decoded[f"speed_{axis}"])
+        if "laser" in decoded:
+            self.model.set_laser(bool(decoded["laser"]))
+        if "estop" in decoded and decoded["estop"]:
+            self.model.latch_estop()
+        try:
+            self._holding_commands(decoded)
+        except CommandRefused as exc:
+            logger.info("refused: %s", exc)
+            return ExcCodes.ILLEGAL_VALUE
+        if p.commands.move == "target_write" and any(f"target_{a}" in decoded for a in AXES):
+            self._execute("move")
         return None
+
+    def _holding_commands(self, decoded: dict[str, float | int]) -> None:
+        """Command register writes (the sequence register is the controller's: writes are ignored)."""
+        codes = self.profile.commands.codes
+        action_of = {code: action for action, code in codes.items()}
+        per_axis: dict[str, str] = {}
+        for name in ("command", "command_main", "command_aux"):
+            if name not in decoded:
+                continue
+            code = int(decoded[name])
+            action = action_of.get(code)
+            if action is None:
+                self.model.commands.append((code, False))
+                raise CommandRefused(f"unknown command {code} in {name}")
+            if name == "command":
+                if action.startswith("home_"):  # per-axis homing through the one register
+                    accepted = self._execute("home", (action[len("home_"):],))
+                else:
+                    accepted = self._execute(action)
+                if accepted:
+                    self._last_code[name] = code
+            else:
+                per_axis[name[len("command_"):]] = action
+        if not per_axis:
+            return
+        # both axes told the same thing in one request: one joint action (one move, one sequence step)
+        if set(per_axis) == set(AXES) and per_axis["main"] == per_axis["aux"]:
+            groups = [(per_axis["main"], AXES)]
+        else:
+            groups = [(action, (axis,)) for axis, action in per_axis.items()]
+        for action, axes in groups:
+            if self._execute(action, axes):
+                for axis in axes:
+                    self._last_code[f"command_{axis}"] = codes[action]

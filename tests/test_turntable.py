@@ -1,6 +1,10 @@
 """The turntable driver against its simulator over real transports (Modbus TCP on 127.0.0.1 and Modbus
 RTU on a socat pty pair), the simulator's physics with a fake clock, and the register codecs.
 
+Every driver test runs against every shipped profile (drivers/profiles/): the project's map ``mfns``
+and three foreign maps that differ in table, address, type, word and byte order, scale and unit,
+command scheme, status bits, fault codes and homing. The simulator serves the profile under test.
+
 No mocks: every test speaks Modbus to drivers/turntable.py through pymodbus. The simulated clock runs
 FAST times faster than the wall clock so that moves take a fraction of a second; the driver's timeouts
 stay in wall-clock seconds (so they are generous). Each async scenario runs in its own event loop and
@@ -27,6 +31,7 @@ from drivers.turntable import (
     link_from_url,
     profile_time,
 )
+from drivers.turntable_profile import Limits, load_profile, read_plan, write_plan
 from drivers.turntable_protocol import (
     MODEL_902E,
     Command,
@@ -54,10 +59,25 @@ from simulators.turntable_server import TurntableServer
 
 FAST = 10.0  # simulated seconds per wall-clock second
 SIGMA_DEG = 8.0 / 3600.0  # the simulator's reading error, 1 sigma
-READ_TOL_DEG = 5 * SIGMA_DEG + 1e-4  # 5 sigma plus one register count
 LIMITS = TurntableLimits(main_deg=(-360.0, 360.0), aux_deg=(-95.0, 95.0), max_speed_deg_s=20.0,
                          accel_deg_s2=10.0, settle_s=0.3)
 TRANSPORTS = ["tcp", "rtu"]
+PROFILES = ["mfns", "float-coils", "counts-per-axis", "target-write"]
+
+
+def read_tol(profile: str) -> float:
+    """5 sigma of the reading error plus one count of the profile's position register."""
+    return 5 * SIGMA_DEG + max(1e-4, load_profile(profile).field("position_main").resolution)
+
+
+def target_resolution(profile: str) -> float:
+    """One count of the target registers (targets are rounded to it on the wire)."""
+    return max(1e-9, load_profile(profile).field("target_main").resolution)
+
+
+def moves_per_move(table: Turntable) -> int:
+    """How many times one move_to tells the model to move (a command register per axis: one per axis)."""
+    return 1 if table.profile.commands.move == "target_write" else len(table._action_writes("move"))
 
 
 def fast_clock() -> float:
@@ -78,14 +98,16 @@ class FakeClock:
 
 
 @contextlib.asynccontextmanager
-async def station(transport: str = "tcp", *, config: TurntableConfig | None = None, homed: bool = True,
-                  initial_deg=(0.0, 0.0), limits: TurntableLimits = LIMITS, connect: bool = True, **options):
-    """A simulated controller behind a TurntableServer and a Turntable driver connected to it."""
+async def station(transport: str = "tcp", *, profile="mfns", config: TurntableConfig | None = None,
+                  homed: bool = True, initial_deg=(0.0, 0.0), limits: TurntableLimits = LIMITS, connect: bool = True,
+                  driver_profile=None, **options):
+    """A simulated controller serving ``profile`` behind a TurntableServer and a Turntable driver connected
+    to it (speaking ``driver_profile``, by default the same)."""
     model = TurntableModel(config or TurntableConfig(), clock=fast_clock, seed=7, initial_deg=initial_deg,
                            homed=homed)
-    async with TurntableServer(model, rtu=transport == "rtu") as server:
+    async with TurntableServer(model, profile=profile, rtu=transport == "rtu") as server:
         url = server.rtu_url if transport == "rtu" else server.tcp_url
-        table = Turntable.from_url(url, limits, **options)
+        table = Turntable.from_url(url, limits, profile=driver_profile or profile, **options)
         try:
             if connect:
                 await table.connect()
@@ -314,51 +336,64 @@ def test_model_unknown_command_is_refused():
 # --- driver and server over real transports --------------------------------------------------------
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
-def test_connect_checks_identity(transport):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_connect_checks_identity(profile, transport):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(transport) as (_, server, table):
-            assert table.identity.model_id == 0x5153 and table.identity.firmware_version == "1.2"
+        async with station(transport, profile=profile) as (_, server, table):
+            assert table.identity.model_id == server.model_id and table.identity.firmware_version == "1.2"
+            assert server.model_id in load_profile(profile).identity.model_ids
             main, aux = await table.read_position()
-            assert abs(main) < READ_TOL_DEG and abs(aux) < READ_TOL_DEG
-        async with station(transport, connect=False, expected_models=(MODEL_902E,)) as (_, server, table):
-            with pytest.raises(IdentityError, match="0x5153"):
+            assert abs(main) < TOL and abs(aux) < TOL
+        async with station(transport, profile=profile, connect=False, expected_models=(MODEL_902E,)) as (_, server, table):
+            with pytest.raises(IdentityError, match=f"0x{server.model_id:04X}"):
                 await table.connect()
             with pytest.raises(ConnectionLost, match="not connected"):
                 await table.read_position()
-        async with station(transport, connect=False, min_firmware=(1, 3)) as (_, server, table):
+        async with station(transport, profile=profile, connect=False, min_firmware=(1, 3)) as (_, server, table):
             with pytest.raises(IdentityError, match="firmware 1.2"):
                 await table.connect()
     run(scenario)
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
-def test_home_is_idempotent(transport):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_home_is_idempotent(profile, transport):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(transport, homed=False, initial_deg=(5.0, -3.0)) as (model, server, table):
+        async with station(transport, profile=profile, homed=False, initial_deg=(5.0, -3.0)) as (model, server, table):
             assert not (await table.read_status()).homed
             status = await table.home()
             assert status.homed and status.in_position and not status.moving
-            assert model.true_angles() == (0.0, 0.0) and model.sequence == 1
+            homes = len(table._action_writes("home"))  # per-axis homing: one command per axis
+            assert model.true_angles() == pytest.approx((0.0, 0.0), abs=RES) and model.sequence == homes
+            assert model.commands == [(Command.HOME, True)] * homes
             commands = list(model.commands)
             again = await table.home()
             assert again.homed
-            assert model.sequence == 1 and model.commands == commands  # nothing was sent
-            assert server.holding_registers()[9] == 1
+            assert model.sequence == homes and model.commands == commands  # nothing was sent
+            if table.profile.fields.sequence is not None:
+                assert (await table._read_fields("check", ["sequence"]))["sequence"] == homes
     run(scenario)
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
-def test_move_completes_at_the_target(transport):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_move_completes_at_the_target(profile, transport):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(transport) as (model, server, table):
+        async with station(transport, profile=profile) as (model, server, table):
             status = table.move_to(20.0, -10.0, 20.0)
             seen = []
             status.add_callback(seen.append)
             watched = [update async for update in status.watch()]
             final = await status
             assert final.in_position and not final.moving and final.fault_code == 0
-            assert abs(final.main_deg - 20.0) < READ_TOL_DEG and abs(final.aux_deg + 10.0) < READ_TOL_DEG
-            assert model.true_angles() == (20.0, -10.0)
+            assert abs(final.main_deg - 20.0) < TOL and abs(final.aux_deg + 10.0) < TOL
+            assert model.true_angles() == pytest.approx((20.0, -10.0), abs=RES)
             assert status.last_position == final.position
             assert status.timeout_s == pytest.approx((2 * math.sqrt(2.0) + 0.3) * 1.5 + 2.0, rel=0.01)
             assert watched == seen and len(seen) >= 2 and any(u.status.moving for u in seen)
@@ -366,14 +401,17 @@ def test_move_completes_at_the_target(transport):
             served = set(server.served_positions)
             assert all(u.position in served for u in seen)
             assert await table.read_position() == final.position
-            assert model.move_requests == [(20.0, -10.0)]
+            assert model.move_requests[-1] == pytest.approx((20.0, -10.0), abs=RES) and len(model.move_requests) == moves_per_move(table)
     run(scenario)
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
-def test_limits_are_refused_before_anything_is_sent(transport):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_limits_are_refused_before_anything_is_sent(profile, transport):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(transport) as (model, server, table):
+        async with station(transport, profile=profile) as (model, server, table):
             requests = server.request_count
             with pytest.raises(LimitError, match=r"aux target 100 deg is outside the limit \[-95, 95\]"):
                 table.move_to(0.0, 100.0)
@@ -386,26 +424,43 @@ def test_limits_are_refused_before_anything_is_sent(transport):
     run(scenario)
 
 
-def test_the_controllers_soft_limit_exception_is_a_limit_error_not_retried():
+@pytest.mark.parametrize("profile", PROFILES)
+def test_the_controllers_soft_limit_exception_is_a_limit_error_not_retried(profile):
     wide = TurntableLimits((-400.0, 400.0), (-120.0, 120.0), 20.0, 10.0, 0.3)
 
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
+    # a driver told the controller's limits are wider than they are: the controller itself refuses
+    trusting = load_profile(profile).model_copy(update={"limits": Limits(main_deg=(-400.0, 400.0),
+                                                                         aux_deg=(-120.0, 120.0))})
+
     async def scenario():
-        async with station(limits=wide) as (model, server, table):
+        async with station(profile=profile, driver_profile=trusting, limits=wide) as (model, server, table):
             requests = server.request_count
             with pytest.raises(LimitError, match="ILLEGAL DATA VALUE") as info:
                 await table.move_to(0.0, 100.0)
             assert info.value.code == 3
-            assert server.request_count - requests == 2  # the status read and one refused write
-            assert server.written_targets[-1] == ("aux", 100.0)
-            assert model.commands == [] and model.true_angles() == (0.0, 0.0)
+            # the status read, then the writes up to the refused target write (targets go last)
+            p = table.profile
+            writes = write_plan(p, {n: p.field(n).encode(v) for n, v in
+                                    (("speed_main", 20.0), ("speed_aux", 20.0), ("target_main", 0.0),
+                                     ("target_aux", 100.0))})
+            status_reads = read_plan(p, ["position_main", "position_aux", "status", "fault_code"])
+            assert server.request_count - requests == len(status_reads) + len(writes)
+            axis, deg = server.written_targets[-1]
+            assert axis == "aux" and deg == pytest.approx(100.0, abs=p.field("target_aux").resolution)
+            assert model.commands == [] and model.true_angles() == pytest.approx((0.0, 0.0), abs=RES)
     run(scenario)
 
 
 @pytest.mark.parametrize("in_flight", [False, True])
-def test_dropped_tcp_connection_mid_move_reconnects_and_completes(in_flight):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_dropped_tcp_connection_mid_move_reconnects_and_completes(profile, in_flight):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
         # a request timeout longer than the move: only a reconnect on the drop itself lets it finish in time
-        async with station(request_timeout_s=5.0) as (model, server, table):
+        async with station(profile=profile, request_timeout_s=5.0) as (model, server, table):
             status = table.move_to(30.0, 5.0)
             dropped = []
 
@@ -418,15 +473,18 @@ def test_dropped_tcp_connection_mid_move_reconnects_and_completes(in_flight):
             final = await status
             assert time.monotonic() - t0 < 4.0  # never waited out the 5 s request timeout
             assert dropped and server.connections_made == 2
-            assert abs(final.main_deg - 30.0) < READ_TOL_DEG and model.true_angles() == (30.0, 5.0)
-            assert [c for c, _ in model.commands] == [Command.MOVE]
+            assert abs(final.main_deg - 30.0) < TOL and model.true_angles() == pytest.approx((30.0, 5.0), abs=RES)
+            assert [c for c, _ in model.commands] == [Command.MOVE] * moves_per_move(table)
     run(scenario)
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
-def test_silent_controller_fails_within_the_retry_budget(transport):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_silent_controller_fails_within_the_retry_budget(profile, transport):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(transport, request_timeout_s=0.2, retries=2, retry_budget_s=1.5,
+        async with station(transport, profile=profile, request_timeout_s=0.2, retries=2, retry_budget_s=1.5,
                            backoff_s=0.05) as (model, server, table):
             server.set_silent(True)
             t0 = time.monotonic()
@@ -438,14 +496,17 @@ def test_silent_controller_fails_within_the_retry_budget(transport):
                 await table.move_to(1.0, 1.0)
             assert server.request_count - requests <= 3 and model.commands == []
             server.set_silent(False)
-            assert abs((await table.read_position())[0]) < READ_TOL_DEG  # and it recovers
+            assert abs((await table.read_position())[0]) < TOL  # and it recovers
     run(scenario)
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
-def test_exception_replies_are_typed_and_not_retried(transport):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_exception_replies_are_typed_and_not_retried(profile, transport):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(transport) as (model, server, table):
+        async with station(transport, profile=profile) as (model, server, table):
             for code in (2, 4, 6):
                 server.set_exception_reply(code)
                 requests = server.request_count
@@ -462,9 +523,12 @@ def test_exception_replies_are_typed_and_not_retried(transport):
 
 
 @pytest.mark.parametrize("how", ["button", "driver"])
-def test_estop_mid_move_is_a_fault_and_moves_are_refused_until_reset(how):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_estop_mid_move_is_a_fault_and_moves_are_refused_until_reset(profile, how):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station() as (model, server, table):
+        async with station(profile=profile) as (model, server, table):
             status = table.move_to(100.0, 0.0)
             await _wait_for(lambda: status.last_status is not None and status.last_status.moving)
             if how == "button":
@@ -483,16 +547,19 @@ def test_estop_mid_move_is_a_fault_and_moves_are_refused_until_reset(how):
             cleared = await table.reset_fault()
             assert not cleared.estop_latched and not cleared.fault
             final = await table.move_to(0.0, 0.0)
-            assert final.in_position and model.true_angles() == (0.0, 0.0)
+            assert final.in_position and model.true_angles() == pytest.approx((0.0, 0.0), abs=RES)
     run(scenario)
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
 @pytest.mark.parametrize("inject, code, text", [("inject_following_error", 1, "following error"),
                                                 ("inject_drive_fault", 4, "drive fault")])
-def test_faults_mid_move_raise_the_controllers_code_and_text(transport, inject, code, text):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_faults_mid_move_raise_the_controllers_code_and_text(profile, transport, inject, code, text):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(transport) as (model, server, table):
+        async with station(transport, profile=profile) as (model, server, table):
             status = table.move_to(60.0, 10.0)
             await _wait_for(lambda: status.last_status is not None and status.last_status.moving)
             getattr(server, inject)()
@@ -504,22 +571,28 @@ def test_faults_mid_move_raise_the_controllers_code_and_text(transport, inject, 
     run(scenario)
 
 
-def test_a_move_before_homing_is_refused_by_the_controller():
+@pytest.mark.parametrize("profile", PROFILES)
+def test_a_move_before_homing_is_refused_by_the_controller(profile):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(homed=False) as (model, server, table):
+        async with station(profile=profile, homed=False) as (model, server, table):
             with pytest.raises(DeviceFault) as info:
                 await table.move_to(1.0, 1.0)
             assert info.value.code == 5 and info.value.text == "not homed"
-            assert model.commands == [(Command.MOVE, False)] and model.sequence == 0
+            assert model.commands and set(model.commands) == {(Command.MOVE, False)} and model.sequence == 0
             await table.home()  # homing clears it
             await table.move_to(1.0, 1.0)
     run(scenario)
 
 
-def test_the_move_timeout_always_fires_and_stops_the_table():
+@pytest.mark.parametrize("profile", PROFILES)
+def test_the_move_timeout_always_fires_and_stops_the_table(profile):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
         never_settles = TurntableConfig(settle_s=math.inf)
-        async with station(config=never_settles, timeout_factor=1.0, timeout_margin_s=0.2) as (model, _, table):
+        async with station(profile=profile, config=never_settles, timeout_factor=1.0, timeout_margin_s=0.2) as (model, _, table):
             t0 = time.monotonic()
             status = table.move_to(2.0, 0.0)
             with pytest.raises(DeviceTimeout, match="did not complete"):
@@ -532,9 +605,12 @@ def test_the_move_timeout_always_fires_and_stops_the_table():
     run(scenario)
 
 
-def test_an_abandoned_move_stops_the_table():
+@pytest.mark.parametrize("profile", PROFILES)
+def test_an_abandoned_move_stops_the_table(profile):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station() as (model, server, table):
+        async with station(profile=profile) as (model, server, table):
             status = table.move_to(200.0, 0.0)
             await _wait_for(lambda: status.last_status is not None and status.last_status.moving)
             status.cancel()
@@ -550,9 +626,12 @@ def test_an_abandoned_move_stops_the_table():
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
-def test_laser_and_stop(transport):
+@pytest.mark.parametrize("profile", PROFILES)
+def test_laser_and_stop(profile, transport):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(transport) as (model, server, table):
+        async with station(transport, profile=profile) as (model, server, table):
             assert not await table.laser_on()
             await table.set_laser(True)
             assert model.laser_on and await table.laser_on()
@@ -570,9 +649,12 @@ def test_laser_and_stop(transport):
     run(scenario)
 
 
-def test_a_controller_gone_is_connection_lost_within_the_budget():
+@pytest.mark.parametrize("profile", PROFILES)
+def test_a_controller_gone_is_connection_lost_within_the_budget(profile):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station(request_timeout_s=0.2, connect_timeout_s=0.2, retries=3, retry_budget_s=1.0,
+        async with station(profile=profile, request_timeout_s=0.2, connect_timeout_s=0.2, retries=3, retry_budget_s=1.0,
                            backoff_s=0.05) as (model, server, table):
             await server.stop()  # the port closes: every reconnect is refused
             t0 = time.monotonic()
@@ -582,9 +664,12 @@ def test_a_controller_gone_is_connection_lost_within_the_budget():
     run(scenario)
 
 
-def test_one_motion_at_a_time():
+@pytest.mark.parametrize("profile", PROFILES)
+def test_one_motion_at_a_time(profile):
+    TOL, RES = read_tol(profile), target_resolution(profile)
+
     async def scenario():
-        async with station() as (model, server, table):
+        async with station(profile=profile) as (model, server, table):
             first = table.move_to(40.0, 0.0)
             with pytest.raises(DeviceError, match="in progress"):
                 table.move_to(0.0, 0.0)
@@ -592,7 +677,7 @@ def test_one_motion_at_a_time():
                 await table.home()
             await first
             await table.move_to(0.0, 0.0)
-            assert [c for c, _ in model.commands] == [Command.MOVE, Command.MOVE]
+            assert [c for c, _ in model.commands] == [Command.MOVE] * (2 * moves_per_move(table))
     run(scenario)
 
 
