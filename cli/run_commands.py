@@ -77,6 +77,9 @@ def run(
     db: Path = typer.Option(Path("var/runs.sqlite"), help="the run store (SQLite)"),
     resume: str = typer.Option(None, help="resume an interrupted or paused run by its id"),
     skip: str = typer.Option("", help="steps to leave out, comma-separated (e.g. levelling,laser_alignment)"),
+    no_free_frames: bool = typer.Option(False, "--no-free-frames",
+                                        help="hands-free: no hand-held frames; the turntable poses come from the "
+                                             "information planner (`mfns plan --no-free-frames` shows them)"),
 ) -> None:
     """Run the CPC sequence; prints the run id first, and the result's path at the end."""
     from cli.sim_commands import simulated_run_context
@@ -96,6 +99,8 @@ def run(
             if run_id is None:
                 config = {"station": station_file.name, "scenario": scenario if station == "sim" else None,
                           "skip": [s for s in skip.split(",") if s]}
+                if no_free_frames:
+                    config["free_frames"] = False
                 if out is not None:
                     config["folder"] = str(out.resolve())
                 run_id = store.create_run(config, station=station_file.name, requested_by="mfns run")

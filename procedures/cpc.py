@@ -43,7 +43,7 @@ from solver.paper_method import PaperMethodError
 from solver.exports import kalibr_camchain, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
-from solver.planning import order_for_travel, plan_camera
+from solver.planning import board_view, order_for_travel, plan_camera
 
 MAX_ADJUSTMENTS = 12
 LEVELLING_READINGS = 3
@@ -350,6 +350,38 @@ def planned_turntable_frames(station: StationFile, per_camera: int = TURNTABLE_F
     return [by_reading[r].pop(0) for r in order]
 
 
+def planner_station(station: StationFile, corner_noise_px: float = 0.1) -> "PlannerStation":
+    """The station file as solver/info_planner.py sees it: nominal geometry, board corners, motion profile."""
+    from solver.info_planner import MotionProfile, PlannerStation
+
+    tt = station.turntable
+    return PlannerStation(station.geometry(), station.board.object_points(),
+                          MotionProfile(tt.max_speed_deg_s, tt.accel_deg_s2, tt.settle_s),
+                          tt.accuracy_arcsec, corner_noise_px, station.tolerances.capture_margin_px)
+
+
+_INFO_PLANS: dict[str, Any] = {}
+
+
+def info_plan(station: StationFile, free_frames: bool = False):  # noqa: ANN201 - a solver.info_planner.InfoPlan
+    """The information-based plan of this station (solver/info_planner.py), computed once per
+    station file and process (a few seconds), so the capture, a resume and the verify step see one plan."""
+    from solver.info_planner import plan_capture, prepare
+
+    key = f"{free_frames}:{station.model_dump_json()}"
+    if key not in _INFO_PLANS:
+        _INFO_PLANS[key] = plan_capture(prepare(planner_station(station)), free_frames=free_frames)
+    return _INFO_PLANS[key]
+
+
+def hands_free(config: dict) -> bool:
+    """The run config's ``free_frames = false``: no hand-held frames, the turntable poses from the information planner."""
+    value = config.get("free_frames", True)
+    if not isinstance(value, bool):
+        raise StepFailed(f"run config: free_frames must be true or false, not {value!r}")
+    return not value
+
+
 def frames_per_camera(config: dict) -> int:
     """The run config's ``turntable_frames_per_camera`` (default 11), checked: StepFailed says what is wrong."""
     n = config.get("turntable_frames_per_camera", TURNTABLE_FRAMES)
@@ -366,9 +398,12 @@ def checked_plan(ctx: StepContext) -> list[tuple[str, str, float, float]]:
     """The planned turntable frames of this run, every target checked against the station's limits
     before anything moves: a run never starts a capture it would have to break off at a limit."""
     station = station_of(ctx)
-    n = frames_per_camera(ctx.config)
     try:
-        planned = planned_turntable_frames(station, n)
+        if hands_free(ctx.config):
+            from solver.info_planner import capture_order
+            planned = capture_order(info_plan(station))
+        else:
+            planned = planned_turntable_frames(station, frames_per_camera(ctx.config))
     except ValueError as exc:  # the planner: no pose within the limits shows a camera the whole board
         raise StepFailed(f"capture plan: {exc}") from exc
     limits = ctx.devices.limits
@@ -386,6 +421,8 @@ class TurntableCapture(Step):
     async def run(self, ctx: StepContext) -> dict:
         station, dev = station_of(ctx), ctx.devices
         planned = checked_plan(ctx)
+        bound = ([(p.worst_ratio, p.worst) for p in info_plan(station).poses if p.kind == "turntable"]
+                 if hands_free(ctx.config) else None)
         done = {f.frame_id for f in ctx.store.frames(ctx.run_id)}
         retaken = []
         # A resumed run may find the table still moving (a crash mid-move): wait until it is at rest,
@@ -411,6 +448,9 @@ class TurntableCapture(Step):
             save_frame(ctx, fid, cid, "turntable", frame.image, reading, frame_counter=frame.frame_counter,
                        planned_deg=[main, aux])
             ctx.progress(n, len(planned), f"{fid} at main {reading[0]:.4f}°, aux {reading[1]:.4f}°")
+            if bound is not None:  # the information planner's bound once this frame is in: worst σ / target
+                ctx.emit("predicted_sigma", frame_id=fid, worst_ratio=bound[n - 1][0], worst=bound[n - 1][1],
+                         target_met=bound[n - 1][0] <= 1.0)
         return {"frames": len(planned), "retaken": retaken}
 
 
@@ -497,8 +537,12 @@ class Verify(Step):
         observations, readings = [], {}
         for cid in station.cameras:
             mine = sorted(p for p in planned if p[1] == cid)  # plan order: the main sweep comes first
+            # Neighbours whose midpoint keeps the whole board in view (of one sweep, in today's plan).
+            pairs = [(a, b) for a, b in zip(mine, mine[1:])
+                     if board_view(station.geometry(), cid, (a[2] + b[2]) / 2, (a[3] + b[3]) / 2,
+                                   station.tolerances.capture_margin_px).visible] or list(zip(mine, mine[1:]))
             for k in range(VERIFY_PER_CAMERA):
-                a, b = mine[k], mine[k + 1]  # neighbours of one sweep: their midpoint keeps the board in view
+                a, b = pairs[k]
                 fid = f"{cid}-verify-{k + 1:02d}"
                 if fid not in done:
                     await ctx.checkpoint()
@@ -531,7 +575,8 @@ class Report(Step):
 
 def cpc_sequence(config: dict) -> list[Step]:
     """The full CPC sequence; ``config["skip"]`` may name steps to leave out (e.g. for a re-capture).
-    With ``config["navigation"]`` the paper's Section 5 check follows the report
+    With ``config["free_frames"] = False`` there are no hand-held frames and the turntable capture
+    takes the information planner's poses (solver/info_planner.py). With ``config["navigation"]`` the paper's Section 5 check follows the report
     (procedures/navigation_step.py: navigating from the LED beacons over a full turn)."""
     from procedures.navigation_step import NavigationTurn  # it uses this module's device helpers
 
@@ -539,7 +584,9 @@ def cpc_sequence(config: dict) -> list[Step]:
     if config.get("navigation") is not None:
         steps.append(NavigationTurn())
     skip = set(config.get("skip", []))
+    if config.get("free_frames", True) is False:  # hands-free: the turntable poses come from the information planner
+        skip.add("free_frames")
     return [s for s in steps if s.name not in skip]
 
 
-__all__ = ["cpc_sequence", "planned_turntable_frames", "reference_camera"]
+__all__ = ["cpc_sequence", "planned_turntable_frames", "reference_camera", "info_plan", "planner_station"]
