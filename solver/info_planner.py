@@ -553,7 +553,7 @@ def greedy_plan(rig: RigModel, candidates: list[Candidate], infos: list[FrameInf
     """Greedy: from ``start``, repeatedly take the turntable candidate with the largest drop of the
     criterion per second (move, settle, capture), until every target is met and the capture is
     one the solver accepts, or no frame cuts the criterion by ``min_gain`` (2 %: one target's σ²
-    by 2 %), or ``max_frames``, or the motion time would pass ``time_budget_s``. ``fixed`` frames
+    by 2 %) or by a quarter of what is left of it, or ``max_frames``, or the motion time would pass ``time_budget_s``. ``fixed`` frames
     (e.g. today's free frames) count from the start. Returns the poses and the information."""
     g = _Greedy(rig, targets, weights)
     info = _prior(rig)
@@ -591,7 +591,7 @@ def greedy_plan(rig: RigModel, candidates: list[Candidate], infos: list[FrameInf
             j = int(np.argmax(score))
             if best is None or score[j] > best[0]:
                 best = (score[j], k, int(np.nonzero(live)[0][j]), gain[j], r2[j])
-        if best is None or not np.isfinite(best[0]) or (best[3] < min_gain and complete):
+        if best is None or not np.isfinite(best[0]) or (best[3] < min(min_gain, 0.25 * f_now) and complete):
             break
         _, k, j, _, r2 = best
         alive[k][j] = False
