@@ -470,6 +470,7 @@ class FreeFrameRequest:
     tilt_deg: float
     tilt_axis: str
     distance_mm: float
+    candidate: Candidate | None = None
 
 
 @dataclass
@@ -772,7 +773,7 @@ def plan_capture(planning: Planning, *, free_frames: bool = True, targets: Targe
             rv = np.asarray(c.rvec)
             axis = "none" if c.tilt_deg < 1 else ("image x" if abs(rv[0]) > abs(rv[1]) else "image y")
             sign = "" if axis == "none" else ("+" if rv[0 if axis == "image x" else 1] > 0 else "-")
-            plan.free_requests.append(FreeFrameRequest(c.camera_id, c.centre_px, c.tilt_deg, sign + axis, c.distance_mm))
+            plan.free_requests.append(FreeFrameRequest(c.camera_id, c.centre_px, c.tilt_deg, sign + axis, c.distance_mm, c))
         plan.free_prediction = predict(rig, chosen + [infos[i] for i in extra], planning.weights, planning.areas)
     return plan
 
