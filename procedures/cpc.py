@@ -44,7 +44,7 @@ from solver.detection import detect_board
 from solver.initial import ObservabilityError
 from solver.intrinsics import CalibrationError
 from solver.paper_method import PaperMethodError
-from solver.exports import kalibr_camchain, opencv_yaml
+from solver.exports import kalibr_camchain, kalibr_losses, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
 from solver.uncertainty import write_covariance_beside
@@ -657,6 +657,9 @@ class Solve(Step):
                 write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
             write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
             write_covariance_beside(ctx.folder, result, sizes)  # covariance.json (docs/FORMATS.md)
+        export_warnings = {"camchain.yaml": kalibr_losses(result, sizes)}
+        for message in export_warnings["camchain.yaml"]:
+            ctx.emit("warning", message=message)
         paper_note = None
         try:  # the baseline is for the record: whatever it does, it cannot fail the run
             paper = await asyncio.to_thread(solve_dataset, dataset, "paper")
@@ -665,7 +668,8 @@ class Solve(Step):
             paper_note = f"method=paper did not give a result: {type(exc).__name__}: {exc}"
             ctx.emit("warning", message=paper_note)
         return {"result": "result.json", "rms_px": result.residuals.rms_px, "paper": paper_note or "result-paper.json",
-                "rejected_frames": result.rejected_frames, "warnings": result.warnings}
+                "rejected_frames": result.rejected_frames, "warnings": result.warnings,
+                "export_warnings": {k: v for k, v in export_warnings.items() if v}}
 
 
 class Verify(Step):
@@ -714,8 +718,17 @@ class Report(Step):
         summary = {cid: {"euler_213_deg": c["euler_213_deg"], "position_in_body_mm": c["position_in_body_mm"],
                          "sigma": {k: c["sigma"][k] for k in ("euler_213_deg", "rotation_body_deg", "position_in_body_mm")}}
                    for cid, c in result["cameras"].items()}
+        lev, laser = ctx.outputs.get("levelling", {}), ctx.outputs.get("laser_alignment", {})
+        solve = ctx.outputs.get("solve", {})
+        preconditions = {  # where each precondition was measured, as read back (deg), and how it ended
+            "levelling": {k: lev.get(k) for k in ("pose_deg", "surface_pose_deg", "tilt_arcsec", "within_tolerance",
+                                                   "override", "placement_override")} if lev else None,
+            "laser_alignment": {k: laser.get(k) for k in ("sweep_pose_deg", "within_tolerance", "override")}
+            if laser else None,
+        }
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
-                "verify": ctx.outputs.get("verify", {})}
+                "verify": ctx.outputs.get("verify", {}), "preconditions": preconditions,
+                "export_warnings": solve.get("export_warnings", {})}
 
 
 def cpc_sequence(config: dict) -> list[Step]:
