@@ -106,6 +106,12 @@ def free_frames(page, shots) -> None:
         if frames >= 3 and not shot_taken:
             expect(page.locator("svg.coverage .mark").first).to_be_visible()
             expect(page.locator(f'figure.camera[data-camera="{camera}"][data-loaded="true"]')).to_have_count(1)
+            expect(page.locator("#coverage-legend")).to_be_visible()
+            expect(page.locator("#free-target")).to_contain_text("Target")
+            page.evaluate("window.scrollTo(0, 0)")
+            for what in ("#free-count", "#coverage-view svg"):  # count and coverage above the fold at 1366 x 768
+                box = page.locator(what).bounding_box()
+                assert box and box["y"] >= 0 and box["y"] + box["height"] <= VIEWPORT["height"], (what, box)
             shots(page, f"free-frames-{camera}")
             shot_taken = True
         hold.click()  # a new pose; the station takes a frame when the board is still and new
@@ -159,6 +165,14 @@ def watch(page, step: str, shots, seen: set) -> None:
         seen.add(step)
         page.click("#pause")  # pause is at hand during the capture, and the run goes on after a resume
         expect(page.locator("#run-state .badge")).to_have_text("paused")
+        expect(page.locator('.step[data-step="turntable_capture"]')).to_have_attribute("data-state", "paused")
+        expect(page.locator("#screen-state .badge")).to_have_text("paused")  # the list and the screen agree
+        message = page.locator("#state-message").inner_text()
+        assert "turntable_capture" not in message and "Turntable capture" in message, message
+        expect(text).to_contain_text("held while paused")  # the step's time left stands still
+        held = page.locator("#run-progress-text").inner_text()
+        page.wait_for_timeout(2500)  # two ticks of the countdown: nothing moves while paused
+        assert page.locator("#run-progress-text").inner_text() == held
         shots(page, "turntable-capture-paused")
         page.click("#resume")
         expect(page.locator("#run-state .badge")).to_have_text("running")
@@ -207,10 +221,21 @@ def test_calibrate_the_simulated_station_from_the_ui(page, service):
     state = drive(page, shots)
     assert state == "done", page.locator("#state-message").inner_text()
     expect(page.locator("#report-table tbody tr")).to_have_count(3)
+    for cid in ("x", "y", "z"):  # every export, the OpenCV files included
+        expect(page.locator(f'#downloads li[data-file="camera-{cid}.yml"] button')).to_be_visible()
+    expect(page.locator("#run-progress-text")).to_contain_text("100 % of the run")
     shots(page, "report")
-    for step in ("levelling", "laser_alignment", "free_frames", "turntable_capture", "verify"):
-        page.click(f'.step[data-step="{step}"]')  # the finished steps stay readable
+    for n, step in enumerate(("preparation", "levelling", "laser_alignment", "free_frames", "turntable_capture", "solve",
+                              "verify", "report"), start=1):
+        page.click(f'.step[data-step="{step}"]')  # the finished steps stay readable, numbered as in the list
         expect(page.locator(f'.screen-inner[data-step="{step}"]')).to_be_visible()
+        expect(page.locator(f'.step[data-step="{step}"] .step-n')).to_have_text(str(n))
+        expect(page.locator("#screen-title")).to_contain_text(f"{n}. ")
+        expect(page.locator(f'.step[data-step="{step}"]')).to_have_attribute("data-state", "done")
+        expect(page.locator("#screen-state .badge")).to_have_text("done")
+        if step == "turntable_capture":  # a finished capture says how many frames, never "1 of 1"
+            expect(page.locator("#progress-text")).to_contain_text(re.compile(r"^(\d+) of \1 frames · complete"))
+            assert not page.locator("#progress-text").inner_text().startswith("1 of 1")
     shots(page, "verify-after-the-run")
 
     page.click("#results-link")
@@ -218,17 +243,31 @@ def test_calibrate_the_simulated_station_from_the_ui(page, service):
     expect(rows).to_have_count(3)
     for i in range(3):
         cells = rows.nth(i).locator("td")
-        for k in (0, 2, 3, 4):  # Euler angles, position, fx fy, cx cy: each with its 1σ
+        assert re.search(r"\d", cells.nth(0).inner_text()), rows.nth(i).inner_text()  # σ about the body axes leads
+        for k in (1, 2, 3, 4):  # Euler angles, position, fx fy, cx cy: each with its 1σ
             assert cells.nth(k).inner_text().count("±") >= 2, rows.nth(i).inner_text()
-        assert re.search(r"\d", cells.nth(1).inner_text()), rows.nth(i).inner_text()  # σ about the body axes
     assert sorted(rows.nth(i).get_attribute("data-camera") for i in range(3)) == ["x", "y", "z"]
     expect(page.locator("#compare table")).to_have_count(3)  # method=paper beside method=joint
+    # camera y's φ is 90.16°: its Euler σ is not the one to read, and the note says why
+    expect(page.locator('#result-table tr[data-camera="y"]')).to_have_attribute("data-gimbal", "near")
+    expect(page.locator("#gimbal-note")).to_contain_text("camera y")
+    expect(page.locator("#compare-y tr.ill td").first).to_be_visible()
+    # the residual plots show the fit's figures (the table's) or the re-prediction, each labelled
+    fit_rms = {rows.nth(i).get_attribute("data-camera"): rows.nth(i).locator("td").nth(5).inner_text() for i in range(3)}
+    per_camera = page.locator("#per-camera-values").inner_text()
+    for cid, rms in fit_rms.items():
+        assert f"{cid} {rms}" in per_camera, (fit_rms, per_camera)
+    expect(page.locator("#plot-per-frame h4")).to_contain_text("fit residual")
     assert page.locator("#plot-per-frame svg .mark").count() >= 3 * 8
     expect(page.locator("#plot-per-camera svg .mark")).to_have_count(3)
     assert page.locator("#plot-vectors svg .mark").count() > 100
     expect(page.locator("#history svg")).to_have_count(3)
     assert page.locator("#history svg .mark").count() >= 3
     shots(page, "results", full_page=True)
+    page.select_option("#residual-source", "predicted")
+    expect(page.locator("#plot-per-frame h4")).to_contain_text("re-prediction from the recorded readings")
+    expect(page.locator("#residual-explain")).to_contain_text("recorded turntable reading")
+    page.select_option("#residual-source", "fit")
     page.select_option("#drift-param", "position_in_body_mm.2")
     page.select_option("#vec-camera", "z")
     assert page.locator("#plot-vectors svg .mark").count() > 100
@@ -241,6 +280,33 @@ def test_calibrate_the_simulated_station_from_the_ui(page, service):
     expect(page.locator("#status-table")).to_contain_text("Main axis")
     expect(page.locator("#jog")).to_be_visible()
     shots(page, "devices")
+    assert not page.errors, page.errors
+
+
+def test_the_device_panel_says_what_it_did(page, service):
+    """Home says "Homing…" at once and "Homed: …" with where the table ended; Stop during a slow jog
+    says so at once and Move is offered again right after (no run is executing: the calibration
+    above has ended)."""
+    shots = Shots("devices")
+    log_in(page, TOKENS["technician"])
+    page.click('#nav a[data-nav="devices"]')
+    expect(page.locator("#status-table")).to_contain_text("Main axis")
+    page.click("#home")
+    expect(page.locator("main .message.info")).to_contain_text("Homing both axes")  # said at once
+    expect(page.locator("main .message.info")).to_have_text(re.compile(r"^Homed: main -?\d+\.\d{4}°, aux -?\d+\.\d{4}°\.$"))
+    expect(page.locator("#jog")).to_be_enabled()
+    shots(page, "homed")
+    page.fill("#jog-main", "20")
+    page.fill("#jog-aux", "0")
+    page.fill("#jog-speed", "2")  # 10 s of travel: the Stop comes well within it
+    page.click("#jog")
+    expect(page.locator("#jog")).to_be_disabled()
+    expect(page.locator("main .message.info")).to_contain_text("Moving to main 20.000°")
+    page.wait_for_function("() => { const t = document.querySelector('#status-table'); return t && /Moving\\s*yes/.test(t.innerText); }")
+    page.click("#stop")
+    expect(page.locator("#jog")).to_be_enabled()  # Move is offered again right after Stop
+    expect(page.locator("main .message.info")).to_have_text(re.compile(r"^Stopped\. The table is at main -?\d"))
+    shots(page, "stopped")
     assert not page.errors, page.errors
 
 

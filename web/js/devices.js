@@ -29,18 +29,45 @@ export async function devicesPage(el, name) {
       h("div", { class: "field" }, h("label", { for: "jog-aux" }, "Auxiliary axis (°)"), auxIn),
       h("div", { class: "field" }, h("label", { for: "jog-speed" }, "Speed (°/s)"), speedIn),
       h("div", { class: "actions" }, button("Move", null, { type: "submit", kind: "primary", id: "jog" })));
-    jog.addEventListener("submit", async (ev) => {
+    // A move's request lasts until the table is there; Stop ends the wait at once (the table's
+    // own stop is what the server is told), so Move is free again right after Stop.
+    let moving = null;  // {controller, what} of the move or home under way
+    const moveBtn = jog.querySelector("#jog");
+    async function motion(what, path, body, reached) {
+      const controller = new AbortController();
+      moving = { controller, what };
+      moveBtn.disabled = true;
+      home.disabled = true;
+      box.info(`${what}…`);
+      try {
+        const out = await post(path, body, { signal: controller.signal });
+        if (moving?.controller === controller) box.info(reached(out));
+      } catch (e) {
+        if (e.name !== "AbortError") box.error(e);
+      } finally {
+        if (moving?.controller === controller) { moving = null; moveBtn.disabled = false; home.disabled = false; }
+      }
+    }
+    const at = (r) => `main ${fmt(r?.main_deg, 4)}°, aux ${fmt(r?.aux_deg, 4)}°`;
+    jog.addEventListener("submit", (ev) => {
       ev.preventDefault();
       const body = { main_deg: Number(mainIn.value), aux_deg: Number(auxIn.value) };
       if (speedIn.value) body.speed_deg_s = Number(speedIn.value);
-      const out = await act(jog.querySelector("#jog"), box, () => post(`${S}/jog`, body));
-      if (out) box.info(`Reached main ${fmt(out.reached?.main_deg, 4)}°, aux ${fmt(out.reached?.aux_deg, 4)}°.`);
+      motion(`Moving to main ${fmt(body.main_deg, 3)}°, aux ${fmt(body.aux_deg, 3)}°`, `${S}/jog`, body, (out) => `Reached ${at(out.reached)}.`);
     });
+    const home = button("Home both axes", () => motion("Homing both axes", `${S}/home`, {}, (out) => `Homed: ${at(out.reached)}.`), { id: "home" });
+    const stop = button("Stop the table", async () => {
+      const was = moving;
+      if (was) { moving = null; was.controller.abort(); moveBtn.disabled = false; home.disabled = false; }
+      box.info(was ? `Stopping (${was.what.toLowerCase()} is stopped)…` : "Stopping the table…");
+      try {
+        await post(`${S}/stop`);
+        box.info(`Stopped.${lastStatus?.turntable ? ` The table is at ${at(lastStatus.turntable)}.` : ""}`);
+      } catch (e) { box.error(e); }
+    }, { id: "stop", kind: "danger" });
     controls = h("div", { class: "card" }, jog,
-      h("div", { class: "actions wrap" },
-        button("Home both axes", (ev) => act(ev.currentTarget, box, async () => { await post(`${S}/home`); box.info("Homed."); }), { id: "home" }),
-        button("Stop the table", (ev) => act(ev.currentTarget, box, async () => { await post(`${S}/stop`); box.info("Stopped."); }), { id: "stop", kind: "danger" }),
-        button("Reset fault", (ev) => act(ev.currentTarget, box, async () => { await post(`${S}/reset-fault`); box.info("Fault reset."); }), { id: "reset-fault" })));
+      h("div", { class: "actions wrap" }, home, stop,
+        button("Reset fault", (ev) => act(ev.currentTarget, box, async () => { await post(`${S}/reset-fault`); }).then((ok) => { if (ok !== undefined) box.info("Fault reset."); }), { id: "reset-fault" })));
   } else {
     controls = h("div", { class: "card" }, h("p", { class: "muted", id: "no-controls" }, `${session.name} (${session.role}) may watch the devices; jog, home, stop and reset need the technician role.`));
   }
@@ -58,10 +85,11 @@ export async function devicesPage(el, name) {
     h("h3", {}, "Cameras"), h("label", { class: "check" }, corners, " draw the detected corners"), cams);
   startViews();
 
-  let idsOpen = false;
+  let idsOpen = false, lastStatus = null;
   const devStream = stream(() => `${S}/events/stream`, {
     onEvent: (type, d) => {
       if (type !== "status") return;
+      lastStatus = d;
       const t = d.turntable, a = d.accelerometer;
       const row = (k, v, cls) => h("tr", {}, h("th", { scope: "row" }, k), h("td", { class: cls }, v));
       clear(status, h("h3", {}, "Status"), h("table", { class: "table compact", id: "status-table" }, h("tbody", {},

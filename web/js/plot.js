@@ -202,8 +202,7 @@ export function laserTrace(points, { angleDeg = 0, squareMm = 15, boardMm, w = 4
     root.append(s("line", { x1: X(mx + b * (y0 - my)), x2: X(mx + b * (y1 - my)), y1: Y(y0), y2: Y(y1), class: "trace-fit" }));
   }
   for (const [x, y] of points) root.append(s("circle", { cx: X(x), cy: Y(y), r: 5, class: "mark spot" }));
-  root.append(s("text", { x: 6, y: h - 6, class: "tick" }, `grid ${squareMm} mm · red: the laser trace · dashed green: the Y grid line it should follow`));
-  return root;
+  return root;  // the caller says what it shows, in a figcaption (text in the SVG would be cut at its width)
 }
 
 /** A turntable axis dial: the actual angle (needle) and the target (hollow marker), limits shaded. */

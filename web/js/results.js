@@ -32,6 +32,13 @@ function param(cam, key) {
   return [v, sig[name]];
 }
 
+/** Is this camera's 2-1-3 Euler triple near gimbal lock (|φ| within 5° of 90°, CONVENTIONS.md)? */
+export function nearGimbalLock(cam) {
+  const phi = cam?.euler_213_deg?.[0];
+  return Number.isFinite(phi) && Math.abs(Math.abs(phi) - 90) < GIMBAL_MARGIN_DEG;
+}
+const GIMBAL_MARGIN_DEG = 5;
+
 const pm = (v, s, d) => (Number.isFinite(s) && s > 0 ? `${fmt(v, d)} ± ${fmt(s, d + 1)}` : fmt(v, d));
 const digits = (key) => (key.startsWith("euler") ? 4 : key.startsWith("position") ? 3 : 2);
 
@@ -48,14 +55,18 @@ export async function resultsPage(el, runId) {
   const cams = Object.keys(joint.cameras || {});
 
   // --- the per-camera table ----------------------------------------------------------------
+  // The σ about the body axes leads: it stays sound where the Euler angles do not (near gimbal lock).
+  const locked = cams.filter((c) => nearGimbalLock(joint.cameras[c]));
   const summary = h("table", { class: "table results", id: "result-table" },
-    h("caption", {}, `method=joint · ${joint.dataset?.frames_used ?? "?"} frames · RMS ${fmt(joint.residuals?.rms_px, 4)} px · corner σ ${fmt(joint.residuals?.sigma_px, 4)} px`),
-    h("thead", {}, h("tr", {}, ["Camera", "Euler 2-1-3 (°) ± 1σ", "Rotation 1σ about the body axes (°)", "Position in body (mm) ± 1σ", "fx, fy (px) ± 1σ", "cx, cy (px) ± 1σ", "RMS (px)"].map((t) => h("th", { scope: "col" }, t)))),
+    h("caption", {}, `method=joint · ${joint.dataset?.frames_used ?? "?"} frames · fit RMS ${fmt(joint.residuals?.rms_px, 4)} px · corner σ ${fmt(joint.residuals?.sigma_px, 4)} px`),
+    h("thead", {}, h("tr", {}, ["Camera", "Rotation 1σ about the body X, Y, Z axes (°)", "Euler 2-1-3 φ, θ, ψ (°) ± 1σ", "Position in body (mm) ± 1σ", "fx, fy (px) ± 1σ", "cx, cy (px) ± 1σ", "Fit RMS (px)"].map((t) => h("th", { scope: "col" }, t)))),
     h("tbody", {}, cams.map((c) => {
       const k = joint.cameras[c], sg = k.sigma || {};
-      return h("tr", { dataset: { camera: c } }, h("th", { scope: "row" }, c),
-        h("td", { class: "num" }, k.euler_213_deg.map((v, i) => pm(v, sg.euler_213_deg?.[i], 4)).join("\n")),
-        h("td", { class: "num" }, (sg.rotation_body_deg || []).map((v) => fmt(v, 5)).join("\n") || "–"),
+      const lock = locked.includes(c);
+      return h("tr", { dataset: { camera: c, gimbal: lock ? "near" : "" } }, h("th", { scope: "row" }, c),
+        h("td", { class: "num lead" }, (sg.rotation_body_deg || []).map((v) => fmt(v, 5)).join("\n") || "–"),
+        h("td", { class: ["num", lock ? "ill" : ""], title: lock ? "near gimbal lock: see the note under the table" : null },
+          k.euler_213_deg.map((v, i) => pm(v, sg.euler_213_deg?.[i], 4)).join("\n"), lock ? h("span", { class: "ill-mark" }, " †") : null),
         h("td", { class: "num" }, k.position_in_body_mm.map((v, i) => pm(v, sg.position_in_body_mm?.[i], 3)).join("\n")),
         h("td", { class: "num" }, [pm(k.intrinsics.fx, sg.fx, 2), pm(k.intrinsics.fy, sg.fy, 2)].join("\n")),
         h("td", { class: "num" }, [pm(k.intrinsics.cx, sg.cx, 2), pm(k.intrinsics.cy, sg.cy, 2)].join("\n")),
@@ -65,6 +76,8 @@ export async function resultsPage(el, runId) {
   const turntable = h("p", { class: "muted", id: "turntable-result" },
     `Turntable in the world (C_t^w): Euler 2-1-3 ${(tt.euler_213_deg || []).map((v, i) => pm(v, tt.sigma?.euler_213_deg?.[i], 4)).join(", ")} °; `,
     `origin ${(tt.origin_in_world_mm || []).map((v, i) => pm(v, tt.sigma?.origin_in_world_mm?.[i], 3)).join(", ")} mm.`);
+  const gimbalNote = locked.length ? h("p", { class: "note", id: "gimbal-note" }, "† ", locked.map((c) => `camera ${c}: φ = ${fmt(joint.cameras[c].euler_213_deg[0], 2)}°`).join(", "),
+    `, within ${GIMBAL_MARGIN_DEG}° of 90°: the 2-1-3 Euler angles are near gimbal lock there (θ and ψ turn about nearly the same axis, so their σ are large and trade off); the σ about the body axes is the measure to read.`) : null;
   const warnings = (joint.warnings || []).length ? h("ul", { class: "warnings" }, joint.warnings.map((w) => h("li", {}, w))) : null;
 
   // --- method=paper beside method=joint ------------------------------------------------------
@@ -76,37 +89,80 @@ export async function resultsPage(el, runId) {
     compare.append(h("div", { class: "compare-grid" }, cams.map((c) => h("table", { class: "table compact", id: `compare-${c}` },
       h("caption", {}, `camera ${c}`),
       h("thead", {}, h("tr", {}, ["", "joint ± 1σ", "paper", "paper − joint"].map((t) => h("th", { scope: "col" }, t)))),
-      h("tbody", {}, [...PARAMS.map(([key, label]) => {
-        const [v, sg] = param(joint.cameras[c], key), [p, ps] = param(paper.cameras?.[c], key), d = digits(key);
-        return h("tr", {}, h("th", { scope: "row" }, label), h("td", { class: "num" }, pm(v, sg, d)),
-          h("td", { class: "num" }, pm(p, ps, d)), h("td", { class: "num" }, fmt(p - v, d)));
-      }),
-      // near gimbal lock (φ, the first angle, near ±90°: camera Y, CONVENTIONS.md) θ and ψ trade off: the angle
-      // between the two rotations says how far apart the two methods really are
-      h("tr", { class: "rotation-apart" }, h("th", { scope: "row" }, "rotation between the two (°)"), h("td", {}, ""),
-        h("td", {}, ""), h("td", { class: "num" }, fmt(angleBetween(joint.cameras[c].rotation_cam_to_body,
-          paper.cameras?.[c]?.rotation_cam_to_body), 4)))])))));
+      h("tbody", {}, [
+        // the rotation errors first: the rotation taking joint's C_k^b to paper's, about the body axes,
+        // and its angle; the Euler differences below are differences of angles, not rotation errors
+        h("tr", { class: "rotation-apart" }, h("th", { scope: "row" }, "rotation paper vs joint, about body X, Y, Z (°)"), h("td", {}, ""),
+          h("td", {}, ""), h("td", { class: "num" }, rotationAbout(joint.cameras[c].rotation_cam_to_body, paper.cameras?.[c]?.rotation_cam_to_body).map((v) => fmt(v, 4)).join("\n"))),
+        h("tr", { class: "rotation-apart" }, h("th", { scope: "row" }, "angle of that rotation (°)"), h("td", {}, ""),
+          h("td", {}, ""), h("td", { class: "num" }, fmt(angleBetween(joint.cameras[c].rotation_cam_to_body,
+            paper.cameras?.[c]?.rotation_cam_to_body), 4))),
+        ...PARAMS.map(([key, label]) => {
+          const [v, sg] = param(joint.cameras[c], key), [p, ps] = param(paper.cameras?.[c], key), d = digits(key);
+          const ill = key.startsWith("euler") && nearGimbalLock(joint.cameras[c]);
+          return h("tr", { class: ill ? "ill" : null }, h("th", { scope: "row" }, label), h("td", { class: "num" }, pm(v, sg, d)),
+            h("td", { class: "num" }, pm(p, ps, d)),
+            ill ? h("td", { class: "num muted", title: `${fmt(p - v, d)}°: near gimbal lock a difference of Euler angles is no rotation error` }, "† n/a")
+              : h("td", { class: "num" }, fmt(p - v, d)));
+        })])))),
+    locked.length ? h("p", { class: "note", id: "compare-gimbal-note" }, `† ${locked.map((c) => `camera ${c}`).join(", ")}: near gimbal lock θ and ψ trade off, so paper − joint of the Euler angles can be degrees while the two rotations differ by a fraction of one; read the rotation rows above.`) : null);
     compare.append(h("div", { class: "plot-card" }, h("h4", {}, "RMS reprojection per camera, joint and paper (px)"),
       barChart(cams.flatMap((c, i) => [
         { label: `${c} joint`, value: joint.cameras[c].intrinsics.rms_px, color: PALETTE[i % PALETTE.length] },
         { label: `${c} paper`, value: paper.cameras?.[c]?.intrinsics?.rms_px ?? NaN, color: "#8a8a8a" }]), { label: "RMS per camera, joint and paper", ylabel: "px", h: 200 })));
   }
 
-  // --- residuals ---------------------------------------------------------------------------
+  // --- residuals: the fit's (what the table says) and the re-prediction from the recorded readings ---
   const res = h("section", { class: "residuals", id: "residuals" }, h("h3", {}, "Residuals"));
-  const perFrame = residuals.missing
-    ? Object.fromEntries(Object.entries(joint.residuals?.per_frame || {}).map(([f, r]) => [f, { camera: f.split("-")[0], rms_px: r, kind: f.includes("-free-") ? "free" : "turntable" }]))
-    : residuals.per_frame || {};
-  const perCamera = residuals.missing ? Object.fromEntries(cams.map((c) => [c, joint.cameras[c].intrinsics.rms_px])) : residuals.per_camera || {};
   const colour = (c) => PALETTE[Math.max(0, cams.indexOf(c)) % PALETTE.length];
-  const frames = Object.entries(perFrame).sort(([a, x], [b, y]) => (x.camera + a).localeCompare(y.camera + b));
-  res.append(h("div", { class: "plot-row" },
-    h("div", { class: "plot-card wide", id: "plot-per-frame" }, h("h4", {}, `RMS per frame (px), ${frames.length} frames, coloured by camera`),
-      barChart(frames.map(([f, r]) => ({ label: f, value: r.rms_px, color: colour(r.camera), title: `${f} (${r.kind}): ${fmt(r.rms_px, 4)} px` })),
-        { label: "RMS per frame", ylabel: "px", w: 760, h: 220, refLine: joint.residuals?.rms_px }),
-      h("p", { class: "legend" }, cams.map((c) => h("span", { class: `key key-${cams.indexOf(c) % PALETTE.length}` }, `camera ${c}`)), " · line: overall RMS")),
-    h("div", { class: "plot-card", id: "plot-per-camera" }, h("h4", {}, "RMS per camera (px)"),
-      barChart(Object.entries(perCamera).sort(([a], [b]) => cams.indexOf(a) - cams.indexOf(b)).map(([c, v]) => ({ label: c, value: v, color: colour(c) })), { label: "RMS per camera", ylabel: "px", w: 320, h: 220 }))));
+  const kindOf = (f) => (f.includes("-free-") ? "free" : "turntable");
+  const SOURCES = {
+    fit: {
+      label: "Fit residual (result.json)",
+      explain: "The solver's own residuals at the solution (turntable frames with their estimated corrections, free frames with their estimated board poses): the figures of the table above.",
+      perFrame: Object.fromEntries(Object.entries(joint.residuals?.per_frame || {}).map(([f, r]) => [f, { camera: f.split("-")[0], rms_px: r, kind: kindOf(f) }])),
+      perCamera: Object.fromEntries(cams.map((c) => [c, joint.cameras[c].intrinsics.rms_px])),
+      overall: joint.residuals?.rms_px,
+      overallLabel: "the fit's overall RMS",
+    },
+  };
+  if (!residuals.missing && residuals.per_frame) {
+    const pts = Object.values(residuals.vectors || {}).flatMap((v) => v.points);
+    const overall = pts.length ? Math.sqrt(pts.reduce((a, q) => a + q[2] ** 2 + q[3] ** 2, 0) / (2 * pts.length)) : NaN;
+    SOURCES.predicted = {
+      label: "Re-prediction from the recorded readings",
+      explain: "Each turntable frame predicted from the result and its recorded turntable reading alone (no per-frame correction): what a user of the calibration would see. Free frames have no prediction without their board pose and keep their fit figure (grey).",
+      perFrame: residuals.per_frame,
+      perCamera: residuals.per_camera || {},
+      overall,
+      overallLabel: "RMS of the re-predicted turntable frames",
+    };
+  }
+  const sourceSel = h("select", { id: "residual-source" }, Object.entries(SOURCES).map(([k, v]) => h("option", { value: k }, v.label)));
+  const resHost = h("div", {});
+  const drawResiduals = () => {
+    const src = SOURCES[sourceSel.value];
+    const predicted = sourceSel.value === "predicted";
+    const frames = Object.entries(src.perFrame).sort(([a, x], [b, y]) => (x.camera + a).localeCompare(y.camera + b));
+    clear(resHost, h("p", { class: "hint", id: "residual-explain" }, src.explain),
+      h("div", { class: "plot-row", dataset: { source: sourceSel.value } },
+        h("div", { class: "plot-card wide", id: "plot-per-frame" }, h("h4", {}, `RMS per frame (px), ${src.label.toLowerCase()}: ${frames.length} frames, coloured by camera`),
+          barChart(frames.map(([f, r]) => ({ label: f, value: r.rms_px, color: predicted && r.kind === "free" ? "#9aa3ad" : colour(r.camera),
+            title: `${f} (${r.kind}${predicted && r.kind === "free" ? ", fit figure" : ""}): ${fmt(r.rms_px, 4)} px` })),
+          { label: `RMS per frame, ${src.label}`, ylabel: "px", w: 760, h: 220, refLine: src.overall }),
+          h("p", { class: "legend" }, cams.map((c) => h("span", { class: `key key-${cams.indexOf(c) % PALETTE.length}` }, `camera ${c}`)),
+            predicted ? h("span", { class: "key key-free" }, "free frame (fit figure)") : null,
+            ` · dashed line: ${src.overallLabel}, ${fmt(src.overall, 4)} px`)),
+        h("div", { class: "plot-card", id: "plot-per-camera" }, h("h4", {}, `RMS per camera (px), ${src.label.toLowerCase()}`),
+          barChart(Object.entries(src.perCamera).sort(([a], [b]) => cams.indexOf(a) - cams.indexOf(b)).map(([c, v]) => ({ label: c, value: v, color: colour(c), title: `camera ${c}: ${fmt(v, 4)} px` })),
+            { label: `RMS per camera, ${src.label}`, ylabel: "px", w: 320, h: 220 }),
+          h("p", { class: "hint", id: "per-camera-values" }, Object.entries(src.perCamera).map(([c, v]) => `${c} ${fmt(v, 4)}`).join(" · "), " px",
+            predicted ? " (turntable frames only)" : " (the table's Fit RMS column)"))));
+  };
+  sourceSel.addEventListener("change", drawResiduals);
+  res.append(h("div", { class: "toolbar" }, h("label", { for: "residual-source" }, "Show"), sourceSel,
+    SOURCES.predicted ? null : h("span", { class: "muted" }, `re-prediction not available: ${residuals.missing || "no residuals for this run"}`)), resHost);
+  drawResiduals();
   const vecHost = h("div", { class: "plot-card", id: "plot-vectors" });
   res.append(vecHost);
   if (residuals.missing || !residuals.vectors) {
@@ -129,7 +185,8 @@ export async function resultsPage(el, runId) {
     camSel.addEventListener("change", () => { fillFrames(); draw(); });
     frameSel.addEventListener("change", draw);
     fillFrames();
-    clear(vecHost, h("h4", {}, "Residual vectors over the image"),
+    clear(vecHost, h("h4", {}, "Residual vectors over the image, re-predicted from the recorded readings"),
+      h("p", { class: "hint" }, "Turntable frames only: predicted minus detected corner, from the result and the frame's recorded turntable reading."),
       h("div", { class: "toolbar" }, h("label", { for: "vec-camera" }, "Camera"), camSel, h("label", { for: "vec-frame" }, "Frame"), frameSel), plotHost);
     draw();
   }
@@ -160,10 +217,24 @@ export async function resultsPage(el, runId) {
     draw();
   }
 
-  el.append(h("section", {}, h("h3", {}, "Per camera, with 1σ"), summary, turntable, warnings), compare, res, hist, downloads(runId, box, run.files?.length ? run.files : undefined),
+  el.append(h("section", {}, h("h3", {}, "Per camera, with 1σ"), summary, gimbalNote, turntable, warnings), compare, res, hist, downloads(runId, box, run.files?.length ? run.files : undefined, joint),
     h("div", { class: "actions" }, button("Reload", (ev) => act(ev.currentTarget, box, () => resultsPage(el, runId)))));
 }
 
+
+/**
+ * The rotation taking A to B (3 x 3 row lists, camera to body) as a rotation vector about the
+ * body axes, degrees: B = exp([δ]×) A, δ = log(B Aᵀ) (DATASET.md's rotation_body_deg convention).
+ */
+function rotationAbout(A, B) {
+  if (!A || !B) return [NaN, NaN, NaN];
+  const R = [0, 1, 2].map((i) => [0, 1, 2].map((j) => B[i].reduce((a, _, k) => a + B[i][k] * A[j][k], 0)));
+  const c = Math.max(-1, Math.min(1, (R[0][0] + R[1][1] + R[2][2] - 1) / 2));
+  const angle = Math.acos(c);
+  const v = [R[2][1] - R[1][2], R[0][2] - R[2][0], R[1][0] - R[0][1]];
+  const k = angle < 1e-9 ? 0.5 : angle / (2 * Math.sin(angle));
+  return v.map((x) => (x * k * 180) / Math.PI);
+}
 
 /** The angle (degrees) of the rotation taking A to B (3 x 3 row lists): acos((tr(AᵀB) − 1) / 2). */
 function angleBetween(A, B) {

@@ -7,8 +7,8 @@ import { go, may, onLeave, session } from "./app.js";
 import { act, button, clear, fmt, fmtDuration, fmtTime, h, messageBox } from "./dom.js";
 import { bubbleLevel, coverageMap, dial, laserTrace } from "./plot.js";
 import { STEPS, stateBadge } from "./runs.js";
+import { ActiveClock, STATUS_BADGE, STATUS_TEXT, TERMINAL, humanize, overall, stepDurations, stepStatus, stepTitle, wasAborted } from "./runclock.js";
 
-const TERMINAL = new Set(["done", "failed", "aborted"]);
 const OPERATOR_STEPS = new Set(["preparation", "levelling", "laser_alignment", "free_frames", "navigation"]);
 
 /** What each step asks of the person, and why (shown on its screen). */
@@ -68,8 +68,6 @@ export const GUIDE = {
   },
 };
 
-function stepTitle(name) { return (STEPS.find(([n]) => n === name) || [name, name])[1]; }
-
 export async function runPage(el, runId) {
   const box = messageBox();
   let detail = await get(`/runs/${encodeURIComponent(runId)}`);
@@ -85,12 +83,16 @@ export async function runPage(el, runId) {
   const st = {
     state: detail.state, message: detail.message, steps: {}, live: null, viewing: null, prompt: null,
     guidance: {}, progress: null, progressStart: null, frames: [], lastFrame: null, logs: [], warnings: [],
-    free: {}, device: null, lastSeq: 0, stepStarted: {},
+    free: {}, device: null, lastSeq: 0, stepStarted: {}, clock: new ActiveClock(), typical: {}, historyRuns: 0,
+    laserSweep: 0, laserGuidanceSweep: 0, frozenLeft: null, redo: null,
   };
   for (const s of detail.steps) {
-    st.steps[s.name] = { state: s.state, outputs: s.outputs, message: s.message };
+    st.steps[s.name] = { state: s.state, outputs: s.outputs, message: s.message, attempts: s.attempts };
     if (s.state === "running") st.live = s.name;
   }
+  /** The step's place in the CPC sequence (1-based): the same in the list and on its screen, skipped or not. */
+  const stepNumber = (name) => SHOWN.findIndex(([n]) => n === name) + 1;
+  const status = (name) => stepStatus(name, { steps: st.steps, skip, runState: st.state, prompt: st.prompt });
   if (detail.prompt) st.prompt = detail.prompt;
 
   // --- the page's frame -------------------------------------------------------------------
@@ -102,6 +104,9 @@ export async function runPage(el, runId) {
   const side = h("aside", { class: "side" });
   const strip = h("div", { class: "device-strip", id: "device-strip", "aria-label": "Station status" });
   const logList = h("ol", { class: "log", id: "event-log" });
+  const runBar = h("progress", { id: "run-progress", max: 1, value: 0, "aria-label": "Progress of the whole run" });
+  const runText = h("span", { id: "run-progress-text", class: "run-progress-text" });
+  const overallEl = h("div", { class: "run-progress", id: "run-overall" }, runBar, runText);
   const resultsLink = h("a", { class: "btn primary", id: "results-link", href: `#/results/${encodeURIComponent(runId)}`, hidden: true }, "Results");
 
   clear(el,
@@ -109,7 +114,7 @@ export async function runPage(el, runId) {
       h("h2", {}, "Run ", h("span", { class: "mono" }, runId)), badge,
       h("span", { class: "muted" }, `station ${detail.station}${station.simulated ? " (simulated)" : ""} · by ${detail.requested_by} · ${fmtTime(detail.created)}`),
       resultsLink),
-    h("div", { class: "run-bar" }, controls, stateMsg, strip),
+    h("div", { class: "run-bar" }, controls, stateMsg, strip, overallEl),
     box,
     h("div", { class: "run-body" }, h("div", { class: "run-left" }, h("nav", { class: "steps-nav", "aria-label": "Steps of the run" }, stepper), side),
       screenHost));
@@ -152,25 +157,62 @@ export async function runPage(el, runId) {
   function renderHead() {
     clear(badge, stateBadge(st.state));
     stateMsg.textContent = st.state === "waiting_for_operator" ? "Waiting for you: the station asks below." :
-      st.message || (st.state === "queued" ? "Queued: it starts when the station is free." : "");
+      humanize(st.message) || (st.state === "queued" ? "Queued: it starts when the station is free." : "");
     resultsLink.hidden = st.state !== "done";
+    renderOverall();
+  }
+
+  // --- the whole run: progress and time left (frozen while paused) -----------------------------
+  function currentProgress() {
+    const name = st.live;
+    if (!name || TERMINAL.has(st.state)) return null;
+    const p = st.progress, s0 = st.progressStart;
+    const elapsedS = st.stepStarted[name] !== undefined ? (st.clock.at() - st.stepStarted[name]) / 1000 : 0;
+    let leftS = null, fraction = null;
+    if (p && p.total) {
+      fraction = Math.min(1, p.done / p.total);
+      if (s0 && p.done > s0.done) {
+        const rate = (p.active - s0.active) / (p.done - s0.done);  // active ms per item
+        leftS = Math.max(0, (rate * (p.total - p.done) - (st.clock.at() - p.active)) / 1000);
+      }
+    }
+    return { name, fraction, leftS, elapsedS };
+  }
+
+  function renderOverall() {
+    const o = overall(steps, status, st.typical, currentProgress());
+    runBar.value = TERMINAL.has(st.state) && st.state === "done" ? 1 : o.fraction;
+    const where = st.live && !TERMINAL.has(st.state) ? ` · now ${stepNumber(st.live)}. ${stepTitle(st.live)}` : "";
+    let left = "";
+    if (TERMINAL.has(st.state)) left = st.state === "done" ? " · complete" : ` · ${st.state}`;
+    else if (st.state === "queued") left = " · not started";
+    else if (!st.clock.running) {  // paused or interrupted: the time left stands still
+      if (st.frozenLeft === null) st.frozenLeft = o.leftS;
+      left = Number.isFinite(st.frozenLeft) ? ` · about ${fmtDuration(st.frozenLeft)} left once resumed (held while ${st.state})` : ` · ${st.state}`;
+    } else {
+      st.frozenLeft = null;
+      left = Number.isFinite(o.leftS) ? ` · about ${fmtDuration(o.leftS)} left${st.historyRuns ? ` (from ${st.historyRuns} earlier run${st.historyRuns === 1 ? "" : "s"} of this station)` : ""}`
+        : " · time left: known once a run of this station has finished";
+    }
+    runText.textContent = `${o.done} of ${o.total} steps done · ${fmt(100 * (st.state === "done" ? 1 : o.fraction), 0)} % of the run${where}${left}`;
+    overallEl.dataset.leftS = Number.isFinite(o.leftS) ? String(Math.round(o.leftS)) : "";
   }
 
   let stepperKey = null;
   function renderStepper() {
-    const key = JSON.stringify([st.viewing, st.live, STEPS.map(([n]) => st.steps[n]?.state)]);
+    const key = JSON.stringify([st.viewing, st.live, SHOWN.map(([n]) => status(n))]);
     if (key === stepperKey) return;
     stepperKey = key;
     const focused = stepper.contains(document.activeElement) ? document.activeElement.dataset.step : null;
-    clear(stepper, SHOWN.map(([n, title], i) => {
+    clear(stepper, SHOWN.map(([n, title]) => {
       const skipped = skip.has(n);
-      const s = skipped ? "skipped" : (st.steps[n]?.state || "pending");
+      const s = status(n);
       const current = (st.viewing || st.live) === n;
       const b = h("button", { type: "button", class: ["step", `step-${s}`, current ? "current" : ""], disabled: skipped,
-        "aria-current": current ? "step" : null, dataset: { step: n },
+        "aria-current": current ? "step" : null, dataset: { step: n, state: s },
         onclick: () => { st.viewing = n === st.live ? null : n; rebuildScreen(); renderStepper(); } },
-        h("span", { class: "step-n" }, String(i + 1)), h("span", { class: "step-title" }, title),
-        h("span", { class: "step-state" }, s === "waiting" ? "" : s.replaceAll("_", " ")));
+        h("span", { class: "step-n" }, String(stepNumber(n))), h("span", { class: "step-title" }, title),
+        h("span", { class: "step-state" }, STATUS_TEXT[s] || s));
       return h("li", {}, b);
     }));
     if (focused) stepper.querySelector(`[data-step="${focused}"]`)?.focus();
@@ -207,9 +249,9 @@ export async function runPage(el, runId) {
     const promptHost = h("div", { class: "prompt-host", id: "prompt-host" });
     const simHost = h("div", { class: "sim-host", id: "sim-host" });
     const live = h("div", { class: "live" });
+    const badgeHost = h("span", { id: "screen-state" });
     const head = h("header", { class: "screen-head" },
-      h("h3", { id: "screen-title" }, `${steps.indexOf(name) + 1}. ${stepTitle(name)}`),
-      rec?.state ? stateBadge(rec.state) : stateBadge("pending"),
+      h("h3", { id: "screen-title" }, `${stepNumber(name)}. ${stepTitle(name)}`), badgeHost,
       st.viewing ? button("Follow the run", () => { st.viewing = null; rebuildScreen(); renderStepper(); }, { id: "follow", kind: "small" }) : null);
     const operator = OPERATOR_STEPS.has(name);
     const el = h("div", { class: "screen-inner", dataset: { step: name } }, head,
@@ -221,7 +263,14 @@ export async function runPage(el, runId) {
           promptHost, simHost),
         live));
     const view = VIEWS[name] ? VIEWS[name](live, name) : { update() {} };
-    return { el, name, promptHost, simHost, update: () => view.update(), stop: () => view.stop && view.stop() };
+    let shown = null;
+    const badge = () => {  // the same status as the list's, from the same function
+      const s = status(name);
+      if (s === shown) return;
+      shown = s;
+      clear(badgeHost, h("span", { class: `badge state-${STATUS_BADGE[s] || s}`, dataset: { state: s } }, STATUS_TEXT[s] || s));
+    };
+    return { el, name, promptHost, simHost, update: () => { badge(); view.update(); }, stop: (why) => view.stop && view.stop(why) };
   }
 
   // --- the operator prompt --------------------------------------------------------------------
@@ -229,7 +278,7 @@ export async function runPage(el, runId) {
   function renderPrompt(force = false) {
     if (!screen) return;
     const p = st.prompt && st.prompt.step === screen.name && st.state === "waiting_for_operator" ? st.prompt : null;
-    const key = p ? `${p.seq}` : `none/${st.prompt && st.state === "waiting_for_operator" ? st.prompt.seq : ""}`;
+    const key = p ? `${p.seq}` : `none/${st.prompt && st.state === "waiting_for_operator" ? st.prompt.seq : ""}/${st.redo && st.state === "paused" ? st.redo.step : ""}/${status(screen.name)}`;
     if (key === promptKey && !force) return;
     promptKey = key;
     renderSim(p);
@@ -240,18 +289,37 @@ export async function runPage(el, runId) {
       renderSim(null);
       return;
     }
+    if (!p && st.redo && st.state === "paused") {
+      renderRedo();
+      return;
+    }
     if (!p) {
       const rec = st.steps[screen.name];
-      clear(screen.promptHost, rec?.state === "failed" ? h("div", { class: "message error", role: "alert" }, `This step failed: ${rec.message || ""}`) : null);
+      const s = status(screen.name);
+      clear(screen.promptHost, s === "aborted" ? h("div", { class: "message error", role: "status", id: "step-ended" },
+        wasAborted(rec) && rec.message !== "aborted" ? `This step was aborted: ${humanize(rec.message.replace(/^aborted\s*/, "")).replace(/^\((.*)\)$/, "$1")}` : "This step was aborted: the run was aborted while it ran.")
+        : s === "failed" ? h("div", { class: "message error", role: "alert", id: "step-ended" }, `This step failed: ${humanize(rec?.message || st.message || "")}`) : null);
       return;
     }
     const pbox = messageBox();
     const confirmLabel = screen.name === "free_frames" ? "Coverage is good: confirm" : "Done: confirm";
     const items = [h("h4", {}, "The station asks"), h("p", { class: "prompt-text", id: "prompt-text" }, p.prompt)];
     const confirmBtn = button(confirmLabel, (ev) => act(ev.currentTarget, pbox, () => confirm({})), { id: "confirm", kind: "primary" });
-    items.push(technician ? h("div", { class: "actions" }, confirmBtn) : h("p", { class: "muted" }, "A technician answers this prompt."));
+    const why = h("p", { class: "hint gate", id: "confirm-why", "aria-live": "polite", hidden: true });
+    items.push(technician ? h("div", { class: "actions" }, confirmBtn) : h("p", { class: "muted" }, "A technician answers this prompt."), why);
     const props = p.schema?.properties || {};
-    if (technician && props.accept) {
+    if (technician && p.step === "free_frames") {
+      const reason = h("textarea", { id: "override-reason", rows: 2, maxlength: 2000, "aria-describedby": "override-help" });
+      const key = props.override ? "override" : props.accept ? "accept" : null;
+      items.push(h("details", { class: "accept", id: "override", hidden: true }, h("summary", {}, "Confirm below the coverage target, with a reason"),
+        h("p", { id: "override-help", class: "hint" }, "Fewer views than the target give wider 1σ on this camera's intrinsics; the reason is recorded with the run."),
+        h("label", { for: "override-reason" }, "Reason"), reason,
+        h("div", { class: "actions" }, button("Confirm with this reason", (ev) => act(ev.currentTarget, pbox, () => {
+          if (!reason.value.trim()) throw new Error("give a reason for confirming below the coverage target");
+          return confirm(key ? { [key]: true, reason: reason.value.trim() } : {});
+        }), { id: "override-confirm" }))));
+    }
+    if (technician && props.accept && p.step !== "free_frames") {
       const reason = h("textarea", { id: "accept-reason", rows: 2, maxlength: 2000, "aria-describedby": "accept-help" });
       items.push(h("details", { class: "accept" }, h("summary", {}, "Accept it as it is, out of tolerance"),
         h("p", { id: "accept-help", class: "hint" }, "The run goes on without this adjustment; the reason is recorded with the run."),
@@ -262,7 +330,83 @@ export async function runPage(el, runId) {
         }), { id: "accept" }))));
     }
     items.push(pbox);
-    clear(screen.promptHost, h("div", { class: "card prompt", role: "region", "aria-label": "Operator prompt", dataset: { seq: String(p.seq), step: p.step } }, items));
+    clear(screen.promptHost, h("div", { class: "card prompt", role: "region", "aria-label": "Operator prompt", dataset: { seq: String(p.seq), step: p.step, kind: p.kind || "" } }, items));
+    gateConfirm();
+  }
+
+  /**
+   * The free-frames goal of the camera asked for: the minimum the step accepts and the target it
+   * calls enough, from the prompt (or its guidance); `minimum` stays null if the API says none.
+   */
+  function freeGoal() {
+    const p = st.prompt, g = st.guidance.free_frames || {};
+    const num = (...xs) => xs.find((x) => Number.isFinite(x)) ?? null;
+    return {
+      camera: p?.camera || g.camera,
+      frames: num(g.frames, 0),
+      minimum: num(g.min_frames, p?.min_frames, g.minimum_frames, p?.minimum_frames),
+      allowed: typeof g.confirm_allowed === "boolean" ? g.confirm_allowed : null,
+      refusal: g.confirm_refusal || null,
+      overridable: typeof g.override_allowed === "boolean" ? g.override_allowed : null,
+      target: num(p?.target_frames, g.target_frames, p?.target, g.target),
+      coverageTarget: num(p?.coverage_target, g.coverage_target),
+      covered: num(g.covered_fraction),
+      done: Boolean(g.done),
+    };
+  }
+
+  /** Never offer a confirm the step would refuse: below the minimum it is off (and says why), below the target it needs a reason. */
+  function gateConfirm() {
+    if (!screen || screen.name !== "free_frames") return;
+    const btn = screen.promptHost.querySelector("#confirm"), why = screen.promptHost.querySelector("#confirm-why");
+    const over = screen.promptHost.querySelector("#override");
+    if (!btn || !why) return;
+    const f = freeGoal();
+    if (!st.guidance.free_frames || st.guidance.free_frames.camera !== f.camera) return;
+    let text = "", overridable = false;
+    if (f.allowed === true || (f.allowed === null && f.done)) {
+      text = "";
+    } else if (f.overridable === false || (f.minimum !== null && f.frames < f.minimum)) {
+      text = f.minimum !== null && f.frames < f.minimum
+        ? `Not yet: camera ${f.camera} has ${f.frames} free frame${f.frames === 1 ? "" : "s"}; the step needs at least ${f.minimum} (Zhang's method), so a confirm now would be refused. Hold the board at ${f.minimum - f.frames} more new pose${f.minimum - f.frames === 1 ? "" : "s"}.`
+        : `Not yet: ${f.refusal || "the step would refuse a confirm now"}`;
+    } else if (!f.done || f.allowed === false) {
+      const targets = [f.target !== null ? `${f.target} frames` : null, f.coverageTarget !== null ? `${fmt(100 * f.coverageTarget, 0)} % of the image covered` : null].filter(Boolean);
+      text = `Below the coverage target (${targets.join(" or ") || "every spread meter full"}): ${f.frames} frames, ${fmt(100 * (f.covered || 0), 0)} % covered. Keep going, or confirm below the target with a reason.`;
+      overridable = true;
+    }
+    btn.disabled = Boolean(text);
+    btn.title = text || "";
+    why.hidden = !text;
+    why.textContent = text;
+    btn.setAttribute("aria-describedby", "confirm-why");
+    if (over) over.hidden = !overridable;
+  }
+
+  /** The run paused because a step failed for want of data: the reason, and "Redo this step" (nothing taken before is lost). */
+  function renderRedo() {
+    const r = st.redo;
+    if (screen.name !== r.step) {
+      clear(screen.promptHost, h("div", { class: "message error", role: "status" }, `Step ${stepNumber(r.step)}. ${stepTitle(r.step)} failed: ${humanize(r.message)}. `,
+        button(`Go to ${stepTitle(r.step)}`, () => { st.viewing = r.step; rebuildScreen(); renderStepper(); }, { id: "go-redo", kind: "small" })));
+      return;
+    }
+    const rbox = messageBox();
+    const redo = (step) => (ev) => act(ev.currentTarget, rbox, async () => {
+      await post(`/runs/${runId}/redo`, step && step !== r.step ? { step } : {});
+      st.viewing = null;
+      await refresh();
+    });
+    const earlier = (r.redoable || []).filter((n) => n !== r.step && !skip.has(n));
+    const pick = earlier.length ? h("select", { id: "redo-from" }, earlier.map((n) => h("option", { value: n }, `${stepNumber(n)}. ${stepTitle(n)}`))) : null;
+    clear(screen.promptHost, h("div", { class: "card prompt redo", role: "region", "aria-label": "Recovery", dataset: { step: r.step } },
+      h("h4", {}, "This step could not finish"),
+      h("p", { class: "prompt-text", id: "redo-reason" }, `${humanize(r.message)}.`),
+      h("p", { class: "hint" }, "The run is paused. Nothing taken before is lost: the step starts again from what it already has."),
+      technician ? h("div", { class: "actions wrap" }, button("Redo this step", redo(null), { id: "redo", kind: "primary" }),
+        pick ? [h("label", { for: "redo-from" }, "or go back to"), pick, button("Redo from there", (ev) => redo(pick.value)(ev), { id: "redo-from-button" })] : null)
+        : h("p", { class: "muted" }, "A technician can redo it."),
+      rbox));
   }
 
   async function confirm(inputs) {
@@ -329,9 +473,12 @@ export async function runPage(el, runId) {
   }
 
   // --- live views of the steps ------------------------------------------------------------------
+  /** Live camera views belong to a run that has not ended (after it, the Devices page has them). */
+  const liveAllowed = () => !TERMINAL.has(st.state);
+  const endedNote = () => ({ el: h("p", { class: "muted live-ended" }, `The run has ended (${st.state}): no live view here; the Devices page shows the cameras.`), stop() {} });
   const VIEWS = {
     preparation(live) {
-      const cams = cameraGrid(station, station.cameras, { width: 400, intervalMs: 2500 });
+      const cams = liveAllowed() ? cameraGrid(station, station.cameras, { width: 400, intervalMs: 2500 }) : endedNote();
       const ids = h("div", { class: "identities" });
       live.append(h("h4", {}, "Live camera views, detected corners drawn"), cams.el, ids);
       return {
@@ -368,14 +515,24 @@ export async function runPage(el, runId) {
       const trace = h("div", { class: "laser-view", id: "laser-view" });
       const nums = h("div", { class: "numbers" });
       const prog = progressView();
-      const cam = cameraPicker(station, { width: 480, intervalMs: 2000, initial: station.cameras[station.cameras.length - 1] });
+      const cam = liveAllowed() ? cameraPicker(station, { width: 480, intervalMs: 2000, initial: station.cameras[station.cameras.length - 1] }) : endedNote();
       live.append(prog.el, h("div", { class: "two" }, trace, nums), h("h4", {}, "Live camera view"), cam.el);
       return {
         update() {
-          prog.update(st.live === "laser_alignment" ? st.progress : null);
+          prog.update(st.live === "laser_alignment" && status("laser_alignment") !== "done" ? liveProgress() : null);
           const g = st.guidance.laser_alignment || (st.steps.laser_alignment?.outputs?.trace_mm ? st.steps.laser_alignment.outputs : null);
           if (!g) { clear(trace, h("p", { class: "muted" }, "The trace appears after the first sweep of the auxiliary axis.")); clear(nums); return; }
-          clear(trace, laserTrace(g.trace_mm || [], { angleDeg: g.trace_angle_deg, squareMm: station.board?.square_mm || 15 }));
+          const sweeping = status("laser_alignment") === "running" && st.laserSweep > st.laserGuidanceSweep;
+          const squareMm = station.board?.square_mm || 15;
+          clear(trace, h("figure", { class: ["laser-figure", sweeping ? "stale" : ""] },
+            laserTrace(g.trace_mm || [], { angleDeg: g.trace_angle_deg, squareMm }),
+            h("figcaption", { class: "hint", id: "laser-caption" }, `${sweeping ? `Sweep ${st.laserGuidanceSweep}, before your turn. ` : st.laserGuidanceSweep ? `Sweep ${st.laserGuidanceSweep}. ` : ""}`,
+              `Grid ${squareMm} mm; red: the laser trace fitted to the spots; dashed green: the board's Y grid line it should follow.`)));
+          if (sweeping) {
+            clear(nums, h("p", { class: "message info", id: "laser-sweeping", role: "status" },
+              `Sweep ${st.laserSweep} under way: the trace and the guidance are renewed when it ends. Keep clear of the board.`));
+            return;
+          }
           const dir = g.turn_about_z_deg > 0 ? "counter-clockwise seen from above" : "clockwise seen from above";
           clear(nums, h("table", { class: "table compact", id: "laser-table" }, h("tbody", {},
             h("tr", {}, h("th", { scope: "row" }, "Trace angle"), h("td", { id: "trace-angle" }, `${fmt(g.trace_angle_deg, 3)}°`)),
@@ -392,26 +549,39 @@ export async function runPage(el, runId) {
       const cov = h("div", { class: "coverage-view", id: "coverage-view" });
       const nums = h("div", { class: "numbers" });
       const quality = h("div", { class: "quality" });
-      live.append(camHost, h("div", { class: "cov-row" }, cov, nums), quality);
+      // the count and the coverage first: they are what says when to stop (above the fold at 1366 x 768)
+      live.append(h("div", { class: "cov-row" }, cov, nums), camHost, quality);
       let camView = null, camFor = null;
       return {
         update() {
           const g = st.guidance.free_frames;
           const cid = g?.camera;
-          if (cid && cid !== camFor && st.live === "free_frames") {
+          if (cid && cid !== camFor && st.live === "free_frames" && liveAllowed()) {
             camView?.stop();
             camFor = cid;
             camView = cameraView(station, cid, { width: 480, intervalMs: 900 });
             clear(camHost, h("h4", {}, `Camera ${cid}, live, detected corners drawn`), camView.el);
           } else if (st.live !== "free_frames" && camView) { camView.stop(); camView = null; camFor = null; clear(camHost); }
+          const goal = freeGoal();
+          const countData = (x) => ({ camera: cid, frames: String(x.frames), target: String(x.target), done: String(Boolean(x.done)),
+            minimum: goal.minimum === null ? "" : String(goal.minimum) });
+          const targetText = () => h("p", { class: "hint", id: "free-target" }, `Target: ${goal.target ?? "?"} frames, or every spread meter full`,
+            goal.coverageTarget !== null ? ` with ${fmt(100 * goal.coverageTarget, 0)} % of the image covered` : "",
+            goal.minimum !== null ? `; at least ${goal.minimum} to confirm.` : ".");
           if (g?.coverage_map) {
-            clear(cov, h("h4", {}, `Coverage of camera ${cid}'s image`), coverageMap(g.coverage_map));
+            clear(cov, h("h4", {}, `Coverage of camera ${cid}'s image`), coverageMap(g.coverage_map),
+              h("p", { class: "legend cov-legend", id: "coverage-legend" }, h("span", { class: "key key-covered" }, "corners of a taken frame fell here"),
+                h("span", { class: "key key-empty" }, "not covered yet: move the board there")));
             const p = g.progress || {};
-            clear(nums, h("p", { id: "free-count", dataset: { camera: cid, frames: String(g.frames), target: String(g.target), done: String(Boolean(g.done)) } }, `Frames: ${g.frames} of ${g.target} · covered ${fmt(100 * (g.covered_fraction || 0), 0)} % of the image${g.done ? " · done" : ""}`),
-              ...["x", "y", "size", "skew"].map((k) => meter(`spread in ${k}`, p[k] || 0)));
+            clear(nums, h("p", { id: "free-count", class: "free-count", dataset: countData(g) },
+              `Camera ${cid}: ${g.frames} of ${g.target} frames · ${fmt(100 * (g.covered_fraction || 0), 0)} % of the image covered${g.done ? " · target reached" : ""}`),
+              targetText(),
+              ...["x", "y", "size", "skew"].map((k) => meter(`spread in ${k}`, p[k] || 0)),
+              h("p", { class: "hint" }, "Each meter is full when the board's views spread enough that way (across the image, near and far, tilted)."));
           } else if (g) {
-            clear(nums, h("p", { id: "free-count", dataset: { camera: cid, frames: String(g.frames), target: String(g.target), done: String(Boolean(g.done)) } }, `Camera ${cid}: ${g.frames} of ${g.target} frames`));
+            clear(nums, h("p", { id: "free-count", class: "free-count", dataset: countData(g) }, `Camera ${cid}: ${g.frames} of ${g.target} frames`), targetText());
           }
+          gateConfirm();
           const rows = Object.entries(st.free).flatMap(([c, f]) => f.frames.map((fr) => [c, fr]));
           const outs = st.steps.free_frames?.outputs || {};
           clear(quality, h("h4", {}, "Frames taken (per-frame quality)"), rows.length ? h("table", { class: "table compact", id: "free-frames-table" },
@@ -423,7 +593,7 @@ export async function runPage(el, runId) {
           Object.keys(outs).length ? h("p", {}, "Per camera: ", Object.entries(outs).map(([c, o]) => `${c}: ${o.frames} frames, ${fmt(100 * (o.covered_fraction || 0), 0)} % covered`).join(" · ")) : null);
           updateSimHint();
         },
-        stop: () => camView?.stop(),
+        stop: (why) => camView?.stop(why),
       };
     },
     turntable_capture(live) {
@@ -434,7 +604,10 @@ export async function runPage(el, runId) {
       let camView = null, camFor = null;
       return {
         update() {
-          prog.update(st.live === "turntable_capture" ? st.progress : (st.steps.turntable_capture?.state === "done" ? { done: 1, total: 1, message: "all frames taken" } : null));
+          const out = st.steps.turntable_capture?.outputs;
+          prog.update(st.live === "turntable_capture" && st.steps.turntable_capture?.state !== "done" ? liveProgress()
+            : status("turntable_capture") === "done" && Number.isFinite(out?.frames)
+              ? { done: out.frames, total: out.frames, unit: "frames", final: true, message: `all ${out.frames} turntable frames taken${out.retaken?.length ? `, ${out.retaken.length} retaken once` : ""}` } : null);
           const t = st.device?.turntable;
           const target = st.movingTo || st.lastFrame?.planned || null;  // the move under way, else the last frame's
           clear(dials, h("h4", {}, "Turntable: needle actual, circle target"),
@@ -443,14 +616,14 @@ export async function runPage(el, runId) {
               h("figure", {}, dial("aux", t?.aux_deg, target?.[1]), h("figcaption", {}, `aux: actual ${fmt(t?.aux_deg, 3)}°, target ${fmt(target?.[1], 3)}°`))),
             st.lastFrame ? h("p", { class: "muted" }, `last frame ${st.lastFrame.id} (camera ${st.lastFrame.camera}): read main ${fmt(st.lastFrame.reading?.main, 4)}°, aux ${fmt(st.lastFrame.reading?.aux, 4)}°`) : null);
           const cid = st.lastFrame?.camera;
-          if (cid && cid !== camFor && st.live === "turntable_capture") {
+          if (cid && cid !== camFor && st.live === "turntable_capture" && liveAllowed()) {
             camView?.stop();
             camFor = cid;
             camView = cameraView(station, cid, { width: 400, intervalMs: 2500 });
             clear(camHost, h("h4", {}, `Camera ${cid}, live`), camView.el);
           } else if (st.live !== "turntable_capture" && camView) { camView.stop(); camView = null; camFor = null; }
         },
-        stop: () => camView?.stop(),
+        stop: (why) => camView?.stop(why),
       };
     },
     solve(live) {
@@ -472,7 +645,7 @@ export async function runPage(el, runId) {
       live.append(prog.el, out);
       return {
         update() {
-          prog.update(st.live === "verify" ? st.progress : null);
+          prog.update(st.live === "verify" && status("verify") !== "done" ? liveProgress() : null);
           const o = st.steps.verify?.outputs;
           clear(out, o?.held_back_rms_px ? h("table", { class: "table compact", id: "verify-table" },
             h("thead", {}, h("tr", {}, h("th", { scope: "col" }, "Held-back frame"), h("th", { scope: "col" }, "RMS (px)"))),
@@ -484,20 +657,31 @@ export async function runPage(el, runId) {
     report(live) {
       const out = h("div", {});
       live.append(out);
+      let key = null, reportResult = null, asked = false;
       return {
         update() {
           const o = st.steps.report?.outputs;
-          if (!o) { clear(out, h("p", { class: "muted" }, "Not run yet.")); return; }
+          if (!o) { clear(out, h("p", { class: "muted" }, "Not run yet.")); key = null; return; }
+          if (!asked) {  // the result says what an export cannot hold (k3 in camchain.yaml)
+            asked = true;
+            get(`/runs/${encodeURIComponent(runId)}/result`).then((r) => { reportResult = r; screen?.update(); }).catch(() => {});
+          }
+          const k = JSON.stringify([detail.files, Boolean(reportResult), Object.keys(o.summary || {})]);
+          if (k === key) return;  // rebuilt only when it changes: a click on a download stays a click
+          key = k;
           clear(out, h("p", {}, "The run is complete. ", h("a", { href: `#/results/${encodeURIComponent(runId)}`, id: "report-results" }, "Open the results page"), "."),
             h("table", { class: "table compact", id: "report-table" }, h("thead", {}, h("tr", {}, ["Camera", "Euler 2-1-3 (°)", "1σ (°)", "Position in body (mm)", "1σ (mm)"].map((t) => h("th", { scope: "col" }, t)))),
               h("tbody", {}, Object.entries(o.summary || {}).map(([c, v]) => h("tr", {}, h("th", { scope: "row" }, c),
                 h("td", {}, v.euler_213_deg.map((x) => fmt(x, 3)).join(", ")), h("td", {}, v.sigma.euler_213_deg.map((x) => fmt(x, 4)).join(", ")),
                 h("td", {}, v.position_in_body_mm.map((x) => fmt(x, 2)).join(", ")), h("td", {}, v.sigma.position_in_body_mm.map((x) => fmt(x, 3)).join(", ")))))),
-            downloads(runId, box));
+            downloads(runId, box, detail.files?.length ? detail.files : undefined, reportResult));
         },
       };
     },
   };
+
+  /** The live step's progress event, marked live (its time left runs on the active clock). */
+  function liveProgress() { return st.progress ? { ...st.progress, live: true } : null; }
 
   function progressView() {
     const bar = h("progress", { max: 1, value: 0, id: "progress-bar", "aria-label": "Progress" });
@@ -511,12 +695,13 @@ export async function runPage(el, runId) {
         bar.max = p.total || 1;
         bar.value = p.done || 0;
         let left = "";
-        const s0 = st.progressStart;
-        if (s0 && p.done > s0.done && p.total > p.done) {
-          const rate = (p.at - s0.at) / (p.done - s0.done);
-          left = ` · about ${fmtDuration((rate * (p.total - p.done)) / 1000)} left`;
+        const cur = p.live ? currentProgress() : null;  // the live step's: on the run's active clock
+        if (p.final) left = " · complete";
+        else if (cur && Number.isFinite(cur.leftS) && p.total > p.done) {
+          left = st.clock.running ? ` · about ${fmtDuration(cur.leftS)} left in this step`
+            : ` · about ${fmtDuration(cur.leftS)} left in this step once resumed (held while ${st.state})`;
         } else if (p.total && p.done >= p.total) left = " · complete";
-        text.textContent = `${p.done} of ${p.total}${left}${p.message ? ` · ${p.message}` : ""}`;
+        text.textContent = `${p.done} of ${p.total}${p.unit ? ` ${p.unit}` : ""}${left}${p.message ? ` · ${humanize(p.message)}` : ""}`;
       },
     };
   }
@@ -546,22 +731,32 @@ export async function runPage(el, runId) {
     const p = ev.payload || {};
     st.lastSeq = Math.max(st.lastSeq, ev.seq || 0);
     const at = Date.parse(ev.time) || Date.now();
+    st.clock.seen(at);
     switch (type) {
       case "state":
+        st.clock.state(p.state, at);
         st.state = p.state;
         st.message = p.message;
         if (p.state !== "waiting_for_operator") st.prompt = null;
+        if (p.state !== "paused") st.redo = null;  // the offer stands only while the run is paused for it
+        break;
+      case "redo_offered":  // a step failed for want of data: the run pauses and offers to redo it
+        st.redo = { step: p.step, message: p.message, redoable: p.redoable || [p.step] };
         break;
       case "step_started":
         st.live = p.step;
-        st.steps[p.step] = { ...(st.steps[p.step] || {}), state: "running", message: null };
+        st.steps[p.step] = { ...(st.steps[p.step] || {}), state: "running", message: null, attempts: p.attempt || (st.steps[p.step]?.attempts || 0) + 1 };
         st.progress = null;
         st.progressStart = null;
-        st.stepStarted[p.step] = at;
+        st.stepStarted[p.step] = st.clock.at(at);
+        if (p.step === "laser_alignment") { st.laserSweep = 0; st.laserGuidanceSweep = 0; delete st.guidance.laser_alignment; }
         break;
       case "step_finished":
-      case "step_restored":
-        st.steps[p.step] = { state: "done", outputs: p.outputs || p.state?.outputs || st.steps[p.step]?.outputs || {} };
+        st.steps[p.step] = { ...(st.steps[p.step] || {}), state: "done", message: null, outputs: p.outputs || st.steps[p.step]?.outputs || {} };
+        if (st.prompt?.step === p.step) st.prompt = null;
+        break;
+      case "step_restored":  // done (or skipped) in an earlier attempt of the run
+        st.steps[p.step] = { ...(st.steps[p.step] || {}), state: p.state === "skipped" ? "skipped" : "done" };
         if (st.prompt?.step === p.step) st.prompt = null;
         break;
       case "step_failed":
@@ -580,6 +775,7 @@ export async function runPage(el, runId) {
         break;
       case "guidance": {
         st.guidance[p.step] = p;
+        if (p.step === "laser_alignment") st.laserGuidanceSweep = st.laserSweep;
         if (p.step === "free_frames" && p.camera) {
           const f = st.free[p.camera] = st.free[p.camera] || { frames: [] };
           const last = f.frames[f.frames.length - 1];
@@ -591,10 +787,13 @@ export async function runPage(el, runId) {
         }
         break;
       }
-      case "progress":
-        st.progress = { ...p, at };
-        if (!st.progressStart || p.done < st.progressStart.done) st.progressStart = { done: p.done, at };
+      case "progress": {
+        const active = st.clock.at(at);
+        if ((p.step || st.live) === "laser_alignment" && p.done === 1) st.laserSweep += 1;  // a new sweep began
+        if (!st.progressStart || p.done < st.progressStart.done || (st.progress && p.done <= st.progress.done && p.done === 1)) st.progressStart = { done: p.done, active };
+        st.progress = { ...p, at, active };
         break;
+      }
       case "moving_to":
         st.movingTo = [p.main_deg, p.aux_deg];
         schedule();
@@ -622,7 +821,7 @@ export async function runPage(el, runId) {
         break;
     }
     schedule();
-    if (type === "state" && TERMINAL.has(p.state)) { refresh(); return "stop"; }
+    if (type === "state" && TERMINAL.has(p.state)) { screen?.stop?.(`the run is ${p.state}`); refresh(); return "stop"; }
     return undefined;
   }
 
@@ -640,16 +839,34 @@ export async function runPage(el, runId) {
     }, frameId ? 150 : 0);
   }
 
+  // The run's record from the API. Events that came while it was asked for are as new or newer:
+  // then only what the events do not carry (the files) is taken, never an older step state.
   async function refresh() {
+    const seqBefore = st.lastSeq;
     try {
-      detail = await get(`/runs/${encodeURIComponent(runId)}`);
-      st.state = detail.state;
-      st.message = detail.message;
-      for (const s of detail.steps) st.steps[s.name] = { ...(st.steps[s.name] || {}), state: s.state, outputs: s.outputs, message: s.message };
-      if (detail.prompt && detail.state === "waiting_for_operator") st.prompt = detail.prompt;
-      else if (detail.state !== "waiting_for_operator") st.prompt = null;
+      const d = await get(`/runs/${encodeURIComponent(runId)}`);
+      detail = d;
+      if (st.lastSeq === seqBefore) {
+        if (d.state !== st.state) st.clock.state(d.state, st.clock.now());
+        st.state = d.state;
+        st.message = d.message;
+        for (const s of d.steps) st.steps[s.name] = { ...(st.steps[s.name] || {}), state: s.state, outputs: s.outputs, message: s.message, attempts: s.attempts };
+        if (d.prompt && d.state === "waiting_for_operator") st.prompt = d.prompt;
+        else if (d.state !== "waiting_for_operator") st.prompt = null;
+      }
       schedule();
     } catch (e) { box.error(e); }
+  }
+
+  // the typical duration of each step on this station: its last finished runs' step records
+  async function loadTypical() {
+    try {
+      const runs = (await get(`/runs?state=done&station=${encodeURIComponent(detail.station)}&limit=5`)).filter((r) => r.id !== runId);
+      const all = await Promise.all(runs.map((r) => get(`/runs/${encodeURIComponent(r.id)}/steps`)));
+      st.typical = stepDurations(all);
+      st.historyRuns = runs.length;
+      schedule();
+    } catch { /* the time left is then said to be unknown */ }
   }
 
   side.append(h("h4", {}, "Messages"), logList);
@@ -666,7 +883,9 @@ export async function runPage(el, runId) {
     onEvent: (type, data) => { if (type === "status") { st.device = data; renderStrip(); if (screenFor === "turntable_capture") schedule(); } },
   });
   const poll = setInterval(() => { if (!TERMINAL.has(st.state)) refresh(); }, 5000);
-  onLeave(() => { runStream.close(); devStream.close(); clearInterval(poll); screen?.stop?.(); });
+  const tick = setInterval(() => { if (st.clock.running) { renderOverall(); screen?.update(); } }, 1000);  // the time left counts down
+  loadTypical();
+  onLeave(() => { runStream.close(); devStream.close(); clearInterval(poll); clearInterval(tick); screen?.stop?.(); });
 }
 
 function meter(label, value) {
@@ -675,25 +894,46 @@ function meter(label, value) {
     h("meter", { id, min: 0, max: 1, value: Math.max(0, Math.min(1, value)) }), h("span", {}, `${fmt(100 * value, 0)} %`));
 }
 
-/** One camera's live preview: fetched with the token (never in a URL), shown through an object URL. */
-export function cameraView(station, cid, { width = 480, intervalMs = 1000, corners = true } = {}) {
-  const img = h("img", { class: "preview", alt: `camera ${cid}, live`, width, height: Math.round(width * 0.8) });
+/**
+ * One camera's live preview: fetched with the token (never in a URL), shown through an object URL.
+ * The image is shown only once a frame has come and decoded (never a broken image); a preview that
+ * does not come within `timeoutMs` or is refused says so with the server's reason and is asked
+ * again; `stop()` ends it and says why (`stop("the run has ended")`).
+ */
+export function cameraView(station, cid, { width = 480, intervalMs = 1000, corners = true, timeoutMs = 10000 } = {}) {
+  const img = h("img", { class: "preview", alt: `camera ${cid}, live`, width, height: Math.round(width * 0.8), hidden: true });
+  const placeholder = h("div", { class: "preview-placeholder", "aria-hidden": "true" });
   const cap = h("figcaption", { class: "muted" }, `camera ${cid}: waiting for a frame…`);
-  const el = h("figure", { class: "camera", dataset: { camera: cid } }, img, cap);
+  const el = h("figure", { class: "camera", dataset: { camera: cid } }, img, placeholder, cap);
   if (!may("technician")) {
     cap.textContent = `camera ${cid}: the live view needs the technician role`;
-    img.hidden = true;
     return { el, stop() {} };
   }
-  let stopped = false, url = null, timer = null;
+  let stopped = false, url = null, timer = null, controller = null;
+  const showing = (yes) => { img.hidden = !yes; placeholder.hidden = yes; };
+  img.addEventListener("error", () => {
+    if (stopped || !img.getAttribute("src")) return;
+    showing(false);
+    el.dataset.loaded = "";
+    cap.textContent = `camera ${cid}: the last frame could not be decoded; asking again`;
+  });
   async function tick() {
     if (stopped) return;
     const t0 = Date.now();
+    controller = new AbortController();
+    const late = setTimeout(() => controller.abort(), timeoutMs);
     try {
-      const { blob: b, headers } = await blob(`/stations/${encodeURIComponent(station.name)}/cameras/${encodeURIComponent(cid)}/preview.jpg?corners=${corners}&width=${width}`);
+      const { blob: b, headers } = await blob(`/stations/${encodeURIComponent(station.name)}/cameras/${encodeURIComponent(cid)}/preview.jpg?corners=${corners}&width=${width}`, { signal: controller.signal });
       if (stopped) return;
       const next = URL.createObjectURL(b);
+      try {
+        const probe = new Image();
+        probe.src = next;
+        await probe.decode();  // only a frame that decodes replaces the one shown
+      } catch { URL.revokeObjectURL(next); throw new Error("the frame could not be decoded"); }
+      if (stopped) { URL.revokeObjectURL(next); return; }
       img.src = next;
+      showing(true);
       if (url) URL.revokeObjectURL(url);
       url = next;
       const found = headers.get("X-Corners-Found");
@@ -701,17 +941,30 @@ export function cameraView(station, cid, { width = 480, intervalMs = 1000, corne
       el.dataset.loaded = "true";
       el.dataset.corners = found || "";
     } catch (e) {
-      cap.textContent = `camera ${cid}: ${e.message}`;
-    }
+      if (stopped) return;
+      const why = e.name === "AbortError" ? `no frame within ${timeoutMs / 1000} s` : e.message;
+      cap.textContent = `camera ${cid}: ${why}; asking again`;
+      el.dataset.error = why;
+    } finally { clearTimeout(late); }
     if (!stopped) timer = setTimeout(tick, Math.max(200, intervalMs - (Date.now() - t0)));
   }
   tick();
-  return { el, stop() { stopped = true; clearTimeout(timer); if (url) URL.revokeObjectURL(url); } };
+  return {
+    el,
+    stop(why) {
+      stopped = true;
+      clearTimeout(timer);
+      if (controller) controller.abort();
+      if (why) { cap.textContent = `camera ${cid}: live view stopped: ${why}`; el.dataset.stopped = "true"; }
+      // the URL goes once the image is gone from the page (revoking it under a shown image breaks it)
+      if (url) { const u = url; setTimeout(() => URL.revokeObjectURL(u), why ? 600000 : 1000); }
+    },
+  };
 }
 
 export function cameraGrid(station, cams, opts) {
   const views = cams.map((c) => cameraView(station, c, opts));
-  return { el: h("div", { class: "camera-grid" }, views.map((v) => v.el)), stop: () => views.forEach((v) => v.stop()) };
+  return { el: h("div", { class: "camera-grid" }, views.map((v) => v.el)), stop: (why) => views.forEach((v) => v.stop(why)) };
 }
 
 function cameraPicker(station, opts) {
@@ -721,16 +974,44 @@ function cameraPicker(station, opts) {
   const show = () => { view?.stop(); view = cameraView(station, select.value, opts); clear(host, view.el); };
   select.addEventListener("change", show);
   show();
-  return { el: h("div", {}, h("label", { for: "camera-pick" }, "Camera "), select, host), stop: () => view?.stop() };
+  return { el: h("div", {}, h("label", { for: "camera-pick" }, "Camera "), select, host), stop: (why) => view?.stop(why) };
 }
 
-/** Download buttons for a run's files: ``files`` as the service lists them (GET /runs/{id} .files). */
-export function downloads(runId, box, files = ["result.json", "result-paper.json", "camchain.yaml", "run.log"]) {
+/** What each export holds, and what it cannot. */
+const FILE_NOTES = {
+  "result.json": "the full result with 1σ (DATASET.md)",
+  "result-paper.json": "method=paper's result, for the record",
+  "camchain.yaml": "Kalibr camchain (pinhole-radtan: k1, k2, p1, p2)",
+  "run.log": "the run's log",
+};
+
+/** The cameras whose k3 (OpenCV's 5th distortion term) Kalibr's radtan model cannot hold: [[camera, k3], ...]. */
+export function k3Lost(result) {
+  return Object.entries(result?.cameras || {}).map(([c, k]) => [c, k.intrinsics?.dist?.[4]])
+    .filter(([, k3]) => Number.isFinite(k3) && k3 !== 0);
+}
+
+/**
+ * Download buttons for every file of a run (`files` as GET /runs/{id} lists them: camera-<id>.yml
+ * included), each saying what it holds; with the `result`, what an export cannot hold is said.
+ */
+export function downloads(runId, box, files = ["result.json", "result-paper.json", "camchain.yaml", "run.log"], result = null) {
   const id = encodeURIComponent(runId);
-  return h("div", { class: "downloads" }, h("h4", {}, "Downloads"),
+  const lost = k3Lost(result);
+  const note = (f) => {
+    const cam = /^camera-(.+)\.yml$/.exec(f);
+    if (cam) return `camera ${cam[1]} for OpenCV (FileStorage): K and all 5 distortion terms`;
+    return FILE_NOTES[f] || "";
+  };
+  return h("div", { class: "downloads", id: "downloads" }, h("h4", {}, "Downloads"),
+    h("ul", { class: "file-list" }, files.map((f) => h("li", { dataset: { file: f } },
+      button(f, (ev) => act(ev.currentTarget, box, () => download(`/runs/${id}/files/${f}`, f)), { kind: "small" }),
+      h("span", { class: "hint" }, ` ${note(f)}`),
+      f === "camchain.yaml" && lost.length ? h("p", { class: "message warn", id: "camchain-k3", role: "note" },
+        `camchain.yaml cannot hold k3: Kalibr's radtan model has k1, k2, p1, p2 only, so ${lost.map(([c, k3]) => `camera ${c}'s k3 = ${fmt(k3, 4)}`).join(", ")} ${lost.length === 1 ? "is" : "are"} left out there. `,
+          `Use camera-<id>.yml (OpenCV), which keeps it, or recalibrate in Kalibr.`) : null))),
     h("div", { class: "actions wrap" },
-      files.map((f) => button(f, (ev) => act(ev.currentTarget, box, () => download(`/runs/${id}/files/${f}`, f)))),
-      button("Run folder (.zip)", (ev) => act(ev.currentTarget, box, () => download(`/runs/${id}/folder.zip`, `mfns-run-${runId}.zip`)))));
+      button("Run folder (.zip)", (ev) => act(ev.currentTarget, box, () => download(`/runs/${id}/folder.zip`, `mfns-run-${runId}.zip`)), { id: "download-zip" })));
 }
 
 export { go };
