@@ -310,6 +310,37 @@ def test_the_device_panel_says_what_it_did(page, service):
     assert not page.errors, page.errors
 
 
+def test_an_abort_shows_as_aborted(page, service):
+    """Abort at the Preparation prompt: the run, the list and the step's screen all say aborted (not
+    "failed"), no step is left "running", and the live views stop saying why (never "waiting" forever)."""
+    shots = Shots("abort")
+    log_in(page, TOKENS["technician"])
+    page.click('#nav a[data-nav="new"]')
+    page.fill("#note", "browser test: aborted at the preparation")
+    page.click("#start-run")
+    expect(page.locator('.prompt[data-step="preparation"]')).to_be_visible()
+    expect(page.locator('figure.camera[data-loaded="true"]')).to_have_count(3)
+    page.click("#abort")
+    page.click("#abort-confirm")
+    expect(page.locator("#run-state .badge")).to_have_text("aborted")
+    expect(page.locator('.step[data-step="preparation"]')).to_have_attribute("data-state", "aborted")
+    expect(page.locator('.step[data-step="preparation"] .step-state')).to_have_text("aborted")
+    expect(page.locator("#screen-state .badge")).to_have_text("aborted")
+    expect(page.locator("#step-ended")).to_contain_text("aborted")
+    assert "failed" not in page.locator("#step-ended").inner_text()
+    expect(page.locator('.step[data-state="running"]')).to_have_count(0)
+    expect(page.locator('figure.camera[data-stopped="true"]')).to_have_count(3)  # each view says it stopped, and why
+    expect(page.locator("figure.camera figcaption").first).to_contain_text("live view stopped: the run is aborted")
+    expect(page.locator("#run-progress-text")).to_contain_text("aborted")
+    shots(page, "aborted")
+    page.reload()  # the same from the API's records alone
+    expect(page.locator('.step[data-step="preparation"]')).to_have_attribute("data-state", "aborted")
+    expect(page.locator("#screen-state .badge")).to_have_text("aborted")
+    expect(page.locator(".live-ended")).to_be_visible()
+    shots(page, "aborted-reloaded")
+    assert not page.errors, page.errors
+
+
 def test_a_viewer_sees_no_start_or_jog_buttons(page, service):
     shots = Shots("viewer")
     log_in(page, TOKENS["viewer"])

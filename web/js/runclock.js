@@ -29,13 +29,14 @@ export function wasAborted(rec) { return Boolean(rec && rec.state === "failed" &
 
 /**
  * What a step is, for every place that shows it (the list, the step's own screen, the badges):
- * pending, running, waiting (for the operator), paused, interrupted, done, skipped, failed, aborted.
+ * pending, running, waiting (for the operator), paused, interrupted, done, skipped, failed, aborted,
+ * not_run (never started in a run that has ended).
  * A step record still "running" in a run that ended takes the run's end: never "running" after it.
  */
 export function stepStatus(name, { steps, skip, runState, prompt }) {
   if (skip.has(name)) return "skipped";
   const rec = steps[name];
-  if (!rec || !rec.state) return "pending";
+  if (!rec || !rec.state) return TERMINAL.has(runState) ? "not_run" : "pending";
   if (rec.state === "failed") return wasAborted(rec) || runState === "aborted" ? "aborted" : "failed";
   if (rec.state === "running") {
     if (runState === "aborted" || runState === "aborting") return "aborted";
@@ -50,12 +51,12 @@ export function stepStatus(name, { steps, skip, runState, prompt }) {
 }
 
 export const STATUS_TEXT = {
-  pending: "pending", running: "running", waiting: "waiting for you", paused: "paused", interrupted: "interrupted",
+  pending: "pending", not_run: "not run", running: "running", waiting: "waiting for you", paused: "paused", interrupted: "interrupted",
   done: "done", skipped: "skipped", failed: "failed", aborted: "aborted",
 };
 /** The badge class of a step status (the run states' colours). */
 export const STATUS_BADGE = {
-  pending: "queued", running: "running", waiting: "waiting_for_operator", paused: "paused", interrupted: "interrupted",
+  pending: "queued", not_run: "skipped", running: "running", waiting: "waiting_for_operator", paused: "paused", interrupted: "interrupted",
   done: "done", skipped: "skipped", failed: "failed", aborted: "aborted",
 };
 
