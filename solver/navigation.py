@@ -972,16 +972,17 @@ def _blob_triples(cam_index: NDArray[np.intp], max_triples: int) -> list[tuple[i
 def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp], uv: Array,
                       max_triples: int = 12, keep: int = 16, max_tilt_deg: float | None = None,
                       prior: Pose | None = None, prior_cov: Array | None = None,
-                      prior_gate: float | None = None) -> tuple[list[Pose], int]:
+                      prior_gate: float | None = None, keep_unconstrained: int = 4) -> tuple[list[Pose], int]:
     """Candidate poses from minimal sets (three blobs x every ordered beacon triple), best first.
 
     At most ``max_triples`` triples of blobs (6 when there are six blobs or more) are tried.
     ``max_tilt_deg``: drop poses whose body Z axis leans more than this from the beacon
     frame's Z (a body known to stand upright, as on the turntable). ``prior``, ``prior_cov``
-    (6, 6: rad², mm²) and ``prior_gate``: drop poses farther than ``prior_gate`` (Mahalanobis)
-    from the prior, and among poses that explain the blobs equally, take the nearest first.
-    Returns up to ``keep`` poses with distinct blob-to-beacon assignments and the number of
-    hypotheses scored.
+    (6, 6: rad², mm²) and ``prior_gate``: up to ``keep`` poses within ``prior_gate``
+    (Mahalanobis) of the prior, those explaining the most blobs first and among them the
+    nearest, then up to ``keep_unconstrained`` more that explain the blobs best wherever they
+    are (so the caller can tell when the blobs disagree with the prior). Returns the poses,
+    with distinct blob-to-beacon assignments, and the number of hypotheses scored.
     """
     cams = list(rig.cameras.values())
     N = len(beacons)
@@ -1007,8 +1008,6 @@ def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp],
         ok = np.ones(len(C), bool)
         if max_tilt_deg is not None:
             ok &= C[:, 2, 2] >= np.cos(np.radians(max_tilt_deg))     # body Z in the beacon frame: row 3 of C_w^b
-        if prior is not None and prior_cov is not None and prior_gate is not None:
-            ok &= _batch_prior_distance(C, r, prior, prior_cov) <= prior_gate
         poses_C.append(C[ok])
         poses_r.append(r[ok])
     if not poses_C:
@@ -1046,23 +1045,34 @@ def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp],
             assign[:, sel] = np.where(hit, best, -1)
             near = np.any(np.where(front[:, None, :], d, np.inf) < MATCH_GATE_PX, axis=1)
         missing += np.count_nonzero(inview & ~near, axis=1)
-    if prior is not None and prior_cov is not None:
-        order = np.lexsort((dist_sum, _batch_prior_distance(C, r, prior, prior_cov), missing, -explained))
-    else:
-        order = np.lexsort((dist_sum, missing, -explained))
+    blob_order = np.lexsort((dist_sum, missing, -explained))
     out: list[Pose] = []
     seen: dict[tuple, list[Pose]] = {}
-    for s in order:
-        key = tuple(assign[s])
-        pose = Pose(C[s], r[s])
-        same = seen.setdefault(key, [])
-        # the same assignment may come with another root of the P3P: keep distinct poses
-        if any(_pose_distance(pose, q)[0] < 0.2 and _pose_distance(pose, q)[1] < 2.0 for q in same):
-            continue
-        same.append(pose)
-        out.append(pose)
-        if len(out) >= keep:
-            break
+
+    def take(order: NDArray[np.intp], limit: int) -> None:
+        n = 0
+        for s in order:
+            key = tuple(assign[s])
+            pose = Pose(C[s], r[s])
+            same = seen.setdefault(key, [])
+            # the same assignment may come with another root of the P3P: keep distinct poses
+            if any(_pose_distance(pose, q)[0] < 0.2 and _pose_distance(pose, q)[1] < 2.0 for q in same):
+                continue
+            same.append(pose)
+            out.append(pose)
+            n += 1
+            if n >= limit:
+                break
+
+    if prior is not None and prior_cov is not None:
+        d = _batch_prior_distance(C, r, prior, prior_cov)
+        order = np.lexsort((dist_sum, d, missing, -explained))
+        if prior_gate is not None:
+            order = order[d[order] <= prior_gate]
+        take(order, keep)
+        take(blob_order, keep_unconstrained)
+    else:
+        take(blob_order, keep)
     return out, scored
 
 
@@ -1216,7 +1226,7 @@ def navigate(detections: Mapping[str, ArrayLike], rig: Rig, beacons: BeaconMap, 
                                         include_calibration, gate_px, cal_cov)
     starts, hypotheses = search_hypotheses(rig, beacons, cam_index, uv, max_tilt_deg=max_tilt_deg, prior=prior,
                                            prior_cov=prior_cov,
-                                           prior_gate=None if prior is None else 2.0 * PRIOR_GATE_SIGMA)
+                                           prior_gate=None if prior is None else 1.5 * PRIOR_GATE_SIGMA)
     cands = [c for c in (refine(s) for s in starts) if c is not None]
     from_prior = refine(prior) if prior is not None else None
     if from_prior is not None:

@@ -289,3 +289,16 @@ def test_a_full_calibration_covariance_matches_the_diagonal_path_and_carries_cro
     assert r_full.sigma_rotation_deg[2] > r_diag.sigma_rotation_deg[2]
     with pytest.raises(ValueError, match="18 or 45"):
         navigate(blobs[30.0], rig, listed, calibration_covariance=np.eye(7))
+
+
+def test_a_prior_far_off_with_four_beacons_is_refused_not_matched_to_three_of_them(station):
+    _, rig, listed, _, _, blobs = station
+    psi = 30.0
+    for offset in (60.0, 120.0, 180.0):          # the truth far beyond the gate: the blobs must still say so
+        try:
+            r = navigate(blobs[psi], rig, listed, prior=truth(psi + offset), fallback_to_prior=False)
+        except NavigationRefused as exc:
+            assert exc.reason in ("prior_mismatch", "ambiguous")
+            continue
+        assert prior_distance(r.pose, truth(psi + offset), prior_covariance(), r.covariance) <= PRIOR_GATE_SIGMA
+        assert r.n_beacons == 4 and not r.unidentified
