@@ -95,26 +95,17 @@ def navigate_command(
                                          help=f"1σ of the prior position per axis, mm (default {PRIOR_SIGMA_MM:g})."),
     max_tilt_deg: float | None = typer.Option(
         None, "--max-tilt-deg", min=0.0, max=180.0,
-        help="Without a prior: only poses whose body Z is within this angle of the beacon frame's Z (a body known "
-             "to sit near level); resolves three beacons where one candidate alone is inside the bound."),
+        help="Only poses whose body Z is within this angle of the beacon frame's Z (a body known to sit near "
+             "level): without a prior, resolves three beacons where one candidate alone is inside the bound."),
     no_calibration_sigma: bool = typer.Option(False, "--no-calibration-sigma",
                                               help="Leave the result's calibration 1σ out of the pose's 1σ."),
 ) -> None:
     """Pose of the body (Euler 2-1-3 of C_w^b, O_b in mm) and its 1σ, beacons identified automatically.
 
-    \b
-    With --json, stdout holds one strict JSON object (no NaN or Infinity: unknown values are null):
-    euler_213_deg, position_mm, sigma {euler_213_deg, rotation_deg, position_mm}, beacons
-    (camera -> beacon ids), rms_px, and source: "beacons" (a fix) or "prior" (fewer than three
-    beacons: the prior echoed, its sigma and rms_px null). Rejected, missing and unidentified
-    blobs go to stderr.
+    With --json, stdout holds one strict JSON object (no NaN or Infinity: unknown values are null): euler_213_deg, position_mm, sigma {euler_213_deg, rotation_deg, position_mm}, beacons (camera -> beacon ids), rms_px, and source: "beacons" (a fix) or "prior" (fewer than three beacons: the prior echoed, its sigma and rms_px null). Rejected, missing and unidentified blobs go to stderr.
 
-    \b
-    Exit status: 0 a pose (source beacons, or prior with a note on stderr);
-    2 bad input (one line on stderr: "error: FILE: row N: ...");
-    3 no pose (stderr "no pose: ..."): too few beacons without a prior, ambiguous (both poses
-    named), or no pose within the prior's gate (prior mismatch).
-    """
+    Exit status: 0 a pose (source "prior" with a note on stderr); 2 bad input, one line on stderr ("error: FILE: row N: ..."); 3 no pose, stderr "no pose: ...": too few beacons without a prior, ambiguous (both poses named), or a prior mismatch (no pose within the prior's gate explains the blobs).
+    """  # one paragraph per line: the rich help keeps line breaks
     try:
         doc = load_result(result)
     except DatasetError as exc:
