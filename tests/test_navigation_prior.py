@@ -302,3 +302,31 @@ def test_a_prior_far_off_with_four_beacons_is_refused_not_matched_to_three_of_th
             continue
         assert prior_distance(r.pose, truth(psi + offset), prior_covariance(), r.covariance) <= PRIOR_GATE_SIGMA
         assert r.n_beacons == 4 and not r.unidentified
+
+
+# --- the navigation step -----------------------------------------------------------------------------
+
+def test_the_step_follows_the_previous_pose_turned_by_the_reading_and_checks_its_prior_sigma(station, tmp_path):
+    import asyncio
+
+    from procedures.engine import StepFailed
+    from procedures.navigation_step import NavigationTurn
+    from test_navigation import _FakeCtx, _FakeDevices
+
+    sc, rig, listed, true, _, _ = station
+    (tmp_path / "result.json").write_bytes(to_json(sc.truth_result()))
+    (tmp_path / "beacons.csv").write_text(beacons_csv(listed))
+    devices = _FakeDevices((sc, rig, listed, true, Renderer(sc)))
+    config = {"beacons": "beacons.csv", "board_removed": True, "headings_deg": [30.0, 40.0, 20.0], "prior": "previous"}
+    ctx = _FakeCtx(devices, tmp_path, {"navigation": config})
+    out = asyncio.run(NavigationTurn().run(ctx))
+    # 30°: four beacons, no prior yet (the search); 40° and 20°: the last pose turned by +10° and -20°
+    assert out["poses"] == 3, out
+    rows = {r["heading_deg"]: r for r in json.loads((tmp_path / "navigation.json").read_text())["headings"]}
+    for psi in (30.0, 40.0, 20.0):
+        assert rows[psi]["source"] == "beacons" and abs(rows[psi]["error"]["psi_deg"]) < 0.5
+        assert {k: set(v) for k, v in rows[psi]["beacons"].items() if v} == {
+            k: v for k, v in true_ids(station, psi).items() if v}
+    bad = _FakeCtx(devices, tmp_path, {"navigation": {**config, "prior_sigma_deg": -1}})
+    with pytest.raises(StepFailed, match="prior"):
+        asyncio.run(NavigationTurn().run(bad))
