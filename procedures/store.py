@@ -6,7 +6,8 @@ store from its own threads (or processes) to list, queue and stream runs.
 
 ``SqliteRunStore`` keeps it in one SQLite file: WAL mode (readers never block the writer),
 ``synchronous=FULL`` (a committed call survives a power cut), foreign keys, a busy timeout,
-one connection per thread, and a ``schema_version`` table with forward-only migrations so a
+a bounded pool of connections (each transaction borrows one and gives it back, so threads
+that come and go, like a web server's, leave nothing open), and a ``schema_version`` table with forward-only migrations so a
 newer store opens a file written by an older one.
 
 Conventions: every call is one transaction; JSON is stored as text; times are UTC and
@@ -21,6 +22,7 @@ import logging
 import os
 import sqlite3
 import threading
+import time as _time_module
 import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -110,7 +112,11 @@ def utcnow() -> datetime:
 
 
 def _utc(t: datetime) -> datetime:
-    return t.replace(tzinfo=timezone.utc) if t.tzinfo is None else t.astimezone(timezone.utc)
+    """``t`` in UTC; ValueError (never OverflowError) for a time that falls outside years 1..9999 there."""
+    try:
+        return t.replace(tzinfo=timezone.utc) if t.tzinfo is None else t.astimezone(timezone.utc)
+    except OverflowError:
+        raise ValueError(f"{t.isoformat()} is outside years 1..9999 once converted to UTC") from None
 
 
 def _iso(t: datetime) -> str:
@@ -346,28 +352,33 @@ _RUN_COLUMNS = """
 class SqliteRunStore(RunStore):
     """The run store in one SQLite file, usable from many threads and processes at once."""
 
-    def __init__(self, path: str | Path, *, busy_timeout_ms: int = 10_000) -> None:
+    #: most connections open at once; a transaction that finds them all busy waits for one
+    MAX_CONNECTIONS = 8
+    #: connections kept open between transactions; more are closed as they come back, so a
+    #: burst's connections (2 file descriptors each: the database and its WAL) do not outlive it
+    MAX_IDLE = 2
+
+    def __init__(self, path: str | Path, *, busy_timeout_ms: int = 10_000,
+                 max_connections: int = MAX_CONNECTIONS) -> None:
+        if max_connections < 1:
+            raise ValueError("max_connections must be at least 1")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._busy_timeout_ms = busy_timeout_ms
-        self._local = threading.local()
-        self._all: list[sqlite3.Connection] = []
-        self._all_lock = threading.Lock()
+        self._max = max_connections
+        self._idle: list[sqlite3.Connection] = []  # open, not lent out
+        self._open = 0  # lent out + idle
+        self._cond = threading.Condition()
         self._closed = False
         self._pid = os.getpid()
         self._migrate()
 
     # connections and transactions
 
-    def _conn(self) -> sqlite3.Connection:
-        if self._pid != os.getpid():  # forked: the parent's connections must not be used here
-            self._pid, self._local, self._all = os.getpid(), threading.local(), []
-        conn = getattr(self._local, "conn", None)
-        if conn is None:
-            if self._closed:
-                raise StoreError(f"{self.path}: store is closed")
-            conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
-                                   timeout=self._busy_timeout_ms / 1000)
+    def _new_connection(self) -> sqlite3.Connection:
+        conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
+                               timeout=self._busy_timeout_ms / 1000)
+        try:
             conn.row_factory = sqlite3.Row
             conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout_ms)}")
             mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
@@ -375,45 +386,103 @@ class SqliteRunStore(RunStore):
                 log.warning("%s: journal_mode is %s, not WAL", self.path, mode)
             conn.execute("PRAGMA synchronous = FULL")
             conn.execute("PRAGMA foreign_keys = ON")
-            self._local.conn = conn
-            with self._all_lock:
-                self._all.append(conn)
+        except BaseException:
+            conn.close()
+            raise
         return conn
+
+    def _acquire(self) -> sqlite3.Connection:
+        """A connection for one transaction: an idle one, a new one while fewer than
+        ``max_connections`` are open, else the next one given back (at most the busy timeout,
+        then ``sqlite3.OperationalError`` "database is busy", which the service answers 503)."""
+        with self._cond:
+            if self._pid != os.getpid():  # forked: the parent's connections must not be used here
+                self._pid, self._idle, self._open = os.getpid(), [], 0
+            deadline = _time_module.monotonic() + self._busy_timeout_ms / 1000
+            while True:
+                if self._closed:
+                    raise StoreError(f"{self.path}: store is closed")
+                if self._idle:
+                    return self._idle.pop()
+                if self._open < self._max:
+                    self._open += 1
+                    break
+                left = deadline - _time_module.monotonic()
+                if left <= 0:
+                    raise sqlite3.OperationalError(f"database is busy: all {self._max} connections to "
+                                                   f"{self.path} are in use")
+                self._cond.wait(left)
+        try:
+            return self._new_connection()
+        except BaseException:
+            with self._cond:
+                self._open -= 1
+                self._cond.notify()
+            raise
+
+    def _release(self, conn: sqlite3.Connection, *, broken: bool = False) -> None:
+        with self._cond:
+            if self._closed or broken or conn.in_transaction or len(self._idle) >= self.MAX_IDLE:
+                self._open -= 1
+                conn.close()
+            else:
+                self._idle.append(conn)
+            self._cond.notify()
+
+    @contextmanager
+    def _connection(self) -> Iterator[sqlite3.Connection]:
+        conn = self._acquire()
+        broken = False
+        try:
+            yield conn
+        except sqlite3.OperationalError:
+            broken = True  # a connection in doubt (I/O, busy) is not lent again
+            raise
+        finally:
+            self._release(conn, broken=broken)
+
+    def connection_count(self) -> int:
+        """How many connections are open now (lent out or idle): at most ``max_connections``."""
+        with self._cond:
+            return self._open
 
     @contextmanager
     def _write(self) -> Iterator[sqlite3.Connection]:
         """One write transaction; BEGIN IMMEDIATE takes the write lock up front (no upgrade deadlocks)."""
-        conn = self._conn()
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            yield conn
-            conn.execute("COMMIT")
-        except BaseException:
-            if conn.in_transaction:
-                conn.execute("ROLLBACK")
-            raise
+        with self._connection() as conn:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield conn
+                conn.execute("COMMIT")
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
 
     @contextmanager
     def _read(self) -> Iterator[sqlite3.Connection]:
         """One read transaction: every statement in it sees the same snapshot."""
-        conn = self._conn()
-        conn.execute("BEGIN")
-        try:
-            yield conn
-        finally:
-            conn.execute("COMMIT")
+        with self._connection() as conn:
+            conn.execute("BEGIN")
+            try:
+                yield conn
+            finally:
+                if conn.in_transaction:
+                    conn.execute("COMMIT")
 
     def close(self) -> None:
-        """Close every thread's connection; the store cannot be used afterwards."""
-        self._closed = True
-        with self._all_lock:
-            conns, self._all = self._all, []
+        """Close every idle connection now and each lent one when it is given back; the store
+        cannot be used afterwards."""
+        with self._cond:
+            self._closed = True
+            conns, self._idle = self._idle, []
+            self._open -= len(conns)
+            self._cond.notify_all()
         for conn in conns:
             try:
                 conn.close()
             except sqlite3.Error:  # pragma: no cover - best effort
                 log.exception("closing %s", self.path)
-        self._local = threading.local()
 
     def __enter__(self) -> "SqliteRunStore":
         return self

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import datetime, timezone
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from procedures.cpc import MAX_FRAMES_PER_CAMERA, MIN_FRAMES_PER_CAMERA, TURNTABLE_FRAMES, cpc_sequence
 from procedures.store import EventRecord, FrameRecord, RunRecord, RunState, StepRecord
@@ -62,6 +62,16 @@ class RunCreate(_Request):
     config: RunConfig = Field(default_factory=RunConfig)
     scheduled_for: datetime | None = Field(default=None, description="not before this time (UTC if no zone given); "
                                            "needs the scheduler role")
+
+    @field_validator("scheduled_for")
+    @classmethod
+    def _expressible_in_utc(cls, value: datetime | None) -> datetime | None:
+        if value is not None and value.tzinfo is not None:
+            try:
+                value.astimezone(timezone.utc)
+            except OverflowError:
+                raise ValueError("the time is outside years 1..9999 once converted to UTC") from None
+        return value
 
 
 class ConfirmRequest(_Request):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import sqlite3
 import subprocess
 import sys
@@ -299,7 +300,8 @@ def test_a_second_process_reads_consistent_data_while_the_first_writes(tmp_path)
         writer.stdout.close()
     assert store.get_run(run_id).state is S.done and len(store.frames(run_id)) == n
     assert len(set(seen)) > 2, f"the reader saw too few intermediate states: {sorted(set(seen))}"
-    assert store._conn().execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    with store._connection() as conn:
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     store.close()
 
 
@@ -366,3 +368,61 @@ def test_a_file_from_a_newer_version_is_refused(tmp_path):
     conn.close()
     with pytest.raises(StoreError, match="newer"):
         SqliteRunStore(path)
+
+
+# --- resources and hostile input (issue 14) -----------------------------------------------
+
+def _open_fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+def test_threads_that_come_and_go_leave_no_connection_open(tmp_path):
+    """Issue 14.1: each thread that read once used to keep its connection (2 fds) for good."""
+    store = SqliteRunStore(tmp_path / "runs.sqlite", max_connections=4)
+    run_id = store.create_run({}, station="s", requested_by="t")
+    store.get_run(run_id)
+    baseline = _open_fds()
+    for _ in range(3):
+        threads = [threading.Thread(target=store.get_run, args=(run_id,)) for _ in range(50)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(20)
+        assert store.connection_count() <= 4
+        # at most the pool's 4 connections (the database and its WAL each) beyond the first one
+        assert _open_fds() <= baseline + 2 * 3
+    store.close()
+    assert store.connection_count() == 0
+    with pytest.raises(StoreError, match="closed"):
+        store.get_run(run_id)
+
+
+def test_a_transaction_waits_for_a_free_connection_and_the_store_stays_consistent(tmp_path):
+    store = SqliteRunStore(tmp_path / "runs.sqlite", max_connections=2)
+    run_id = store.create_run({}, station="s", requested_by="t")
+    errors: list[Exception] = []
+
+    def work(k: int) -> None:
+        try:
+            for i in range(10):
+                store.append_event(run_id, "t", {"k": k, "i": i})
+                store.events(run_id)
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert not errors
+    assert [e.seq for e in store.events(run_id)] == list(range(1, 81))
+    assert store.connection_count() <= 2
+    store.close()
+
+
+@pytest.mark.parametrize("text", ["9999-12-31T23:59:59-23:59", "0001-01-01T00:00:00+23:59"])
+def test_a_time_outside_utc_years_is_a_value_error_and_changes_nothing(store, text):
+    with pytest.raises(ValueError, match="outside years 1..9999"):
+        store.create_run({}, station="s", requested_by="t", scheduled_for=datetime.fromisoformat(text))
+    assert store.list_runs() == []
