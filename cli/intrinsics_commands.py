@@ -88,6 +88,8 @@ def intrinsics(
                                                            "0: the boards' median depth"),
     valid_threshold: float = typer.Option(DEFAULT_THRESHOLD_PX, "--valid-threshold",
                                           help="valid-intrinsics region: projection 1σ at most this, px"),
+    systematic_check: bool = typer.Option(True, "--systematic-check/--no-systematic-check",
+                                          help="leave-one-view-out check that inflates a σ the views disagree beyond"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
 ) -> None:
     """Calibrate a plain camera's intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3) from board images."""
@@ -135,7 +137,8 @@ def intrinsics(
     rejected = {n: d.reason for n, d in detections.items() if not d.ok}
     views = {n: (d.object_points, d.image_points) for n, d in detections.items() if d.ok}
     try:
-        result = calibrate_intrinsics(views, (width, height), fix_aspect_ratio=fix_aspect_ratio)
+        result = calibrate_intrinsics(views, (width, height), fix_aspect_ratio=fix_aspect_ratio,
+                                      systematic_check=systematic_check)
     except CalibrationError as exc:
         message = f"{exc} ({len(views)} of {len(images)} images usable)"
         if as_json:
@@ -153,9 +156,14 @@ def intrinsics(
             "per_view_rms_px": result.per_view_rms_px, "rejected": rejected,
             "image_size": [width, height], "sigma": result.sigma,
             "covariance": covariance, "projection_uncertainty": projection.to_json(),
+            "systematic_check": {"jackknife_ratios": result.jackknife_ratios, "sigma_scales": result.sigma_scales},
         }, allow_nan=False))
         return
     typer.echo(_summary(result, spec, method.value, len(images), rejected))
+    inflated = {k: f for k, f in (result.sigma_scales or {}).items() if f > 1.0}
+    if inflated:
+        typer.echo("σ inflated by the leave-one-view-out check (the views disagree beyond the corners' scatter): "
+                   + ", ".join(f"{k} x{f:.2f}" for k, f in inflated.items()))
     p = projection.summary()
     typer.echo(f"projection 1σ at {p['distance_mm']:.0f} mm depth: median {p['median_observed_px']:.3f} px, "
                f"max {p['max_observed_px']:.3f} px where the boards were; valid-intrinsics region "

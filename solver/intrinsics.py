@@ -44,6 +44,8 @@ class IntrinsicsResult:
     image_size: tuple[int, int]          # (width, height)
     sigma: dict[str, float | None] | None  # 1σ of fx, fy, cx, cy, k1, k2, p1, p2, k3 (None for a fixed term)
     flags: int = 0                       # the OpenCV flags used
+    sigma_scales: dict[str, float] | None = None  # per parameter, factor applied to ``sigma`` by the systematic check
+    jackknife_ratios: dict[str, float] | None = None  # leave-one-view-out spread / formal σ of fx, fy, cx, cy, if checked
 
     @property
     def fx(self) -> float:
@@ -112,11 +114,13 @@ def _check_constrained(sigma: dict[str, float | None], K: np.ndarray, width: int
 
 def calibrate_intrinsics(views: Mapping[str, tuple[np.ndarray, np.ndarray]], image_size: tuple[int, int], *,
                          fix_aspect_ratio: bool = False, fix_skew: bool = True, fix_k3: bool = False,
-                         zero_tangent: bool = False, aspect_ratio: float = 1.0) -> IntrinsicsResult:
+                         zero_tangent: bool = False, aspect_ratio: float = 1.0,
+                         systematic_check: bool = False) -> IntrinsicsResult:
     """Zhang's method (cv2.calibrateCameraExtended) on {view name: (object points (N,3) mm, image points (N,2) px)}.
 
     ``fix_aspect_ratio`` keeps fx/fy at ``aspect_ratio`` (OpenCV's CALIB_FIX_ASPECT_RATIO); ``fix_k3``
-    and ``zero_tangent`` fix k3 = 0 and p1 = p2 = 0. Raises CalibrationError on bad input or a failed solve.
+    and ``zero_tangent`` fix k3 = 0 and p1 = p2 = 0. ``systematic_check``: see :func:`jackknife_scale`.
+    Raises CalibrationError on bad input or a failed solve.
     """
     if not fix_skew:
         raise CalibrationError("OpenCV's camera model has no skew; calibrate_intrinsics needs fix_skew=True")
@@ -169,12 +173,55 @@ def calibrate_intrinsics(views: Mapping[str, tuple[np.ndarray, np.ndarray]], ima
             sigma["p1"] = sigma["p2"] = None
         _check_constrained(sigma, K, width, height)
     per_view = np.asarray(per_view, dtype=np.float64).ravel()
-    return IntrinsicsResult(
+    result = IntrinsicsResult(
         K=K, dist=dist, rms_px=float(rms),
         per_view_rms_px={n: float(e) for n, e in zip(names, per_view)},
         rvecs={n: np.asarray(r, dtype=np.float64).ravel() for n, r in zip(names, rvecs)},
         tvecs={n: np.asarray(t, dtype=np.float64).ravel() for n, t in zip(names, tvecs)},
         image_size=(width, height), sigma=sigma, flags=flags)
+    if systematic_check and sigma is not None and len(views) > MIN_VIEWS:
+        options = dict(fix_aspect_ratio=fix_aspect_ratio, fix_skew=fix_skew, fix_k3=fix_k3,
+                       zero_tangent=zero_tangent, aspect_ratio=aspect_ratio)
+        ratios = jackknife_ratios(result, views, options)
+        if ratios is not None:
+            result.jackknife_ratios = ratios
+            result.sigma_scales = {k: (r if r > JACKKNIFE_THRESHOLD else 1.0) for k, r in ratios.items()}
+            if any(f > 1.0 for f in result.sigma_scales.values()):
+                cov, _ = intrinsics_covariance(result, views)
+                scaled = np.sqrt(np.diag(cov)[:9])
+                result.sigma = {k: (None if v is None else float(scaled[n])) for n, (k, v) in enumerate(sigma.items())}
+    return result
+
+
+JACKKNIFE_KEYS = ("fx", "fy", "cx", "cy")
+JACKKNIFE_THRESHOLD = 2.0
+"""A jackknife ratio at most this is taken as chance (a handful of views gives a wide spread) and σ
+is kept; chosen by measurement (bench/cross_validation.py on opencv-left: 1.25 and 1.5 left fx at
+0.65, 2.0 brought every intrinsic within 0.84-1.22)."""
+
+
+def jackknife_ratios(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                     options: dict) -> dict[str, float] | None:
+    """Leave-one-view-out check of the formal σ: the jackknife variance (n-1)/n Σ (θ_(i) - θ̄)² of fx,
+    fy, cx, cy, treating views (not corners) as the independent units, so errors correlated within
+    a view (a board's non-flatness, lighting, the detector's bias at that pose) count; returns per
+    parameter σ_jack / σ_formal (None if a leave-one-out calibration fails). A ratio above 1 says the
+    corners' scatter understates what the views disagree on: the systematic check scales that σ
+    (and its rows and columns of the covariance) by it, and reports that it did."""
+    names = list(views)
+    n = len(names)
+    estimates = []
+    for left_out in names:
+        try:
+            r = calibrate_intrinsics({k: v for k, v in views.items() if k != left_out}, result.image_size,
+                                     **options)
+        except CalibrationError:
+            return None
+        estimates.append([getattr(r, k) for k in JACKKNIFE_KEYS])
+    E = np.asarray(estimates)
+    var_jack = (n - 1) / n * np.sum((E - E.mean(axis=0)) ** 2, axis=0)
+    formal = np.array([result.sigma[k] for k in JACKKNIFE_KEYS], dtype=float)
+    return {k: float(v) for k, v in zip(JACKKNIFE_KEYS, np.sqrt(var_jack) / formal)}
 
 
 def reprojection_errors(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -193,7 +240,8 @@ def intrinsics_covariance(result: IntrinsicsResult, views: Mapping[str, tuple[np
     rvec (rad) and tvec (mm)), σ_corner² (JᵀJ)⁻¹ from the reprojection Jacobian at the solution.
 
     ``sigma_px``: the corner 1σ per coordinate; by default the residuals' (Σr² / (2N - P), as
-    OpenCV's own σ). Terms the flags fixed have zero rows and columns (not estimated); with a fixed
+    OpenCV's own σ); rows and columns of parameters the systematic check inflated are scaled by its
+    factors (``result.sigma_scales``). Terms the flags fixed have zero rows and columns (not estimated); with a fixed
     aspect ratio fx and fy move together. Returns the matrix and the view names in order.
     """
     names = [n for n in result.rvecs if n in views]
@@ -229,4 +277,21 @@ def intrinsics_covariance(result: IntrinsicsResult, views: Mapping[str, tuple[np
     norms[norms == 0] = 1.0
     A = (Jf / norms).T @ (Jf / norms)
     cov_free = np.linalg.inv(A) / np.outer(norms, norms) * sigma_px ** 2
-    return Tf @ cov_free @ Tf.T, names
+    cov = Tf @ cov_free @ Tf.T
+    if result.sigma_scales and any(f > 1.0 for f in result.sigma_scales.values()):
+        cov = inflate_along(cov, [SIGMA_NAMES.index(k) for k in result.sigma_scales],
+                            np.array(list(result.sigma_scales.values())))
+    return cov, names
+
+
+def inflate_along(cov: np.ndarray, index: list[int], factors: np.ndarray) -> np.ndarray:
+    """The covariance with parameters S = ``index`` given σ times ``factors`` while everything else
+    keeps its distribution given S: Σ + Σ_·S Σ_SS⁻¹ (F Σ_SS F - Σ_SS) Σ_SS⁻¹ Σ_S·. A systematic term
+    in the directions of S that carries what is correlated with them (a cx error and the board
+    rotations that compensate it move together), so projections stay consistent."""
+    S = np.asarray(index)
+    A = cov[np.ix_(S, S)]
+    F = np.diag(factors)
+    G = cov[:, S] @ np.linalg.pinv(A, rcond=1e-12, hermitian=True)  # pinv: fx, fy tied by a fixed aspect ratio
+    out = cov + G @ (F @ A @ F - A) @ G.T
+    return 0.5 * (out + out.T)

@@ -180,3 +180,31 @@ def test_covariance_sidecar_refuses_what_it_cannot_trust(solved, tmp_path):
         load_covariance(tmp_path / "c.json")
     with pytest.raises(CovarianceError, match="no parameter"):
         load_covariance(solved / "covariance.json").camera_pose("q")
+
+
+def test_systematic_check_inflates_only_what_the_views_disagree_on(left_views):
+    """Real images: OpenCV's left views disagree on cx beyond the corners' scatter (jackknife ratio
+    2.5), so cx's σ is inflated and the covariance with it (what moves with cx moves along, so the
+    projection uncertainty where the boards were stays put); synthetic views with independent
+    corner noise only are left alone."""
+    plain = calibrate_intrinsics(left_views, (640, 480))
+    checked = calibrate_intrinsics(left_views, (640, 480), systematic_check=True)
+    assert checked.fx == plain.fx and checked.cx == plain.cx              # estimates unchanged
+    assert checked.jackknife_ratios["cx"] > 2.0 and checked.sigma_scales["cx"] == checked.jackknife_ratios["cx"]
+    assert checked.sigma["cx"] == pytest.approx(plain.sigma["cx"] * checked.sigma_scales["cx"], rel=1e-3)
+    assert checked.sigma_scales["fx"] == 1.0 and checked.sigma["fx"] == pytest.approx(plain.sigma["fx"], rel=0.1)
+    cov, names = intrinsics_covariance(checked, left_views)
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)[:4]), [checked.sigma[k] for k in ("fx", "fy", "cx", "cy")], rtol=1e-6)
+    assert np.linalg.eigvalsh(cov).min() > -1e-9 * np.abs(cov).max()
+
+    def observed_median(r, c):
+        pu = mean_frames_projection_uncertainty(np.r_[r.fx, r.fy, r.cx, r.cy, r.dist], [r.rvecs[n] for n in names],
+                                                [r.tvecs[n] for n in names], c, 640, 480, 320.0,
+                                                [left_views[n][1] for n in names])
+        return float(np.median(pu.sigma_px[pu.observed]))
+
+    assert observed_median(checked, cov) < 1.3 * observed_median(plain, intrinsics_covariance(plain, left_views)[0])
+    K = np.array([[800.0, 0, 322.0], [0, 800.0, 238.0], [0, 0, 1]])
+    views = _synthetic_views(np.random.default_rng(5), K, np.array([-0.2, 0.1, 0.0, 0.0, 0.0]), 0.3)
+    synthetic = calibrate_intrinsics(views, (640, 480), systematic_check=True)
+    assert all(f == 1.0 for f in synthetic.sigma_scales.values()), synthetic.jackknife_ratios

@@ -1,0 +1,158 @@
+"""Is σ honest on real images? Seeded split-half cross-validation of Zhang's method.
+
+Data (../shared/data, see its README): OpenCV's left camera set (13 images, 9x6 corners) split
+into halves of 6 and 7 images, each calibrated as ``mfns intrinsics`` does (default detector and
+flags); Zhang's own 1998 data (5 images, measured corners), whose 5 views cannot be split into
+calibratable halves, split instead by squares (each of the 64 squares' four corners go to one
+half, every view keeps about half its squares). Each half is calibrated, and per split:
+
+* per intrinsic fx, fy, cx, cy: z = Δ / √(σa² + σb²), Δ the difference of the halves' estimates;
+  printed is RMS(z) over the splits (1 if σ is honest; target 0.8-1.3);
+* the projection difference of the two halves over the image grid, after the best rotation
+  between their camera frames (mrcal's cross-validation: the halves' camera frames need not
+  coincide), against √(σa² + σb²) of their projection uncertainties (solver/uncertainty.py,
+  mean-frames reference), RMS over the grid cells inside both halves' observed area.
+
+``--sigma`` chooses how each half's σ is made: ``plain`` (today: the residuals' σ), ``inflated``
+(solver.intrinsics.calibrate_intrinsics with ``systematic_check=True``: σ scaled by the
+disagreement of its own internal split halves when beyond their σ).
+
+    .venv/bin/python bench/cross_validation.py [--splits 10] [--sigma plain|inflated] [--data opencv-left,zhang1998]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from solver.dataset import CheckerboardSpec  # noqa: E402
+from solver.detection import detect_many  # noqa: E402
+from solver.intrinsics import calibrate_intrinsics, intrinsics_covariance  # noqa: E402
+from solver.model import distort_project  # noqa: E402
+from solver.uncertainty import mean_frames_projection_uncertainty, rays  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+KEYS = ("fx", "fy", "cx", "cy")
+
+
+def opencv_left() -> tuple[dict, tuple[int, int], str]:
+    spec = CheckerboardSpec(inner_corners=(9, 6), square_mm=25.0)
+    paths = sorted((DATA / "opencv-left").glob("left*.jpg"))
+    dets = detect_many([(p.stem, (lambda p=p: cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))) for p in paths], spec)
+    return {n: (d.object_points, d.image_points) for n, d in dets.items() if d.ok}, (640, 480), "views"
+
+
+def zhang1998() -> tuple[dict, tuple[int, int], str]:
+    folder = DATA / "zhang1998" / "points"
+    model = np.loadtxt(folder / "Model.txt").reshape(-1, 2) * 25.4          # inches -> mm
+    obj = np.column_stack([model, np.zeros(len(model))])
+    return {f"data{k}": (obj, np.loadtxt(folder / f"data{k}.txt").reshape(-1, 2)) for k in range(1, 6)}, (640, 480), "squares"
+
+
+def split(views: dict, how: str, rng: np.random.Generator) -> tuple[dict, dict]:
+    names = list(views)
+    if how == "views":
+        order = rng.permutation(len(names))
+        h = len(names) // 2
+        return ({names[i]: views[names[i]] for i in order[:h]}, {names[i]: views[names[i]] for i in order[h:]})
+    n_squares = len(next(iter(views.values()))[0]) // 4
+    side = rng.permutation(n_squares) % 2 == 0
+    a, b = {}, {}
+    for n, (obj, img) in views.items():
+        mask = np.repeat(side, 4)
+        a[n], b[n] = (obj[mask], img[mask]), (obj[~mask], img[~mask])
+    return a, b
+
+
+def calibrate(views: dict, size: tuple[int, int], how_sigma: str):
+    """A half's intrinsics, the 9x9 covariance of its intrinsics, and its projection uncertainty at
+    the boards' median depth (mean-frames reference)."""
+    kwargs = {"systematic_check": True} if how_sigma == "inflated" else {}
+    r = calibrate_intrinsics(views, size, **kwargs)
+    cov, names = intrinsics_covariance(r, views)
+    d = float(np.median([r.tvecs[n][2] for n in names]))
+    pu = mean_frames_projection_uncertainty(np.r_[r.fx, r.fy, r.cx, r.cy, r.dist], [r.rvecs[n] for n in names],
+                                            [r.tvecs[n] for n in names], cov, size[0], size[1], d,
+                                            [views[n][1] for n in names])
+    return r, cov[:9, :9], pu
+
+
+def _intr(r) -> np.ndarray:  # noqa: ANN001
+    return np.r_[r.fx, r.fy, r.cx, r.cy, r.dist]
+
+
+def rotation_fitted_difference(ia: np.ndarray, ib: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(N, 2) px: each pixel's ray under intrinsics a, turned by the best rotation between the two
+    camera frames (Kabsch over the pixels), projected under intrinsics b, minus the pixel. Rays at
+    infinity: the halves' camera frames may differ by a rotation and a translation, and only the
+    rotation is seen there (mrcal compares two calibrations this way)."""
+    va = np.column_stack([rays(ia, q), np.ones(len(q))])
+    vb = np.column_stack([rays(ib, q), np.ones(len(q))])
+    va /= np.linalg.norm(va, axis=1, keepdims=True)
+    vb /= np.linalg.norm(vb, axis=1, keepdims=True)
+    U, _, Wt = np.linalg.svd(vb.T @ va)
+    R = U @ np.diag([1, 1, np.linalg.det(U @ Wt)]) @ Wt
+    return distort_project(va @ R.T, np.broadcast_to(ib, (len(q), 9))) - q
+
+
+def projection_ratio(ra, ca, pa, rb, cb, pb) -> tuple[float, float, float]:  # noqa: ANN001
+    """Over the grid cells inside both halves' observed area: RMS |Δq| of the rotation-fitted
+    difference, RMS of its predicted 1σ (linear propagation of both halves' intrinsics covariance,
+    which already carries the board poses' correlations), and RMS of the Mahalanobis ratio
+    √(Δqᵀ C⁻¹ Δq / 2) (1 when the covariance is honest)."""
+    gx, gy = np.meshgrid(pa.grid_x_px, pa.grid_y_px)
+    inside = (pa.observed & pb.observed).ravel()
+    q = np.column_stack([gx.ravel(), gy.ravel()])[inside]
+    ia, ib = _intr(ra), _intr(rb)
+    d0 = rotation_fitted_difference(ia, ib, q)
+    steps = np.r_[1e-3 * np.ones(4), 1e-6 * np.ones(5)]
+    Ja = np.stack([(rotation_fitted_difference(ia + e, ib, q) - rotation_fitted_difference(ia - e, ib, q)) / (2 * h)
+                   for e, h in ((np.eye(9)[p] * steps[p], steps[p]) for p in range(9))], axis=2)
+    Jb = np.stack([(rotation_fitted_difference(ia, ib + e, q) - rotation_fitted_difference(ia, ib - e, q)) / (2 * h)
+                   for e, h in ((np.eye(9)[p] * steps[p], steps[p]) for p in range(9))], axis=2)
+    C = np.einsum("nip,pq,njq->nij", Ja, ca, Ja) + np.einsum("nip,pq,njq->nij", Jb, cb, Jb)
+    C += np.eye(2) * 1e-12
+    m2 = np.einsum("ni,nij,nj->n", d0, np.linalg.inv(C), d0)
+    return (float(np.sqrt(np.mean(np.sum(d0**2, axis=1)))), float(np.sqrt(np.mean(np.trace(C, axis1=1, axis2=2)))),
+            float(np.sqrt(np.mean(m2) / 2.0)))
+
+
+def run(name: str, splits: int, how_sigma: str) -> None:
+    views, size, how = {"opencv-left": opencv_left, "zhang1998": zhang1998}[name]()
+    z = {k: [] for k in KEYS}
+    proj = []
+    for seed in range(splits):
+        a, b = split(views, how, np.random.default_rng(seed))
+        (ra, ca, pa), (rb, cb, pb) = calibrate(a, size, how_sigma), calibrate(b, size, how_sigma)
+        for k in KEYS:
+            sa, sb = ra.sigma[k], rb.sigma[k]
+            z[k].append((getattr(ra, k) - getattr(rb, k)) / np.hypot(sa, sb))
+        proj.append(projection_ratio(ra, ca, pa, rb, cb, pb))
+    rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in z.items()}
+    pooled = float(np.sqrt(np.mean(np.square([v for vs in z.values() for v in vs]))))
+    p = np.array(proj)
+    print(f"{name:12} ({how} split, {splits} seeds, σ {how_sigma}): RMS Δ/√(σa²+σb²) "
+          + "  ".join(f"{k} {v:.2f}" for k, v in rms.items()) + f"  pooled {pooled:.2f}")
+    print(f"{'':12} projection in the observed area: RMS |Δq| {np.sqrt(np.mean(p[:, 0] ** 2)):.4f} px, "
+          f"its predicted RMS 1σ {np.sqrt(np.mean(p[:, 1] ** 2)):.4f} px, RMS Mahalanobis ratio "
+          f"{np.sqrt(np.mean(p[:, 2] ** 2)):.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--splits", type=int, default=10)
+    ap.add_argument("--sigma", choices=("plain", "inflated"), default="plain")
+    ap.add_argument("--data", default="opencv-left,zhang1998")
+    args = ap.parse_args()
+    for name in args.data.split(","):
+        run(name, args.splits, args.sigma)
+
+
+if __name__ == "__main__":
+    main()
