@@ -43,6 +43,7 @@ from solver.paper_method import PaperMethodError
 from solver.exports import kalibr_camchain, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
+from solver.certificate import certificate_from_folder
 from solver.uncertainty import write_covariance_beside
 from solver.planning import order_for_travel, plan_camera
 
@@ -527,6 +528,9 @@ class Report(Step):
         summary = {cid: {"euler_213_deg": c["euler_213_deg"], "position_in_body_mm": c["position_in_body_mm"],
                          "sigma": {k: c["sigma"][k] for k in ("euler_213_deg", "rotation_body_deg", "position_in_body_mm")}}
                    for cid, c in result["cameras"].items()}
+        write_atomic(ctx.folder / "report.html", certificate_from_folder(  # the printable certificate (docs/FORMATS.md)
+            ctx.folder, run_id=ctx.run_id, station=station_of(ctx).model_dump(mode="json"),
+            operator=ctx.store.get_run(ctx.run_id).requested_by, outputs=ctx.outputs).encode())
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
                 "verify": ctx.outputs.get("verify", {})}
 

@@ -250,7 +250,8 @@ def joint_projection_uncertainty(solution: Any, image_sizes: dict[str, tuple[int
 
 def covariance_document(solution: Any, image_sizes: dict[str, tuple[int, int]], *,
                         distance_mm: float | None = None, threshold_px: float = DEFAULT_THRESHOLD_PX,
-                        sigma_scale: float = 1.0) -> dict[str, Any]:
+                        sigma_scale: float = 1.0, budget_inputs: dict[str, float | None] | None = None
+                        ) -> dict[str, Any]:
     """The sidecar of a joint solution (docs/FORMATS.md): reported parameters' full covariance in
     px, unitless, deg, mm, and per camera the projection uncertainty. ``sigma_scale`` multiplies
     every σ (the covariance by its square) when the solve inflated σ (reported as such)."""
@@ -270,6 +271,77 @@ def covariance_document(solution: Any, image_sizes: dict[str, tuple[int, int]], 
         "parameters": [{"name": n, "unit": u} for n, u in zip(names, units)],
         "covariance": cov.tolist(),
         "projection_uncertainty": {c: p.to_json() for c, p in proj.items()},
+        "budget": uncertainty_budget(solution, **(budget_inputs or {})),
+    }
+
+
+# --- the uncertainty budget ------------------------------------------------------------------
+
+ASSUMED_BOARD_SCALE_PPM = 100.0
+"""Board scale 1σ (relative, ppm) assumed when no certificate gives it: a printed and mounted board."""
+ASSUMED_GAUGE_SIGMA_MM = 0.05
+"""1σ of the gauge (the turntable's mount height h or the caliper value) when the dataset gives none."""
+COVERAGE_K = 2.0
+BUDGET_SOURCES = ("corner_noise", "turntable_readings", "board_scale", "board_flatness", "gauge_h")
+
+
+def uncertainty_budget(solution: Any, *, board_scale_ppm: float | None = None, gauge_sigma_mm: float | None = None,
+                       board_flatness_mm: float | None = None) -> dict[str, Any]:
+    """Expanded uncertainty U = k·u (k = 2) of every reported parameter, by linear propagation, with
+    its budget (1σ per source, in the parameter's unit; null where a source was not evaluated):
+
+    * ``corner_noise`` and ``turntable_readings``: the solve's covariance split exactly into the
+      part from the corner rows and the part from the reading priors (Σ = Σ Jcᵀ Jc Σ + Σ Jpᵀ Jp Σ;
+      the prior rows are δ/σ_reading, so the second is Σ_·R Σ_R· / σ_reading²);
+    * ``board_scale``: a relative scale error ε of the board scales every length the images fix,
+      r_wt^w and r_bk^b + h·Z_b (the gauge holds h), and nothing else: δr_bk^b = ε (r_bk^b + h Z_b);
+    * ``gauge_h``: an error δh of the gauge moves every r_bk^b by -δh along Z_b (the images fix only
+      r_tb^b + r_bk^b);
+    * ``board_flatness``: not evaluated (the solver models a flat board): null, and said so.
+
+    ``board_scale_ppm`` and ``gauge_sigma_mm`` from the board's certificate and the station when
+    given, else the assumed values above, marked ``assumed``.
+    """
+    lay, x, cov = solution.layout, solution.x, solution.covariance
+    idx, names, units, scale = reported_parameters(lay)
+    R = np.arange(lay.o_readings, lay.o_free)
+    s_r = lay.options.reading_sigma_arcsec
+    cov_read = (cov[:, R] @ cov[R, :]) / s_r**2 if len(R) else np.zeros_like(cov)
+    cov_corner = cov - cov_read
+    sub = np.ix_(idx, idx)
+    u_corner = np.sqrt(np.clip(np.diag(cov_corner[sub]), 0, None)) * scale
+    u_read = np.sqrt(np.clip(np.diag(cov_read[sub]), 0, None)) * scale
+    eps = (board_scale_ppm if board_scale_ppm is not None else ASSUMED_BOARD_SCALE_PPM) * 1e-6
+    s_h = gauge_sigma_mm if gauge_sigma_mm is not None else ASSUMED_GAUGE_SIGMA_MM
+    h = lay.mount_height(x)
+    d_scale = np.zeros(lay.size)
+    d_gauge = np.zeros(lay.size)
+    for k in range(len(lay.camera_ids)):
+        o = lay.camera_offset(k) + 12
+        d_scale[o:o + 3] = lay.r_bk_b(x, k) + np.array([0.0, 0.0, h])
+        d_gauge[o + 2] = -1.0
+    d_scale[lay.o_turntable + 3:lay.o_turntable + 6] = lay.r_wt_w(x)
+    u_scale = np.abs(d_scale[idx]) * eps * scale
+    u_gauge = np.abs(d_gauge[idx]) * s_h * scale
+    rows = []
+    for n, (name, unit) in enumerate(zip(names, units)):
+        parts = {"corner_noise": float(u_corner[n]), "turntable_readings": float(u_read[n]),
+                 "board_scale": float(u_scale[n]), "board_flatness": None, "gauge_h": float(u_gauge[n])}
+        u = float(np.sqrt(sum(v * v for v in parts.values() if v is not None)))
+        rows.append({"name": name, "unit": unit, "u": u, "U": COVERAGE_K * u, "budget": parts})
+    return {
+        "k": COVERAGE_K,
+        "inputs": {
+            "corner_sigma_px": float(solution.sigma_px),
+            "turntable_reading_sigma_arcsec": float(s_r),
+            "board_scale_ppm": eps * 1e6,
+            "board_scale_source": "certificate" if board_scale_ppm is not None else "assumed",
+            "board_flatness_mm": board_flatness_mm,
+            "board_flatness_source": "not evaluated: the solver models a flat board",
+            "gauge_sigma_mm": float(s_h),
+            "gauge_source": "given" if gauge_sigma_mm is not None else "assumed",
+        },
+        "parameters": rows,
     }
 
 
@@ -286,13 +358,15 @@ def write_covariance_beside(folder: str | os.PathLike[str], result: Any,
                             image_sizes: dict[str, tuple[int, int]]) -> Path | None:
     """Write ``covariance.json`` into ``folder`` for a freshly solved joint result (its solution is
     attached by solver.pipeline.solve_dataset); None, and nothing written, for a result without one
-    (method=paper estimates no covariance)."""
+    (method=paper estimates no covariance). The budget's gauge σ comes from the result's gauge
+    (``sigma_mm``, when the dataset gives one)."""
     solution = getattr(result, "_solution", None)
     if solution is None:
         return None
-    scale = float((result.model_extra or {}).get("sigma_scale", 1.0)) if hasattr(result, "model_extra") else 1.0
-    return write_covariance(Path(folder) / "covariance.json", covariance_document(solution, image_sizes,
-                                                                                sigma_scale=scale))
+    gauge_extra = getattr(result.gauge, "model_extra", None) or {}
+    inputs = {"gauge_sigma_mm": gauge_extra.get("sigma_mm")}
+    return write_covariance(Path(folder) / "covariance.json",
+                            covariance_document(solution, image_sizes, budget_inputs=inputs))
 
 
 @dataclass
