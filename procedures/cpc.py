@@ -47,6 +47,7 @@ from solver.paper_method import PaperMethodError
 from solver.exports import kalibr_camchain, kalibr_losses, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
+from solver.certificate import certificate_from_folder
 from solver.uncertainty import write_covariance_beside
 from solver.planning import board_view, order_for_travel, plan_camera
 
@@ -726,6 +727,9 @@ class Report(Step):
             "laser_alignment": {k: laser.get(k) for k in ("sweep_pose_deg", "within_tolerance", "override")}
             if laser else None,
         }
+        write_atomic(ctx.folder / "report.html", certificate_from_folder(  # the printable certificate (docs/FORMATS.md)
+            ctx.folder, run_id=ctx.run_id, station=station_of(ctx).model_dump(mode="json"),
+            operator=ctx.store.get_run(ctx.run_id).requested_by, outputs=ctx.outputs).encode())
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
                 "verify": ctx.outputs.get("verify", {}), "preconditions": preconditions,
                 "export_warnings": solve.get("export_warnings", {})}
