@@ -49,8 +49,20 @@ def opencv_pipeline(folder: Path) -> None:
     import cv2
     import numpy as np
 
-    from solver.detection import _CLASSIC_FLAGS, DEFAULT_SUBPIX_EPS, _subpix_half_window
-    from solver.frames import C_b_t
+    # Only OpenCV and NumPy, as the user's script would: the same flags, subpixel window rule and
+    # stopping step as solver/detection.py, and C_b^t of CONVENTIONS.md written out.
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+
+    def half_window(grid: np.ndarray) -> int:
+        steps = np.concatenate([np.linalg.norm(np.diff(grid, axis=1), axis=2).ravel(),
+                                np.linalg.norm(np.diff(grid, axis=0), axis=2).ravel()])
+        return int(np.clip(round(0.4 * np.percentile(steps, 5)), 2, 11))
+
+    def C_b_t(main_deg: float, aux_deg: float, kinematics: str) -> np.ndarray:
+        m, a = np.radians(main_deg), np.radians(aux_deg)
+        Rz = np.array([[np.cos(m), -np.sin(m), 0.0], [np.sin(m), np.cos(m), 0.0], [0.0, 0.0, 1.0]])
+        Rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+        return Rx @ Rz if kinematics.startswith("outer-aux-x") else Rz @ Rx
 
     manifest = json.loads((folder / "manifest.json").read_text())
     board = manifest["board"]
@@ -60,16 +72,16 @@ def opencv_pipeline(folder: Path) -> None:
     obj[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * square
     h = manifest["gauge"].get("mount_height_mm") or 0.0
     kinematics = manifest["turntable"]["kinematics"]
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, DEFAULT_SUBPIX_EPS)
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-4)
     for cam in manifest["cameras"]:
         frames = [f for f in manifest["frames"] if f["camera"] == cam["id"]]
         obj_pts, img_pts, used = [], [], []
         for f in frames:
             gray = cv2.imread(str(folder / f["file"]), cv2.IMREAD_GRAYSCALE)
-            found, corners = cv2.findChessboardCorners(gray, (cols, rows), flags=_CLASSIC_FLAGS)
+            found, corners = cv2.findChessboardCorners(gray, (cols, rows), flags=flags)
             if not found:
                 continue
-            half = _subpix_half_window(corners.reshape(rows, cols, 2).astype(np.float64))
+            half = half_window(corners.reshape(rows, cols, 2).astype(np.float64))
             corners = cv2.cornerSubPix(gray, corners, (half, half), (-1, -1), criteria)
             obj_pts.append(obj)
             img_pts.append(corners)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from solver.dataset import Gauge
-from solver.frames import C_b_t, Kinematics, Mat3, Vec3, matrix_to_rotvec, nearest_rotation
+from solver.frames import C_b_t, Kinematics, Mat3, Vec3, nearest_rotation
 
 
 class ObservabilityError(ValueError):
@@ -41,23 +41,67 @@ class InitialRig:
     r_bk_b: dict[str, Vec3]
 
 
+def rotation_vectors(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3), radians, of rotation matrices (..., 3, 3): the log map, batched.
+
+    Through the unit quaternion (Shepperd's choice of the largest component, as SciPy's
+    ``Rotation.from_matrix``), so it is accurate near 0 (no arccos of a trace) and near π.
+    """
+    R = np.asarray(R, dtype=float)
+    shape = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    d = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2], R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]], axis=1)
+    choice = np.argmax(d, axis=1)
+    q = np.empty((len(R), 4))                                       # (x, y, z, w)
+    for i in range(3):
+        m = choice == i
+        j, k = (i + 1) % 3, (i + 2) % 3
+        Rm = R[m]
+        q[m, i] = 1.0 - d[m, 3] + 2.0 * Rm[:, i, i]
+        q[m, j] = Rm[:, j, i] + Rm[:, i, j]
+        q[m, k] = Rm[:, k, i] + Rm[:, i, k]
+        q[m, 3] = Rm[:, k, j] - Rm[:, j, k]
+    m = choice == 3
+    Rm = R[m]
+    q[m, 0] = Rm[:, 2, 1] - Rm[:, 1, 2]
+    q[m, 1] = Rm[:, 0, 2] - Rm[:, 2, 0]
+    q[m, 2] = Rm[:, 1, 0] - Rm[:, 0, 1]
+    q[m, 3] = 1.0 + d[m, 3]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    s = np.linalg.norm(q[:, :3], axis=1)
+    angle = 2.0 * np.arctan2(s, q[:, 3])
+    small = angle < 1e-3
+    safe = np.where(small, 1.0, s)
+    scale = np.where(small, 2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0, angle / safe)
+    return (scale[:, None] * q[:, :3]).reshape(shape + (3,))
+
+
 def _turntable_rotation(views: list[PoseView], kinematics: Kinematics) -> Mat3:
-    """C_t^w from the axes of relative rotations: axis_w = C_t^w axis_t for every pair of views of a camera."""
+    """C_t^w from the axes of relative rotations: axis_w = C_t^w axis_t for every pair of views of a camera.
+
+    All pairs of a camera's views, in one batch (the pairs grow with the square of the views, but
+    each costs a few array operations: 34 views a camera are 561 pairs).
+    """
     M = np.zeros((3, 3))
     by_camera: dict[str, list[PoseView]] = {}
     for v in views:
         by_camera.setdefault(v.camera_id, []).append(v)
     for cam_views in by_camera.values():
-        for a in range(len(cam_views)):
-            for b in range(a + 1, len(cam_views)):
-                va, vb = cam_views[a], cam_views[b]
-                rel_w = matrix_to_rotvec(va.C_k_w @ vb.C_k_w.T)
-                rel_t = matrix_to_rotvec(C_b_t(va.main_deg, va.aux_deg, kinematics)
-                                         @ C_b_t(vb.main_deg, vb.aux_deg, kinematics).T)
-                angle = np.linalg.norm(rel_t)
-                if angle < np.radians(0.5) or np.linalg.norm(rel_w) < np.radians(0.25):
-                    continue
-                M += angle * np.outer(rel_w / np.linalg.norm(rel_w), rel_t / angle)
+        if len(cam_views) < 2:
+            continue
+        C_w = np.stack([v.C_k_w for v in cam_views])
+        C_t = np.stack([C_b_t(v.main_deg, v.aux_deg, kinematics) for v in cam_views])
+        a, b = np.triu_indices(len(cam_views), k=1)
+        rel_w = rotation_vectors(C_w[a] @ np.transpose(C_w[b], (0, 2, 1)))
+        rel_t = rotation_vectors(C_t[a] @ np.transpose(C_t[b], (0, 2, 1)))
+        angle = np.linalg.norm(rel_t, axis=1)
+        norm_w = np.linalg.norm(rel_w, axis=1)
+        keep = (angle >= np.radians(0.5)) & (norm_w >= np.radians(0.25))
+        if keep.any():
+            u_w = rel_w[keep] / norm_w[keep, None]
+            u_t = rel_t[keep] / angle[keep, None]
+            M += np.einsum("p,pi,pj->ij", angle[keep], u_w, u_t)
     s = np.linalg.svd(M, compute_uv=False)
     if s[0] == 0 or s[1] / s[0] < 1e-3:
         raise ObservabilityError(

@@ -12,13 +12,15 @@ names what the frames leave undetermined.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
-from scipy.sparse import csr_matrix
 
 from solver.initial import ObservabilityError
 from solver.model import ARCSEC, CAMERA_BLOCK, Array, ParameterLayout
+
+if TYPE_CHECKING:  # loaded only by the finite differences (checks and the bound), not by a solve
+    from scipy.sparse import csr_matrix
 
 OUTLIER_SIGMA = 5.0
 """A corner whose misfit exceeds this many σ is reported as an outlier and left out of the covariance."""
@@ -61,6 +63,8 @@ class SparseJacobian:
         self.central = central
 
     def __call__(self, x: Array, *_: object) -> csr_matrix:
+        from scipy.sparse import csr_matrix
+
         h = self.steps(x)
         diffs = np.empty((self.n_groups, self.shape[0]))
         f0 = None if self.central else self.fun(x)

@@ -19,13 +19,16 @@ body origin's world Z.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import coo_matrix, csr_matrix
 
 from solver.dataset import Gauge
 from solver.frames import Kinematics
+
+if TYPE_CHECKING:  # SciPy's sparse matrices load only where they are built (0.1-0.3 s of start-up)
+    from scipy.sparse import csr_matrix
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 CAMERA_BLOCK = len(INTRINSIC_NAMES) + 6
@@ -343,6 +346,7 @@ class ParameterLayout:
 
     def jacobian(self, x: Array, sigma_px: float) -> csr_matrix:
         """The exact Jacobian of ``residuals(x, sigma_px)`` as a sparse matrix (see ``jacobian_blocks``)."""
+        from scipy.sparse import csr_matrix
         rows_l, cols_l, vals_l = [], [], []
         for c, cols, vals in self.jacobian_blocks(x, sigma_px):
             W = cols.shape[1]
@@ -444,6 +448,7 @@ class ParameterLayout:
 
     def sparsity(self) -> csr_matrix:
         """Which residual depends on which parameter (for scipy's grouped finite differences)."""
+        from scipy.sparse import coo_matrix
         n_pix = 2 * self.n_corners
         frame_of_row = np.repeat(self.corner_frame, 2)
         tt_pos = {i: n for n, i in enumerate(self.tt_frames)}

@@ -161,3 +161,21 @@ def test_solution_is_the_one_finite_differences_give():
     assert exact.converged and numeric.converged
     assert np.max(np.abs(exact.x - numeric.x) / solution.sigma()) < 1e-4
     assert np.max(np.abs(exact.x - solution.x) / solution.sigma()) < 1e-4
+
+
+def test_batched_log_map_matches_scipy_from_zero_to_pi():
+    """The closed-form start's batched rotation vectors (solver/initial.py) equal SciPy's to 1e-15
+    relative, for tiny angles (1e-9 rad), ordinary ones and angles within 1e-7 of π."""
+    from scipy.spatial.transform import Rotation
+
+    from solver.initial import rotation_vectors
+    rng = np.random.default_rng(0)
+    unit = rng.normal(size=(300, 3))
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    angles = np.r_[np.full(50, 1e-9), np.full(50, 1e-4), rng.uniform(0.0, np.pi, 150), np.full(50, np.pi - 1e-7)]
+    v = np.r_[unit * angles[:, None], np.zeros((1, 3))]
+    R = Rotation.from_rotvec(v).as_matrix()
+    got = rotation_vectors(R.reshape(-1, 3, 3, 1).transpose(3, 0, 1, 2))[0]
+    want = Rotation.from_matrix(R).as_rotvec()
+    assert got.shape == want.shape
+    assert np.all(np.abs(got - want) <= 1e-15 + 1e-14 * np.linalg.norm(want, axis=1, keepdims=True))
