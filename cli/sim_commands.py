@@ -54,6 +54,9 @@ def sim(
     turntable_profile: str = typer.Option("mfns", "--turntable-profile",
                                           help="the turntable's register map: a profile in drivers/profiles/ "
                                                "(mfns, float-coils, counts-per-axis, target-write) or a path"),
+    accelerometer_dialect: str = typer.Option("mfns", "--accelerometer-dialect",
+                                              help="the accelerometer's line protocol: a dialect in "
+                                                   "drivers/profiles/accelerometer/ (mfns, inclino-g) or a path"),
 ) -> None:
     """Run the simulated station (turntable, accelerometer, cameras) on 127.0.0.1 until interrupted."""
     import asyncio
@@ -62,23 +65,27 @@ def sim(
     from drivers.station_file import dump_station
     from simulators.station import SimulatedStation
 
+    from drivers.accelerometer_dialect import DialectError, load_dialect
     from drivers.turntable_profile import ProfileError, load_profile
 
     station_truth = scenario_or_exit(scenario, seed)
     try:
         load_profile(turntable_profile)
-    except ProfileError as exc:
+        load_dialect(accelerometer_dialect)
+    except (ProfileError, DialectError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
 
     async def serve() -> None:
         async with SimulatedStation(station_truth, seed, modbus_port=modbus_port, control_port=control_port,
-                                    rtu=rtu, turntable_profile=turntable_profile) as station:
+                                    rtu=rtu, turntable_profile=turntable_profile,
+                                    accelerometer_dialect=accelerometer_dialect) as station:
             station_file.parent.mkdir(parents=True, exist_ok=True)
             station_file.write_text(dump_station(station.station_file()), encoding="utf-8")
             typer.echo(f"simulated station {station_truth.name!r} running")
             typer.echo(f"turntable (Modbus TCP): {station.modbus_tcp_url}")
             typer.echo(f"turntable profile: {turntable_profile}")
+            typer.echo(f"accelerometer dialect: {accelerometer_dialect}")
             if station.modbus_rtu_url:
                 typer.echo(f"turntable (Modbus RTU): {station.modbus_rtu_url}")
             typer.echo(f"accelerometer (serial): {station.accelerometer.url}")

@@ -9,6 +9,12 @@ ASCII over a serial line, 115200 8N1, every line ends with "\\n".
     AVG n    -> OK                average n internal samples per MEAS? (1..1000)
     other    -> ERR <reason>
 
+That is the dialect ``mfns``; another device's line protocol (its command strings, reply patterns,
+unit, axis signs and line ending) is a dialect file in drivers/profiles/accelerometer/
+(drivers/accelerometer_dialect.py), given as ``dialect=`` (the station file's
+``accelerometer.dialect``). Whatever the dialect, the driver returns specific force in m/s^2 in
+the sensor axes below.
+
 Conventions
 -----------
 * Specific force, not gravity: a resting accelerometer measures f = -g_vector, i.e. +9.81 m/s^2
@@ -47,6 +53,7 @@ from typing import Literal
 
 import serial
 
+from drivers.accelerometer_dialect import AccelerometerDialect, load_dialect
 from drivers.errors import (
     ConnectionLost,
     DeviceError,
@@ -75,7 +82,6 @@ MAX_LINE = 256  # bytes; a longer line is garbage
 NORM_MIN, NORM_MAX = 0.5 * G0, 1.5 * G0  # a plausible specific-force norm for a resting sensor, m/s^2
 ARCSEC_PER_DEG = 3600.0
 
-_DECIMAL = re.compile(r"[+-]?[0-9]+\.[0-9]{%d}" % MEAS_DECIMALS)
 _POLL_S = 0.01  # the serial read's own timeout; the real deadline is kept by the driver
 _MAX_FENCE_LINES = 64
 
@@ -157,32 +163,40 @@ class _BadReply(ValueError):
     """An answer that does not have the shape the command expects."""
 
 
-def parse_meas_reply(text: str) -> SpecificForce:
-    """``ax,ay,az``: exactly three decimals with six decimals each, finite, norm 0.5 g..1.5 g."""
-    fields = text.split(",")
-    if len(fields) != 3:
-        raise _BadReply(f"expected 3 comma-separated values, got {len(fields)}")
-    for f in fields:
-        if not _DECIMAL.fullmatch(f):
-            raise _BadReply(f"{f!r} is not a decimal with {MEAS_DECIMALS} decimals")
-    ax, ay, az = (float(f) for f in fields)
+MFNS_DIALECT = load_dialect("mfns")
+
+
+def parse_meas_reply(text: str, dialect: AccelerometerDialect = MFNS_DIALECT) -> SpecificForce:
+    """A measurement exactly as the dialect's pattern says (mfns: ``ax,ay,az``, three decimals with six
+    decimals each), finite, norm 0.5 g..1.5 g once in m/s^2 and sensor axes."""
+    match = dialect.replies.measure.match(text)
+    if match is None:
+        raise _BadReply(f"{text!r} is not a measurement ({dialect.replies.measure.pattern})")
+    try:
+        device = tuple(float(match.group(k)) for k in "xyz")
+    except ValueError:
+        raise _BadReply(f"{text!r}: a field is not a number") from None
+    if not all(math.isfinite(v) for v in device):
+        raise _BadReply(f"{text!r}: a field is not finite")
+    ax, ay, az = dialect.to_sensor(device)  # type: ignore[arg-type]
     force = SpecificForce(ax, ay, az)
     if not all(math.isfinite(v) for v in (ax, ay, az)) or not NORM_MIN <= force.norm <= NORM_MAX:
         raise _BadReply(f"implausible specific force, norm {force.norm:.6f} m/s^2 (0.5 g..1.5 g expected)")
     return force
 
 
-def parse_idn_reply(text: str) -> Identity:
-    """``vendor,model,serial,firmware``: exactly four non-empty fields."""
-    fields = [f.strip() for f in text.split(",")]
-    if len(fields) != 4 or not all(fields):
-        raise _BadReply(f"expected 4 non-empty comma-separated fields, got {text!r}")
+def parse_idn_reply(text: str, dialect: AccelerometerDialect = MFNS_DIALECT) -> Identity:
+    """The identity (mfns: ``vendor,model,serial,firmware``): four non-empty fields."""
+    match = dialect.replies.identify.match(text)
+    fields = [match.group(k).strip() for k in ("vendor", "model", "serial", "firmware")] if match else []
+    if not fields or not all(fields):
+        raise _BadReply(f"expected an identity ({dialect.replies.identify.pattern}), got {text!r}")
     return Identity(*fields)
 
 
-def parse_ok_reply(text: str) -> None:
-    if text != REPLY_OK:
-        raise _BadReply(f"expected {REPLY_OK!r}, got {text!r}")
+def parse_ok_reply(text: str, dialect: AccelerometerDialect = MFNS_DIALECT) -> None:
+    if not dialect.replies.ok.match(text):
+        raise _BadReply(f"expected {dialect.replies.ok.format!r}, got {text!r}")
 
 
 _PARSERS = {"idn": parse_idn_reply, "meas": parse_meas_reply, "ok": parse_ok_reply}
@@ -195,13 +209,12 @@ def _decode(line: bytes) -> str:
     return line.decode("ascii")
 
 
-def _device_reason(text: str) -> str | None:
-    """The reason of an ``ERR <reason>`` answer, or None if the answer is not an error."""
-    if text == REPLY_ERR:
-        return ""
-    if text.startswith(REPLY_ERR + " "):
-        return text[len(REPLY_ERR) + 1 :]
-    return None
+def _device_reason(text: str, dialect: AccelerometerDialect = MFNS_DIALECT) -> str | None:
+    """The reason of a refusal (mfns: ``ERR <reason>``), or None if the answer is not one."""
+    match = dialect.replies.error.match(text)
+    if match is None:
+        return None
+    return match.group("reason") or ""
 
 
 # --- the driver ---------------------------------------------------------------------------------
@@ -221,7 +234,11 @@ class Accelerometer:
     """
 
     def __init__(self, port: str, *, baud: int = BAUD, timeout_s: float = 1.0, retries: int = 2,
-                 sample_period_s: float = 1e-3, name: str = "accelerometer") -> None:
+                 sample_period_s: float | None = None, dialect: AccelerometerDialect | str | None = None,
+                 name: str = "accelerometer") -> None:
+        self.dialect = load_dialect(dialect)
+        if sample_period_s is None:
+            sample_period_s = 1.0 / self.dialect.sample_rate_hz
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         if retries < 0:
@@ -237,7 +254,8 @@ class Accelerometer:
 
     @classmethod
     def from_url(cls, url: str, *, timeout_s: float = 1.0, retries: int = 2, **kwargs) -> Accelerometer:
-        """From a station-file URL: ``serial:///dev/ttyACM0?baud=115200``."""
+        """From a station-file URL: ``serial:///dev/ttyACM0?baud=115200``; ``dialect=`` names the line
+        protocol (default ``mfns``)."""
         dev = parse_device_url(url)
         if dev.scheme != "serial":
             raise ValueError(f"{url!r}: the accelerometer needs a serial:// URL")
@@ -284,7 +302,7 @@ class Accelerometer:
     # --- operations ---
     def identify(self, *, expect_model: str | None = None, expect_serial: str | None = None) -> Identity:
         """``*IDN?``; IdentityError if the model or serial differs from the one expected."""
-        identity: Identity = self._transact("idn", CMD_IDN)
+        identity: Identity = self._transact("idn", self.dialect.commands.identify)
         for what, want, got in (("model", expect_model, identity.model), ("serial", expect_serial, identity.serial)):
             if want is not None and got != want:
                 raise IdentityError(self.name, f"{what} is {got!r}, the station file names {want!r}")
@@ -296,16 +314,18 @@ class Accelerometer:
         return self._averaging
 
     def set_averaging(self, n: int) -> None:
-        """``AVG n``: n internal samples per ``MEAS?`` (1..1000; LimitError before sending otherwise)."""
-        if isinstance(n, bool) or not isinstance(n, int) or not AVG_MIN <= n <= AVG_MAX:
-            raise LimitError(self.name, f"averaging {n!r} outside {AVG_MIN}..{AVG_MAX}")
+        """``AVG n``: n internal samples per ``MEAS?`` (mfns 1..1000, the dialect's ``averaging_range``;
+        LimitError before sending otherwise)."""
+        lo, hi = self.dialect.averaging_range
+        if isinstance(n, bool) or not isinstance(n, int) or not lo <= n <= hi:
+            raise LimitError(self.name, f"averaging {n!r} outside {lo}..{hi}")
         self._averaging = None
-        self._transact("ok", f"{CMD_AVG} {n}")
+        self._transact("ok", self.dialect.averaging_command(n))
         self._averaging = n
 
     def measure(self) -> SpecificForce:
         """``MEAS?``: the specific force in m/s^2, sensor axes (+g up)."""
-        return self._transact("meas", CMD_MEAS)
+        return self._transact("meas", self.dialect.commands.measure)
 
     tilt = staticmethod(tilt)
     tilt_difference = staticmethod(tilt_difference)
@@ -334,11 +354,11 @@ class Accelerometer:
         line = self._read_line(self._deadline(kind))
         try:
             text = _decode(line)
-            reason = _device_reason(text)
+            reason = _device_reason(text, self.dialect)
             if reason is not None:
                 self._outstanding.clear()  # a complete answer, in order: the link is clean
                 raise DeviceFault(self.name, reason or "(no reason given)")
-            value = _PARSERS[kind](text)
+            value = _PARSERS[kind](text, self.dialect)
         except _BadReply as exc:
             # A garbled answer, or possibly a late one to something earlier: stay dirty.
             raise ProtocolError(self.name, f"{command!r}: {exc}") from None
@@ -352,7 +372,7 @@ class Accelerometer:
         if kind is None:
             self._drain_until_quiet()
             kind = "idn"
-        command = CMD_IDN if kind == "idn" else CMD_MEAS
+        command = self.dialect.commands.identify if kind == "idn" else self.dialect.commands.measure
         self._flush()
         self._outstanding.add(kind)
         self._send(command)
@@ -366,7 +386,7 @@ class Accelerometer:
                     raise ProtocolError(self.name, f"no answer to the {command!r} fence; discarded {discarded!r}") from None
                 raise
             try:
-                _PARSERS[kind](_decode(line))
+                _PARSERS[kind](_decode(line), self.dialect)
             except _BadReply:
                 log.warning("%s: discarding a late or garbled line %r while resynchronising", self.name, line)
                 discarded.append(line)
@@ -395,7 +415,7 @@ class Accelerometer:
     def _deadline(self, kind: Kind) -> float:
         extra = 0.0
         if kind == "meas":
-            extra = (self._averaging or AVG_MAX) * self.sample_period_s
+            extra = (self._averaging or self.dialect.averaging_range[1]) * self.sample_period_s
         return time.monotonic() + self.timeout_s + extra
 
     # --- bytes ---
@@ -416,7 +436,7 @@ class Accelerometer:
     def _send(self, command: str) -> None:
         log.debug("%s: -> %r", self.name, command)
         try:
-            self._port().write(command.encode("ascii") + EOL)
+            self._port().write(command.encode("ascii") + self.dialect.line_ending.encode("ascii"))
         except serial.SerialTimeoutException as exc:
             raise DeviceTimeout(self.name, f"{command!r}: could not be written within {self.timeout_s} s") from exc
         except (serial.SerialException, OSError) as exc:
@@ -426,11 +446,12 @@ class Accelerometer:
         """One line without its "\\n". DeviceTimeout if nothing came by the deadline, ProtocolError
         if only part of a line did (or a line longer than MAX_LINE)."""
         port = self._port()
+        eol = self.dialect.line_ending.encode("ascii")
         while True:  # bounded by the deadline: each read waits at most _POLL_S
-            end = self._rx.find(EOL)
+            end = self._rx.find(eol)
             if end >= 0:
                 line = bytes(self._rx[:end])
-                del self._rx[: end + 1]
+                del self._rx[: end + len(eol)]
                 log.debug("%s: <- %r", self.name, line)
                 return line
             if len(self._rx) > MAX_LINE:

@@ -15,6 +15,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from drivers.accelerometer_dialect import DEFAULT_DIALECT, DialectError, load_dialect
 from drivers.turntable_profile import DEFAULT_PROFILE, ProfileError, load_profile
 from drivers.urls import parse_device_url
 from solver.camera import PinholeCamera
@@ -51,6 +52,18 @@ def _profile(value: str) -> str:
 
 
 ProfileText = Annotated[str, AfterValidator(_profile)]
+
+
+def _dialect(value: str) -> str:
+    try:
+        load_dialect(value)
+    except DialectError as exc:
+        raise ValueError(str(exc)) from None
+    return value
+
+
+DialectText = Annotated[str, AfterValidator(_dialect)]
+"""An accelerometer dialect: a shipped one's name (drivers/profiles/accelerometer/NAME.toml) or a path."""
 """A turntable profile: a shipped profile's name (drivers/profiles/NAME.toml) or a path to a .toml file."""
 
 
@@ -98,6 +111,8 @@ class TurntableConfig(_Strict):
 
 class AccelerometerConfig(_Strict):
     url: DeviceUrlText
+    dialect: DialectText = DEFAULT_DIALECT
+    """The line protocol: ``mfns`` (HARDWARE.md), another shipped dialect's name, or a path."""
     averaging: Annotated[int, Field(ge=1, le=1000)] = 100
 
 
@@ -179,6 +194,10 @@ def load_station(path: str | Path) -> StationFile:
     profile = turntable.get("profile") if isinstance(turntable, dict) else None
     if isinstance(profile, str) and (profile.endswith(".toml") or "/" in profile) and not Path(profile).is_absolute():
         turntable["profile"] = str((p.parent / profile).resolve())  # a profile path is relative to the station file
+    accelerometer = data.get("accelerometer")
+    dialect = accelerometer.get("dialect") if isinstance(accelerometer, dict) else None
+    if isinstance(dialect, str) and (dialect.endswith(".toml") or "/" in dialect) and not Path(dialect).is_absolute():
+        accelerometer["dialect"] = str((p.parent / dialect).resolve())
     return parse_station(data, str(p))
 
 

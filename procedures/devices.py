@@ -104,7 +104,7 @@ async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
             skipped = await asyncio.to_thread(cam.configure, cfg.exposure_us, cfg.gain_db, None, strict=False)
             identities[f"camera {cid}"] = {"serial": info.serial, "model": info.model, "skipped_settings": skipped}
         if station.accelerometer is not None:
-            accelerometer = Accelerometer.from_url(station.accelerometer.url)
+            accelerometer = Accelerometer.from_url(station.accelerometer.url, dialect=station.accelerometer.dialect)
             await asyncio.to_thread(accelerometer.open)
             acc = await asyncio.to_thread(accelerometer.identify)
             await asyncio.to_thread(accelerometer.set_averaging, station.accelerometer.averaging)

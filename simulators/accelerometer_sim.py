@@ -1,4 +1,6 @@
-"""A simulated levelling accelerometer on a pseudo-terminal, speaking HARDWARE.md's ASCII protocol.
+"""A simulated levelling accelerometer on a pseudo-terminal, speaking HARDWARE.md's ASCII protocol or any
+accelerometer dialect (drivers/profiles/accelerometer/: command strings, reply formats, unit, axis signs,
+line ending).
 
 The simulator owns the master side of an ``os.openpty()`` pair and serves it from one background
 thread (a bounded ``select`` loop with a stop event); the driver opens the slave path
@@ -36,7 +38,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from drivers.accelerometer import AVG_MAX, AVG_MIN, CMD_AVG, CMD_IDN, CMD_MEAS, EOL, G0, MAX_LINE, REPLY_ERR, REPLY_OK
+from drivers.accelerometer import G0, MAX_LINE
+from drivers.accelerometer_dialect import AccelerometerDialect, load_dialect
 
 log = logging.getLogger(__name__)
 
@@ -60,11 +63,14 @@ def tilted_force(about_x_deg: float, about_y_deg: float, g: float = G0) -> tuple
 class SimulatedAccelerometer:
     """The device model and its server on a pty. Use as a context manager (start / stop)."""
 
-    def __init__(self, *, identity: str = DEFAULT_IDENTITY, sample_rate_hz: float = 1000.0,
-                 noise_density_ug: float = 20.0, integration_delay: bool = True, seed: int | None = None) -> None:
+    def __init__(self, *, identity: str = DEFAULT_IDENTITY, sample_rate_hz: float | None = None,
+                 noise_density_ug: float | None = None, integration_delay: bool = True, seed: int | None = None,
+                 dialect: AccelerometerDialect | str | None = None) -> None:
+        self.dialect = load_dialect(dialect)
         self.identity = identity
-        self.sample_rate_hz = sample_rate_hz
-        self.noise_density_ug = noise_density_ug
+        """``vendor,model,serial,firmware`` (answered in the dialect's format)."""
+        self.sample_rate_hz = self.dialect.sample_rate_hz if sample_rate_hz is None else sample_rate_hz
+        self.noise_density_ug = self.dialect.noise_density_ug if noise_density_ug is None else noise_density_ug
         self.integration_delay = integration_delay
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
@@ -176,6 +182,7 @@ class SimulatedAccelerometer:
     def _serve(self) -> None:
         assert self._master is not None
         inbox = bytearray()
+        terminator = self.dialect.line_ending.encode("ascii")[-1:]
         outbox: deque[tuple[float, bytes]] = deque()  # (release time, bytes), in order
         busy_until = 0.0
         while not self._stop.is_set():
@@ -194,7 +201,7 @@ class SimulatedAccelerometer:
                 self._stop.wait(_POLL_S)
                 continue
             inbox += chunk
-            while (end := inbox.find(EOL)) >= 0:
+            while (end := inbox.find(terminator)) >= 0:
                 line = bytes(inbox[:end])
                 del inbox[: end + 1]
                 busy_until = self._answer(line, outbox, busy_until)
@@ -209,19 +216,20 @@ class SimulatedAccelerometer:
         text, duration = self._respond(line)
         with self._lock:
             fault = self._faults.popleft() if self._faults else None
-        out = text.encode("ascii") + EOL
+        eol = self.dialect.line_ending.encode("ascii")
+        out = text.encode("ascii") + eol
         if fault is not None:
             kind, arg = fault
             log.info("simulated accelerometer: %s on the answer %r", kind, text)
             if kind == "garble":
-                out = self._garble(text.encode("ascii")) + EOL
+                out = self._garble(text.encode("ascii")) + eol
             elif kind == "truncate":
                 body = text.encode("ascii")
                 out = body[: int(self._rng.integers(1, len(body)))] if len(body) > 1 else b""
             elif kind == "silence":
                 out = b""
             elif kind == "error":
-                out = f"{REPLY_ERR} {arg}".encode("ascii") + EOL
+                out = self._error(str(arg)).encode("ascii") + eol
             elif kind == "delay":
                 duration += float(arg)
         release = start + duration
@@ -229,29 +237,35 @@ class SimulatedAccelerometer:
             outbox.append((release, out))
         return release
 
+    def _error(self, reason: str) -> str:
+        return self.dialect.replies.error.format.format(reason=reason)
+
     def _respond(self, line: bytes) -> tuple[str, float]:
         """The device's answer to one line, and how long it takes to produce it (s)."""
+        d = self.dialect
         try:
             command = line.decode("ascii").strip()
         except UnicodeDecodeError:
-            return f"{REPLY_ERR} unreadable command", 0.0
+            return self._error("unreadable command"), 0.0
         with self._lock:
             self._received.append(command)
-        if command == CMD_IDN:
-            return self.identity, 0.0
-        if command == CMD_MEAS:
+        if command == d.commands.identify:
+            fields = dict(zip(("vendor", "model", "serial", "firmware"), self.identity.split(",")))
+            return d.replies.identify.format.format(**fields), 0.0
+        if command == d.commands.measure:
             return self._measure()
-        if command.split(" ")[0] == CMD_AVG:
-            parts = command.split(" ")
-            if len(parts) != 2 or not parts[1].isdigit():
-                return f"{REPLY_ERR} AVG needs one whole number", 0.0
-            n = int(parts[1])
-            if not AVG_MIN <= n <= AVG_MAX:
-                return f"{REPLY_ERR} AVG {n} out of range {AVG_MIN}..{AVG_MAX}", 0.0
+        verb = d.commands.averaging.partition("{n}")[0].strip()
+        if command.split(" ")[0] == verb:
+            n = d.averaging_count(command)
+            if n is None:
+                return self._error(f"{verb} needs one whole number"), 0.0
+            lo, hi = d.averaging_range
+            if not lo <= n <= hi:
+                return self._error(f"{verb} {n} out of range {lo}..{hi}"), 0.0
             with self._lock:
                 self._averaging = n
-            return REPLY_OK, 0.0
-        return f"{REPLY_ERR} unknown command {command[:32]!r}", 0.0
+            return d.replies.ok.format, 0.0
+        return self._error(f"unknown command {command[:32]!r}"), 0.0
 
     def _measure(self) -> tuple[str, float]:
         with self._lock:
@@ -260,11 +274,11 @@ class SimulatedAccelerometer:
             truth = np.asarray(source(), dtype=float).reshape(3)
         except Exception as exc:  # the owner's model failed: answer as a device would, keep serving
             log.exception("simulated accelerometer: the gravity source failed")
-            return f"{REPLY_ERR} sensor fault ({type(exc).__name__})", 0.0
+            return self._error(f"sensor fault ({type(exc).__name__})"), 0.0
         samples = truth + self._rng.normal(0.0, self.sample_sigma, size=(n, 3))
-        ax, ay, az = samples.mean(axis=0)
+        x, y, z = self.dialect.to_device(tuple(float(v) for v in samples.mean(axis=0)))
         duration = n / self.sample_rate_hz if self.integration_delay else 0.0
-        return f"{ax:.6f},{ay:.6f},{az:.6f}", duration
+        return self.dialect.replies.measure.format.format(x=x, y=y, z=z), duration
 
     def _garble(self, body: bytes) -> bytes:
         """Corrupt an answer so that no parser can take it: drop a comma or put junk on a digit."""

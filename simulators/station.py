@@ -54,7 +54,8 @@ class SimulatedStation:
     """The simulated station; use as ``async with SimulatedStation(scenario) as station: ...``."""
 
     def __init__(self, scenario: Scenario, seed: int = 1, *, host: str = "127.0.0.1", modbus_port: int = 0,
-                 control_port: int = 0, rtu: bool = False, turntable_profile: str = DEFAULT_PROFILE) -> None:
+                 control_port: int = 0, rtu: bool = False, turntable_profile: str = DEFAULT_PROFILE,
+                 accelerometer_dialect: str = "mfns") -> None:
         if host != "127.0.0.1":
             raise ValueError("the simulated station serves on 127.0.0.1 only")
         self.scenario, self.host = scenario, host
@@ -77,7 +78,7 @@ class SimulatedStation:
             accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s, reading_sigma_arcsec=tt.accuracy_arcsec, seed=seed)
         self.turntable_server = TurntableServer(self.turntable, profile=turntable_profile, host=host,
                                                 tcp_port=modbus_port, rtu=rtu)
-        self.accelerometer = SimulatedAccelerometer(seed=seed)
+        self.accelerometer = SimulatedAccelerometer(seed=seed, dialect=accelerometer_dialect)
         self.accelerometer.set_gravity_source(lambda: self.lab.specific_force(*self.true_angles()))
         self._control_port = control_port
         self._http: uvicorn.Server | None = None
@@ -260,7 +261,7 @@ class SimulatedStation:
                 main_limits_deg=self.main_limits_deg, aux_limits_deg=self.aux_limits_deg,
                 max_speed_deg_s=self.max_speed_deg_s, accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s,
                 expected_models=[self.turntable_server.model_id]),
-            accelerometer=AccelerometerConfig(url=self.accelerometer.url),
+            accelerometer=AccelerometerConfig(url=self.accelerometer.url, dialect=self.accelerometer.dialect.name),
             cameras=cameras,
             board=sc.board.spec,
             board_placement=BoardPlacement(r_wt_w_mm=tuple(float(round(v, -1)) for v in tt.r_wt_w_mm)),

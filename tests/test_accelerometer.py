@@ -53,14 +53,26 @@ def no_leaks():
     assert _ttys() - ttys == set(), "a pty fd was left open"
 
 
-@pytest.fixture
-def sim():
-    with SimulatedAccelerometer(seed=7) as s:
+DIALECTS = ["mfns", "inclino-g"]
+
+
+@pytest.fixture(params=DIALECTS)
+def sim(request):
+    """The simulated device speaking each shipped dialect (the project's and a foreign one)."""
+    with SimulatedAccelerometer(seed=7, dialect=request.param) as s:
         yield s
 
 
 def _driver(sim: SimulatedAccelerometer, retries: int = 2) -> Accelerometer:
-    return Accelerometer.from_url(sim.url, timeout_s=TIMEOUT_S, retries=retries)
+    return Accelerometer.from_url(sim.url, timeout_s=TIMEOUT_S, retries=retries, dialect=sim.dialect.name)
+
+
+def IDN(sim: SimulatedAccelerometer) -> str:  # noqa: N802 - the command as the device receives it
+    return sim.dialect.commands.identify
+
+
+def MEAS(sim: SimulatedAccelerometer) -> str:  # noqa: N802
+    return sim.dialect.commands.measure
 
 
 @pytest.fixture
@@ -170,7 +182,7 @@ def test_measure_at_a_known_tilt(sim, acc):
     sim.set_tilt(0.5, -0.2)
     acc.set_averaging(100)
     sigma = tilt_sigma_deg(sim, 100)  # 20 µg/√Hz at 1 kHz, AVG 100: ≈ 0.0026° (9 arcsec)
-    assert sigma == pytest.approx(math.degrees(20e-6 * math.sqrt(500) / 10), rel=1e-9)
+    assert sigma == pytest.approx(math.degrees(sim.noise_density_ug * 1e-6 * math.sqrt(500) / 10), rel=1e-9)
     f = acc.measure()
     assert f.norm == pytest.approx(G0, abs=6 * sim.sigma(100))
     assert_tilt(acc.tilt(f), 0.5, -0.2, 5 * sigma)
@@ -261,9 +273,9 @@ def test_device_error_is_a_fault_with_its_reason_and_not_retried(sim, acc):
     with pytest.raises(DeviceFault) as info:
         acc.measure()
     assert info.value.text == "overrange on z"
-    assert sim.received[sent:] == ["MEAS?"], "ERR is the device's answer: no retry"
+    assert sim.received[sent:] == [MEAS(sim)], "ERR is the device's answer: no retry"
     _assert_true_value(sim, acc.measure())  # the link is still in step
-    assert sim.received[sent + 1:] == ["MEAS?"], "no resynchronisation needed after ERR"
+    assert sim.received[sent + 1:] == [MEAS(sim)], "no resynchronisation needed after ERR"
 
 
 def test_device_refusal_of_an_unknown_command_reaches_the_caller(sim, acc):
@@ -281,7 +293,7 @@ def test_late_identity_answer_is_not_taken_for_the_next_measurement(sim):
             a.identify()
         _assert_true_value(sim, a.measure())
         # The driver fenced with a MEAS? (an *IDN? was outstanding) and discarded the late identity.
-        assert sim.received[-3:] == ["*IDN?", "MEAS?", "MEAS?"]
+        assert sim.received[-3:] == [IDN(sim), MEAS(sim), MEAS(sim)]
 
 
 def test_late_measurement_is_not_taken_for_the_next_measurement(sim):
@@ -294,7 +306,7 @@ def test_late_measurement_is_not_taken_for_the_next_measurement(sim):
             a.measure()
         sim.set_tilt(*TRUTH)
         _assert_true_value(sim, a.measure())
-        assert sim.received[-3:] == ["MEAS?", "*IDN?", "MEAS?"]
+        assert sim.received[-3:] == [MEAS(sim), IDN(sim), MEAS(sim)]
 
 
 def test_late_answer_within_the_retry_budget_is_recovered(sim, acc):
@@ -309,7 +321,7 @@ def test_late_answers_of_both_shapes_are_drained(sim):
         a.set_averaging(1)
         sim.delay_next(2 * TIMEOUT_S + 0.1)  # outlasts the first attempt and the MEAS? fence
         assert a.identify().vendor == "SimSensors"
-        assert sim.received[-4:] == ["*IDN?", "MEAS?", "*IDN?", "*IDN?"]
+        assert sim.received[-4:] == [IDN(sim), MEAS(sim), IDN(sim), IDN(sim)]
         _assert_true_value(sim, a.measure())
 
 
@@ -341,3 +353,67 @@ def test_a_failing_gravity_source_is_a_device_fault_and_the_simulator_keeps_serv
         acc.measure()
     sim.set_tilt(*TRUTH)
     _assert_true_value(sim, acc.measure())
+
+
+# --- dialects -----------------------------------------------------------------------------------
+def test_the_foreign_dialect_is_really_on_the_wire():
+    """inclino-g: terse commands, CRLF, g with signs, its axes turned 90 deg about z (x_sensor = y_device,
+    y_sensor = -x_device): a raw pty read shows its own format, and the driver still returns m/s^2 in
+    the sensor axes."""
+    with SimulatedAccelerometer(seed=3, dialect="inclino-g", integration_delay=False) as sim:
+        sim.set_gravity_source(lambda: (1.0, -2.0, 9.0))  # sensor axes, m/s^2
+        fd = os.open(sim.device_path, os.O_RDWR | os.O_NOCTTY)
+        try:
+            os.write(fd, b"FILT 1\r\n")
+            os.write(fd, b"RD\r\n")
+            os.write(fd, b"MEAS?\r\n")
+            deadline, got = time.monotonic() + 5.0, b""
+            while got.count(b"\r\n") < 3 and time.monotonic() < deadline:
+                time.sleep(0.01)
+                try:
+                    got += os.read(fd, 4096)
+                except BlockingIOError:
+                    pass
+        finally:
+            os.close(fd)
+        ack, reading, refused = got.decode().split("\r\n")[:3]
+        assert ack == "ACK" and refused.startswith("NAK unknown command")
+        import re
+        m = re.fullmatch(r"X=([+-]\d\.\d{5})g Y=([+-]\d\.\d{5})g Z=([+-]\d\.\d{5})g", reading)
+        assert m, reading
+        x, y, z = (float(v) for v in m.groups())
+        tol = 6 * sim.sigma(1) / G0 + 1e-5
+        assert abs(x - 2.0 / G0) < tol and abs(y - 1.0 / G0) < tol and abs(z - 9.0 / G0) < tol
+        with Accelerometer.from_url(sim.url, dialect="inclino-g") as acc:
+            assert acc.identify() == Identity("SimSensors", "ACC-1", "SIM0001", "1.2")
+            f = acc.measure()
+            assert abs(f.ax - 1.0) < 6 * sim.sigma(1) + 1e-4 and abs(f.ay + 2.0) < 6 * sim.sigma(1) + 1e-4
+        with Accelerometer.from_url(sim.url, timeout_s=0.2, retries=0) as wrong:  # the mfns dialect on it
+            with pytest.raises(ProtocolError, match="NAK unknown command"):  # refused, never misread
+                wrong.identify()
+
+
+def test_dialects_are_refused_naming_the_key():
+    import copy
+    import tomllib
+
+    from drivers.accelerometer_dialect import DIALECT_DIR, DialectError, load_dialect, parse_dialect
+    base = tomllib.loads((DIALECT_DIR / "mfns.toml").read_text())
+    cases = [
+        (lambda d: d.update(baud=9600), "baud"),
+        (lambda d: d["commands"].update(averaging="AVG"), "commands.averaging"),
+        (lambda d: d["replies"]["measure"].update(pattern="(?P<x>.*),(?P<y>.*)"), "replies.measure.pattern"),
+        (lambda d: d["replies"]["measure"].update(pattern="(?P<x>[0-9"), "replies.measure.pattern"),
+        (lambda d: d["replies"]["measure"].update(format="{x:.2f},{y:.2f},{z:.2f}"), "replies.measure.format"),
+        (lambda d: d["replies"]["ok"].update(pattern=".*", format="OK"), "replies.ok.pattern"),
+        (lambda d: d["axes"].update(y="+x"), "axes"),
+        (lambda d: d.update(unit="furlong/s2"), "unit"),
+    ]
+    for edit, key in cases:
+        data = copy.deepcopy(base)
+        edit(data)
+        with pytest.raises(DialectError) as info:
+            parse_dialect(data, "test.toml")
+        assert key in str(info.value), (key, str(info.value))
+    with pytest.raises(DialectError, match="no dialect 'acme'.*inclino-g"):
+        load_dialect("acme")
