@@ -87,6 +87,8 @@ class SimulatedStation:
         self.capture_truth: dict[str, dict[int, dict]] = {c: {} for c in scenario.camera_ids}
         """Per camera and frame counter: the true turntable angles and the camera's true pose (simulator-only)."""
         self._camera_faults: dict[str, deque[str]] = {c: deque() for c in scenario.camera_ids}
+        self._camera_light: dict[str, float] = {c: 1.0 for c in scenario.camera_ids}
+        """Per camera, a factor on the light it gets (an injected fault: a lamp on the board, a sunlit window)."""
         self._t0 = time.monotonic()
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -161,7 +163,7 @@ class SimulatedStation:
         spot = (self.lab.laser_spot_w(main, aux)
                 if self.laser_on() and camera_id not in self.lab.held and self.lab.board_mounted else None)
         exposure = exposure_us or NOMINAL_EXPOSURE_US
-        gain = 10.0 ** ((gain_db or 0.0) / 20.0)
+        gain = 10.0 ** ((gain_db or 0.0) / 20.0) * self._camera_light[camera_id]
         with self._rng_lock:
             rng = np.random.default_rng(self._rng.integers(2**63))
             self._counters[camera_id] += 1
@@ -191,7 +193,9 @@ class SimulatedStation:
         queue = self._camera_faults[camera_id]
         return queue.popleft() if queue else None
 
-    TURNTABLE_FAULTS = ("modbus_drop", "modbus_exception", "modbus_silent", "estop", "following_error", "drive_fault")
+    TURNTABLE_FAULTS = ("modbus_drop", "modbus_exception", "modbus_silent", "estop", "following_error", "drive_fault",
+                        "encoder_stuck")
+    WRONG_MODEL_ID = 0x0BAD
 
     async def inject_fault(self, fault: str, *, camera: str | None = None, count: int = 1, code: int | None = None,
                            when: str = "now") -> None:
@@ -200,8 +204,11 @@ class SimulatedStation:
         ``modbus_drop`` closes every Modbus connection now and, with ``count`` > 1, drops the next
         ``count - 1`` requests unanswered too (each closing its connection), so a client's retries fail
         as well. ``modbus_ok`` clears every Modbus fault (exception replies, silence, pending drops,
-        armed injections). ``when="mid_move"`` (turntable faults only) arms the fault for halfway
-        through the next move the controller accepts.
+        armed injections) and a wrong model id. ``turntable_model_id`` makes the controller answer
+        model ``code`` (default 0x0BAD); ``encoder_stuck`` freezes the encoder readings while the axes
+        still move; ``camera_saturate`` puts ``count`` x 8 times the light on a camera's view (a lamp on the
+        board), ``camera_ok`` takes it off. ``when="mid_move"`` (turntable faults only) arms the fault
+        for halfway through the next move the controller accepts.
         """
         server, acc = self.turntable_server, self.accelerometer
 
@@ -214,7 +221,12 @@ class SimulatedStation:
             "modbus_drop": drop,
             "modbus_exception": lambda: server.set_exception_reply(code or 4),
             "modbus_silent": lambda: server.set_silent(True),
-            "modbus_ok": lambda: server.clear_faults(),
+            "modbus_ok": lambda: (server.clear_faults(), setattr(server, "model_id_override", None),
+                                  self.turntable.freeze_encoder(False)),
+            "turntable_model_id": lambda: setattr(server, "model_id_override", code or self.WRONG_MODEL_ID),
+            "encoder_stuck": lambda: self.turntable.freeze_encoder(),
+            "camera_saturate": lambda: self._camera_light.__setitem__(camera, 8.0 * count),
+            "camera_ok": lambda: (self._camera_light.__setitem__(camera, 1.0), self._camera_faults[camera].clear()),
             "estop": lambda: server.latch_estop(),
             "following_error": lambda: server.inject_following_error(),
             "drive_fault": lambda: server.inject_drive_fault(),

@@ -175,6 +175,7 @@ class TurntableModel:
         self._axes = {name: _Axis(float(x), t) for name, x in zip(AXES, initial_deg)}
         for axis in self._axes.values():
             axis.error_deg = self._draw_error()
+        self.encoder_frozen: tuple[float, float] | None = None  # an encoder that no longer follows the axes
         self.homed_axes: set[str] = set(AXES) if homed else set()
         self._homing_axes: set[str] = set()
         self.fault_code = FaultCode.NONE
@@ -217,7 +218,9 @@ class TurntableModel:
         return tuple(self._axes[n].state(t)[0] for n in AXES)  # type: ignore[return-value]
 
     def readings(self) -> tuple[float, float]:
-        """The encoder readings (degrees): true angle plus reading error."""
+        """The encoder readings (degrees): true angle plus reading error (frozen by ``freeze_encoder``)."""
+        if self.encoder_frozen is not None:
+            return self.encoder_frozen
         t = self._now()
         return tuple(self._axes[n].state(t)[0] + self._axes[n].error_deg for n in AXES)  # type: ignore[return-value]
 
@@ -408,6 +411,13 @@ class TurntableModel:
             self.latch_estop()
         else:
             self._halt(FaultCode(code))
+
+    def freeze_encoder(self, frozen: bool = True) -> None:
+        """An injected fault: the encoder readings stop following the axes (a slipping coupling, a dead
+        encoder); the axes still move and the status still says so."""
+        self.encoder_frozen = None
+        if frozen:
+            self.encoder_frozen = self.readings()
 
     def set_laser(self, on: bool) -> None:
         self.laser_on = bool(on)
