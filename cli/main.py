@@ -23,7 +23,8 @@ import typer  # noqa: E402
 from typer.core import TyperCommand, TyperGroup  # noqa: E402
 
 COMMAND_MODULES = ("dataset_commands", "intrinsics_commands", "solve_commands", "run_commands",
-                   "plan_commands", "analysis_commands", "navigate_commands", "sim_commands", "serve_commands")
+                   "plan_commands", "analysis_commands", "navigate_commands", "sim_commands", "serve_commands",
+                   "doctor_commands", "cameras_commands")
 """The modules of ``cli/`` whose ``register(app)`` adds subcommands, in the order of ``mfns --help``."""
 
 HELP = "MFNS calibration station (CPC method, Sensors 2017, 17, 655)."

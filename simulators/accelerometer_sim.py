@@ -138,6 +138,11 @@ class SimulatedAccelerometer:
         """The next k answers are ``ERR <reason>``."""
         self._queue("error", k, reason)
 
+    def clear_faults(self) -> None:
+        """Answer normally again: every queued fault is dropped."""
+        with self._lock:
+            self._faults.clear()
+
     def delay_next(self, seconds: float, k: int = 1) -> None:
         """The next k answers are held back by ``seconds`` (later answers queue behind them)."""
         self._queue("delay", k, float(seconds))

@@ -76,7 +76,7 @@ class FaultRequest(BaseModel):
     fault: Literal[
         "modbus_drop", "modbus_exception", "modbus_silent", "modbus_ok", "estop", "following_error", "drive_fault",
         "serial_garble", "serial_silence", "serial_error", "camera_drop", "camera_stall",
-        "turntable_model_id", "encoder_stuck", "camera_saturate", "camera_ok",
+        "turntable_model_id", "encoder_stuck", "camera_saturate", "camera_ok", "serial_ok",
     ]
     camera: str | None = None
     count: int = Field(default=1, ge=1, le=100)

@@ -233,6 +233,7 @@ class SimulatedStation:
             "serial_garble": lambda: acc.garble_next(count),
             "serial_silence": lambda: acc.silence_next(count),
             "serial_error": lambda: acc.error_next(count, "simulated fault"),
+            "serial_ok": lambda: acc.clear_faults(),
             "camera_drop": lambda: self._camera_faults[camera].extend(["drop"] * count),
             "camera_stall": lambda: self._camera_faults[camera].extend(["stall"] * count),
         }

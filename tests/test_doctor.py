@@ -1,0 +1,193 @@
+"""``mfns doctor`` (procedures/commissioning.py) on the simulated station: it passes on the station as it
+comes, and names the fault on each one injected through the simulator's fault controls (a dead line, a
+wrong model id, an encoder that does not follow, a camera dropping frames, a saturated board, a silent
+accelerometer); the same on a station with a foreign turntable profile and accelerometer dialect; and
+camera set-up brings an over-exposed camera to a passing histogram and writes it to the station file.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+from pathlib import Path
+
+import httpx
+import pytest
+
+from drivers.station_file import dump_station, load_station
+from drivers.turntable import Turntable
+from procedures.commissioning import (
+    MAX_SATURATED,
+    MIN_CONTRAST,
+    analyse_board_image,
+    check_accelerometer,
+    check_camera,
+    check_turntable,
+    commission,
+    format_table,
+    propose_exposure,
+    setup_cameras_in_file,
+    worst,
+)
+from procedures.devices import turntable_limits
+from drivers.cameras import camera_from_url
+from simulators.scene import load_scenario
+from simulators.station import StationThread
+
+ROOT = Path(__file__).resolve().parents[1]
+BOARD_CAMERA = "z"  # the camera that sees the board at the table's zero pose on the paper station
+
+
+def by_check(checks):
+    return {(c.device, c.check): c for c in checks}
+
+
+def home(sf) -> None:
+    async def go():
+        async with Turntable.from_url(sf.turntable.url, turntable_limits(sf), profile=sf.turntable.profile,
+                                      expected_models=sf.turntable.expected_models) as table:
+            await table.home()
+    asyncio.run(asyncio.wait_for(go(), 60))
+
+
+def fault(sim, name: str, **extra) -> None:
+    httpx.post(sim.control_url + "/faults", json={"fault": name, **extra}, timeout=10).raise_for_status()
+
+
+@pytest.fixture(scope="module")
+def sim():
+    with StationThread(load_scenario("paper").with_brisk_turntable(), 5) as st:
+        yield st
+
+
+@pytest.fixture(scope="module")
+def station_path(sim, tmp_path_factory):
+    path = tmp_path_factory.mktemp("doctor") / "station.toml"
+    path.write_text(dump_station(sim.station_file()))
+    home(load_station(path))
+    return path
+
+
+@pytest.fixture
+def sf(station_path, sim):
+    yield load_station(station_path)
+    for name in ("modbus_ok", "serial_ok"):
+        fault(sim, name)
+    fault(sim, "camera_ok", camera=BOARD_CAMERA)
+
+
+def test_the_doctor_passes_on_the_simulated_station(sf, sim):
+    checks = asyncio.run(commission(sf, frames=3))
+    found = by_check(checks)
+    assert worst(checks) != "fail", format_table(checks)
+    move = found[("turntable", "small move")]
+    assert move.status == "pass" and move.values["error_deg"] < move.values["tolerance_deg"]
+    assert max(abs(a) for a in move.values["seen_deg"]) == pytest.approx(1.0, abs=0.01)
+    assert found[("turntable", "identity")].values["model_id"] == 0x5153
+    noise = found[("accelerometer", "noise")]
+    assert noise.status == "pass" and 0.5 < noise.values["ratio"] < 2.0
+    for cid in sf.cameras:
+        assert found[(f"camera {cid}", "frames")].status == "pass"
+        assert found[(f"camera {cid}", "frames")].values["good"] == 3
+    hist = found[(f"camera {BOARD_CAMERA}", "histogram")]
+    assert hist.status == "pass" and hist.values["saturated_fraction"] <= MAX_SATURATED
+    assert hist.values["contrast"] > MIN_CONTRAST and hist.values["noise_dn"] > 0
+    assert found[(f"camera {BOARD_CAMERA}", "focus")].status == "pass"
+    # the cameras that do not see the board say so, and are not failed for it
+    assert {found[(f"camera {c}", "histogram")].status for c in sf.cameras if c != BOARD_CAMERA} == {"warn"}
+
+
+def test_a_dead_turntable_line_is_named(sf, sim):
+    fault(sim, "modbus_silent")
+    checks = asyncio.run(check_turntable(sf))
+    assert [(c.check, c.status) for c in checks] == [("reachable", "fail")]
+    assert "nothing answers" in checks[0].advice and "no answer" in checks[0].detail
+
+
+def test_a_wrong_model_id_is_named(sf, sim):
+    fault(sim, "turntable_model_id")
+    checks = by_check(asyncio.run(check_turntable(sf)))
+    assert checks[("turntable", "reachable")].status == "pass"
+    ident = checks[("turntable", "identity")]
+    assert ident.status == "fail" and "0x0BAD" in ident.detail and "turntable.profile" in ident.advice
+
+
+def test_an_encoder_that_does_not_follow_is_named(sf, sim):
+    fault(sim, "encoder_stuck")
+    checks = by_check(asyncio.run(check_turntable(sf)))
+    move = checks[("turntable", "small move")]
+    assert move.status == "fail" and "was not made" in move.detail and "encoder does not follow" in move.advice
+    fault(sim, "modbus_ok")
+    home(sf)  # the axes moved while the encoder was stuck: back to zero for the next checks
+
+
+def test_a_camera_dropping_frames_is_named(sf, sim):
+    fault(sim, "camera_drop", camera=BOARD_CAMERA, count=4)  # two frames lost, each after one retry
+    checks = by_check(check_camera(sf, BOARD_CAMERA, frames=4))
+    frames = checks[(f"camera {BOARD_CAMERA}", "frames")]
+    assert frames.status == "fail" and frames.values["failed"] == 2 and frames.values["good"] == 2
+    assert "frame dropped" in frames.detail and "jumbo frames" in frames.advice
+
+
+def test_a_saturated_board_is_named(sf, sim):
+    fault(sim, "camera_saturate", camera=BOARD_CAMERA)
+    checks = by_check(check_camera(sf, BOARD_CAMERA, frames=2))
+    hist = checks[(f"camera {BOARD_CAMERA}", "histogram")]
+    assert hist.status == "fail" and "saturated" in hist.detail and "exposure" in hist.advice
+    assert checks[(f"camera {BOARD_CAMERA}", "frames")].status == "pass"
+
+
+def test_a_silent_accelerometer_is_named(sf, sim):
+    fault(sim, "serial_silence", count=100)
+    checks = check_accelerometer(sf)
+    assert [(c.check, c.status) for c in checks] == [("reachable", "fail")]
+    assert "nothing answers" in checks[0].advice
+
+
+def test_the_cli_prints_json_and_exits_non_zero_on_a_fail(sf, sim, station_path):
+    fault(sim, "turntable_model_id")
+    out = subprocess.run([str(ROOT / ".venv/bin/mfns"), "doctor", "--station", str(station_path), "--json",
+                          "--frames", "2"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["result"] == "fail" and doc["station"] == sf.name
+    failed = [(c["device"], c["check"]) for c in doc["checks"] if c["status"] == "fail"]
+    assert failed == [("turntable", "identity")]
+
+
+def test_camera_setup_brings_an_over_exposed_camera_to_a_passing_histogram(sf, sim, station_path, tmp_path):
+    fault(sim, "camera_saturate", camera=BOARD_CAMERA)
+    cfg = sf.cameras[BOARD_CAMERA]
+    with camera_from_url(cfg.url, name=BOARD_CAMERA) as cam:
+        cam.configure(exposure_us=cfg.exposure_us)
+        before = analyse_board_image(cam.capture(5.0), sf.board)
+        assert before.saturated and not before.passing
+        proposal = propose_exposure(cam, sf.board, exposure_us=cfg.exposure_us)
+    after = proposal.image
+    assert after.passing and after.saturated_fraction <= MAX_SATURATED and after.contrast > MIN_CONTRAST
+    assert after.white_dn / after.full_scale == pytest.approx(0.8, abs=0.1)
+    assert proposal.exposure_us < cfg.exposure_us / 4  # 8x the light: about an eighth of the exposure
+    assert proposal.gain_db == 0.0 and after.noise_dn > 0 and after.edge_width_px < 3.5
+    # written to a station file, the doctor then passes this camera's histogram under the same light
+    path = tmp_path / "station.toml"
+    path.write_text(station_path.read_text())
+    done = setup_cameras_in_file(path)
+    assert BOARD_CAMERA in done["proposals"] and (tmp_path / "station.toml.bak").exists()
+    written = load_station(path).cameras[BOARD_CAMERA]
+    assert written.exposure_us == pytest.approx(done["proposals"][BOARD_CAMERA]["exposure_us"], rel=1e-3)
+    hist = by_check(check_camera(load_station(path), BOARD_CAMERA, frames=2))[(f"camera {BOARD_CAMERA}", "histogram")]
+    assert hist.status == "pass", hist
+
+
+def test_the_doctor_on_a_foreign_turntable_profile_and_accelerometer_dialect():
+    with StationThread(load_scenario("paper").with_brisk_turntable(), 6, turntable_profile="target-write",
+                       accelerometer_dialect="inclino-g") as st:
+        sf = st.station_file()
+        assert sf.turntable.profile == "target-write" and sf.accelerometer.dialect == "inclino-g"
+        home(sf)
+        checks = by_check(asyncio.run(check_turntable(sf)) + check_accelerometer(sf))
+        assert checks[("turntable", "identity")].values["model_id"] == 0x7D01
+        assert checks[("turntable", "small move")].status == "pass"
+        assert checks[("accelerometer", "noise")].status == "pass"
+        assert checks[("accelerometer", "identity")].values["serial"] == "SIM0001"
