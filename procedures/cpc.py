@@ -420,6 +420,8 @@ class TurntableCapture(Step):
 
     async def run(self, ctx: StepContext) -> dict:
         station, dev = station_of(ctx), ctx.devices
+        if hands_free(ctx.config):  # a few seconds of planning: off the event loop, then cached
+            await asyncio.to_thread(info_plan, station)
         planned = checked_plan(ctx)
         bound = ([(p.worst_ratio, p.worst) for p in info_plan(station).poses if p.kind == "turntable"]
                  if hands_free(ctx.config) else None)

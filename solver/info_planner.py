@@ -68,6 +68,13 @@ class MotionProfile:
         t = max(self.axis_time_s(end[0] - start[0]), self.axis_time_s(end[1] - start[1]))
         return t + self.settle_s if t > 0 else 0.0
 
+    def move_times_s(self, start: Array, end: Array) -> Array:
+        """Move times (n, m) between readings ``start`` (n, 2) and ``end`` (m, 2), vectorised."""
+        d = np.abs(np.asarray(end, float)[None, :, :] - np.asarray(start, float)[:, None, :])
+        v, a = self.max_speed_deg_s, self.accel_deg_s2
+        t = np.where(d <= v * v / a, 2.0 * np.sqrt(d / a), d / v + v / a).max(axis=2)
+        return np.where(t > 1e-12, t + self.settle_s, 0.0)
+
     def sequence_time_s(self, readings: list[tuple[float, float]], start: tuple[float, float] = (0.0, 0.0)) -> float:
         """Motion time (moves and settling) of visiting ``readings`` in order from ``start``."""
         total, here = 0.0, start
@@ -550,12 +557,14 @@ def _structurally_complete(chosen: list[Candidate], camera_ids: list[str]) -> bo
 def greedy_plan(rig: RigModel, candidates: list[Candidate], infos: list[FrameInformation], targets: Targets,
                 weights: dict[str, Array], motion: MotionProfile, *, fixed: list[int] = (),
                 start: tuple[float, float] = (0.0, 0.0), max_frames: int = 90,
-                time_budget_s: float | None = None, min_gain: float = 0.02) -> tuple[list[PlannedPose], Array]:
-    """Greedy: from ``start``, repeatedly take the turntable candidate with the largest drop of the
-    criterion per second (move, settle, capture), until every target is met and the capture is
+                time_budget_s: float | None = None, min_gain: float = 0.02,
+                time_exponent: float = 1.0) -> tuple[list[PlannedPose], Array]:
+    """Greedy: repeatedly take the turntable candidate with the largest drop of the criterion per
+    second it adds to the capture (inserted where in the tour from ``start`` it lengthens the
+    motion least, plus its capture time), until every target is met and the capture is
     one the solver accepts, or no frame cuts the criterion by ``min_gain`` (2 %: one target's σ²
     by 2 %) or by a quarter of what is left of it, or ``max_frames``, or the motion time would pass ``time_budget_s``. ``fixed`` frames
-    (e.g. today's free frames) count from the start. Returns the poses and the information."""
+    (e.g. today's free frames) count from the start. Returns the poses in tour order and the information."""
     g = _Greedy(rig, targets, weights)
     info = _prior(rig)
     for i in fixed:
@@ -567,7 +576,9 @@ def greedy_plan(rig: RigModel, candidates: list[Candidate], infos: list[FrameInf
         by_index.setdefault(tuple(infos[i].index), []).append(i)
     groups = {k: (np.array(k), np.stack([infos[i].block for i in v]), np.array(v)) for k, v in by_index.items()}
     alive = {k: np.ones(len(v[2]), bool) for k, v in groups.items()}
-    here, chosen, poses, spent = start, [candidates[i] for i in fixed], [], 0.0
+    chosen, poses = [candidates[i] for i in fixed], []
+    tour = [start]           # the capture order so far, from the start pose: a new frame goes where it costs least
+    reading = np.array([c.reading_deg if c.reading_deg is not None else start for c in candidates], dtype=float)
     for _ in range(max_frames):
         cov = np.linalg.inv(info)
         r2_now = g.ratios_sq(cov)
@@ -575,6 +586,9 @@ def greedy_plan(rig: RigModel, candidates: list[Candidate], infos: list[FrameInf
         complete = _structurally_complete(chosen, rig.camera_ids)
         if f_now <= 1e-12 and complete:
             break
+        T = np.array(tour)
+        legs = np.r_[motion.move_times_s(T[:-1], T[1:]).diagonal() if len(T) > 1 else np.zeros(0), 0.0]
+        spent = float(legs.sum())
         best = None
         for k, (index, blocks, ids) in groups.items():
             live = alive[k]
@@ -585,27 +599,29 @@ def greedy_plan(rig: RigModel, candidates: list[Candidate], infos: list[FrameInf
             if not complete:  # before the solver would accept the capture, frames it needs count too
                 need = np.array([_needed(candidates[i], chosen, rig.camera_ids) for i in ids[live]])
                 gain = gain + need * max(f_now, 1.0)
-            dt = np.array([motion.move_time_s(here, candidates[i].reading_deg) + motion.capture_s for i in ids[live]])
-            score = gain / dt
+            into = motion.move_times_s(T, reading[ids[live]])                # (tour, n): from tour[p] to the candidate
+            out_of = np.vstack([motion.move_times_s(reading[ids[live]], T[1:]).T, np.zeros((1, int(live.sum())))])
+            extra = into + out_of - legs[:, None]                             # inserted after tour[p]
+            pos = np.argmin(extra, axis=0)
+            dt = extra[pos, np.arange(len(pos))] + motion.capture_s
+            score = gain / dt ** time_exponent
             if time_budget_s is not None:
                 score = np.where(spent + dt - motion.capture_s > time_budget_s, -np.inf, score)
             j = int(np.argmax(score))
             if best is None or score[j] > best[0]:
-                best = (score[j], k, int(np.nonzero(live)[0][j]), gain[j], r2[j])
+                best = (score[j], k, int(np.nonzero(live)[0][j]), gain[j], r2[j], int(pos[j]))
         if best is None or not np.isfinite(best[0]) or (best[3] < min(min_gain, 0.25 * f_now) and complete):
             break
-        _, k, j, _, r2 = best
+        _, k, j, _, r2, at = best
         alive[k][j] = False
         i = int(groups[k][2][j])
         c = candidates[i]
         info[np.ix_(infos[i].index, infos[i].index)] += infos[i].block
         ratios = np.sqrt(np.maximum(r2, 0))
         w = int(np.argmax(ratios))
-        poses.append(PlannedPose(c.camera_id, c.kind, c.reading_deg, motion.move_time_s(here, c.reading_deg),
-                                 float(ratios[w]), g.target_names[w], c))
+        poses.insert(at, PlannedPose(c.camera_id, c.kind, c.reading_deg, 0.0, float(ratios[w]), g.target_names[w], c))
+        tour.insert(at + 1, c.reading_deg)
         chosen.append(c)
-        spent += motion.move_time_s(here, c.reading_deg)
-        here = c.reading_deg
     return poses, info - _prior(rig)
 
 
@@ -805,8 +821,9 @@ def _prune(rig: RigModel, cands: list[Candidate], infos: list[FrameInformation],
 
 def _order(cands: list[Candidate], chosen: list[int], motion: MotionProfile,
            start: tuple[float, float] = (0.0, 0.0)) -> list[int]:
-    """Visit order of the chosen frames: nearest neighbour in move time from ``start``, then
-    2-opt (reverse any stretch that shortens the motion time) until no reversal helps."""
+    """Visit order of the chosen frames: the given order or nearest neighbour in move time from
+    ``start``, whichever is shorter, then 2-opt (reverse any stretch that shortens the motion time) until no reversal helps."""
+    given = list(chosen)
     left, order, here = list(chosen), [], start
     while left:
         nxt = min(left, key=lambda i: (motion.move_time_s(here, cands[i].reading_deg), i))
@@ -817,6 +834,8 @@ def _order(cands: list[Candidate], chosen: list[int], motion: MotionProfile,
     def total(seq: list[int]) -> float:
         return motion.sequence_time_s([cands[i].reading_deg for i in seq], start)
 
+    if total(given) < total(order):
+        order = given
     best = total(order)
     for _ in range(20):
         improved = False
