@@ -164,7 +164,7 @@ def turntable_limits(station: StationFile) -> TurntableLimits:
 @asynccontextmanager
 async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
     """Open and identify every device of the station; close them all on the way out, whatever happened."""
-    turntable = Turntable.from_url(station.turntable.url, turntable_limits(station),
+    turntable = Turntable.from_url(station.turntable.url, turntable_limits(station), profile=station.turntable.profile,
                                    expected_models=tuple(station.turntable.expected_models))
     cameras: dict[str, Camera] = {}
     accelerometer = None
@@ -182,7 +182,7 @@ async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
             skipped = await asyncio.to_thread(cam.configure, cfg.exposure_us, cfg.gain_db, None, strict=False)
             identities[f"camera {cid}"] = {"serial": info.serial, "model": info.model, "skipped_settings": skipped}
         if station.accelerometer is not None:
-            accelerometer = Accelerometer.from_url(station.accelerometer.url)
+            accelerometer = Accelerometer.from_url(station.accelerometer.url, dialect=station.accelerometer.dialect)
             await asyncio.to_thread(accelerometer.open)
             acc = await asyncio.to_thread(accelerometer.identify)
             await asyncio.to_thread(accelerometer.set_averaging, station.accelerometer.averaging)

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import datetime, timezone
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from procedures.cpc import MAX_FRAMES_PER_CAMERA, MIN_FRAMES_PER_CAMERA, TURNTABLE_FRAMES, cpc_sequence
 from procedures.store import EventRecord, FrameRecord, RunRecord, RunState, StepRecord
@@ -53,6 +53,8 @@ class RunConfig(_Request):
         default=None, ge=MIN_FRAMES_PER_CAMERA, le=MAX_FRAMES_PER_CAMERA,
         description=f"turntable frames per camera (default {TURNTABLE_FRAMES})")
     note: str | None = Field(default=None, max_length=2000, description="free text kept with the run")
+    free_frames: bool = Field(default=True, description="false: hands-free, no hand-held frames; the turntable "
+                              "poses come from the information planner (solver/info_planner.py)")
     navigation: NavigationConfig | None = None
 
 
@@ -62,6 +64,16 @@ class RunCreate(_Request):
     config: RunConfig = Field(default_factory=RunConfig)
     scheduled_for: datetime | None = Field(default=None, description="not before this time (UTC if no zone given); "
                                            "needs the scheduler role")
+
+    @field_validator("scheduled_for")
+    @classmethod
+    def _expressible_in_utc(cls, value: datetime | None) -> datetime | None:
+        if value is not None and value.tzinfo is not None:
+            try:
+                value.astimezone(timezone.utc)
+            except OverflowError:
+                raise ValueError("the time is outside years 1..9999 once converted to UTC") from None
+        return value
 
 
 class ConfirmRequest(_Request):
