@@ -94,6 +94,7 @@ export async function runPage(el, runId) {
   const stepNumber = (name) => SHOWN.findIndex(([n]) => n === name) + 1;
   const status = (name) => stepStatus(name, { steps: st.steps, skip, runState: st.state, prompt: st.prompt });
   if (detail.prompt) st.prompt = detail.prompt;
+  if (detail.redo && detail.state === "paused") st.redo = detail.redo;
 
   // --- the page's frame -------------------------------------------------------------------
   const badge = h("span", { id: "run-state" });
@@ -321,8 +322,10 @@ export async function runPage(el, runId) {
     }
     if (technician && props.accept && p.step !== "free_frames") {
       const reason = h("textarea", { id: "accept-reason", rows: 2, maxlength: 2000, "aria-describedby": "accept-help" });
-      items.push(h("details", { class: "accept" }, h("summary", {}, "Accept it as it is, out of tolerance"),
-        h("p", { id: "accept-help", class: "hint" }, "The run goes on without this adjustment; the reason is recorded with the run."),
+      const placed = p.kind === "place_accelerometer_board";
+      items.push(h("details", { class: "accept" }, h("summary", {}, placed ? "It is on the board already: accept with a reason" : "Accept it as it is, out of tolerance"),
+        h("p", { id: "accept-help", class: "hint" }, placed ? "The station takes the reading as the board's; the reason is recorded with the run."
+          : "The run goes on without this adjustment; the reason is recorded with the run."),
         h("label", { for: "accept-reason" }, "Reason"), reason,
         h("div", { class: "actions" }, button("Accept with this reason", (ev) => act(ev.currentTarget, pbox, () => {
           if (!reason.value.trim()) throw new Error("give a reason for accepting it out of tolerance");
@@ -339,7 +342,9 @@ export async function runPage(el, runId) {
    * calls enough, from the prompt (or its guidance); `minimum` stays null if the API says none.
    */
   function freeGoal() {
-    const p = st.prompt, g = st.guidance.free_frames || {};
+    const p = st.prompt, live = st.guidance.free_frames || {};
+    // the live guidance, else what the API's prompt says it requires (a page opened while waiting)
+    const g = live.camera && live.camera === (p?.camera || live.camera) && live.frames !== undefined ? live : { ...live, ...(p?.requirements || {}) };
     const num = (...xs) => xs.find((x) => Number.isFinite(x)) ?? null;
     return {
       camera: p?.camera || g.camera,
@@ -351,7 +356,7 @@ export async function runPage(el, runId) {
       target: num(p?.target_frames, g.target_frames, p?.target, g.target),
       coverageTarget: num(p?.coverage_target, g.coverage_target),
       covered: num(g.covered_fraction),
-      done: Boolean(g.done),
+      done: Boolean(g.done ?? g.target_met),
     };
   }
 
@@ -362,7 +367,7 @@ export async function runPage(el, runId) {
     const over = screen.promptHost.querySelector("#override");
     if (!btn || !why) return;
     const f = freeGoal();
-    if (!st.guidance.free_frames || st.guidance.free_frames.camera !== f.camera) return;
+    if (!f.camera || (st.guidance.free_frames?.camera && st.guidance.free_frames.camera !== f.camera)) return;
     let text = "", overridable = false;
     if (f.allowed === true || (f.allowed === null && f.done)) {
       text = "";
@@ -506,7 +511,8 @@ export async function runPage(el, runId) {
             h("tr", {}, h("th", { scope: "row" }, "Tilt about X"), h("td", {}, `${fmt(g.about_x_deg, 4)}°`), h("td", {}, `${fmt(g.about_x_arcsec, 1)}″`)),
             h("tr", {}, h("th", { scope: "row" }, "Tilt about Y"), h("td", {}, `${fmt(g.about_y_deg, 4)}°`), h("td", {}, `${fmt(g.about_y_arcsec, 1)}″`)),
             h("tr", {}, h("th", { scope: "row" }, "Total"), h("td", { colspan: 2 }, `${fmt(g.tilt_arcsec, 1)}″ (tolerance ${fmt(g.tolerance_arcsec, 0)}″)`)),
-            h("tr", {}, h("th", { scope: "row" }, "Level?"), h("td", { colspan: 2, class: g.within_tolerance ? "good" : "bad" }, g.within_tolerance ? "yes, within tolerance" : "not yet")))),
+            h("tr", {}, h("th", { scope: "row" }, "Level?"), h("td", { colspan: 2, class: g.within_tolerance ? "good" : "bad" }, g.within_tolerance ? "yes, within tolerance" : "not yet")),
+            Array.isArray(g.pose_deg) ? h("tr", {}, h("th", { scope: "row" }, "Measured at"), h("td", { colspan: 2, id: "levelling-pose" }, `main ${fmt(g.pose_deg[0], 4)}°, aux ${fmt(g.pose_deg[1], 4)}° (read back)`)) : null)),
             h("h4", {}, "What to turn"), h("ul", { class: "instructions" }, (g.instructions || [g.instruction]).map((t) => h("li", {}, t))));
         },
       };
@@ -853,6 +859,7 @@ export async function runPage(el, runId) {
         for (const s of d.steps) st.steps[s.name] = { ...(st.steps[s.name] || {}), state: s.state, outputs: s.outputs, message: s.message, attempts: s.attempts };
         if (d.prompt && d.state === "waiting_for_operator") st.prompt = d.prompt;
         else if (d.state !== "waiting_for_operator") st.prompt = null;
+        st.redo = d.state === "paused" ? d.redo || null : null;
       }
       schedule();
     } catch (e) { box.error(e); }
