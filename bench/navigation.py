@@ -158,11 +158,16 @@ def main() -> None:
     levels = tuple(float(x) for x in a.levels.split(","))
     t0 = time.perf_counter()
     jobs = [(d, a.result, a.centroid_sigma, levels) for d in range(1, a.draws + 1)]
-    if a.workers > 1:
-        with ProcessPoolExecutor(a.workers) as ex:
-            per_draw = list(ex.map(run_draw, jobs))
-    else:
-        per_draw = [run_draw(j) for j in jobs]
+    per_draw = []
+    with ProcessPoolExecutor(max(a.workers, 1)) as ex:
+        for recs_d in ex.map(run_draw, jobs):      # a line per draw as it completes (partial figures if cut short)
+            per_draw.append(recs_d)
+            enough_d = [r for r in recs_d if r["n_true"] >= 3]
+            print(f"draw {recs_d[0]['draw']}: {len(enough_d)} headings with >= 3 beacons; per prior SD "
+                  "wrong / right: " + ", ".join(
+                      f"{lv:g}° {sum('err' in r['priors'][lv] and not r['priors'][lv]['right'] for r in recs_d)}"
+                      f" / {sum(r['priors'][lv].get('right', False) for r in enough_d)}" for lv in levels)
+                  + f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
     recs = [r for d in per_draw for r in d]
     elapsed = time.perf_counter() - t0
     n_head = len(per_draw[0])

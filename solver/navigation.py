@@ -981,8 +981,11 @@ def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp],
     (6, 6: rad², mm²) and ``prior_gate``: up to ``keep`` poses within ``prior_gate``
     (Mahalanobis) of the prior, those explaining the most blobs first and among them the
     nearest, then up to ``keep_unconstrained`` more that explain the blobs best wherever they
-    are (so the caller can tell when the blobs disagree with the prior). Returns the poses,
-    with distinct blob-to-beacon assignments, and the number of hypotheses scored.
+    are (so the caller can tell when the blobs disagree with the prior). With three blobs
+    (which any pose explains alike) only the beacon triples the prior allows are tried: each
+    blob's ray within the gate's angle (rotation bound + the position bound's parallax) of the
+    beacon's direction at the prior. Returns the poses, with distinct blob-to-beacon
+    assignments, and the number of hypotheses scored.
     """
     cams = list(rig.cameras.values())
     N = len(beacons)
@@ -998,11 +1001,20 @@ def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp],
     P = beacons.positions_mm[perms]                                                  # (T, 3, 3)
     scale = float(np.max(np.linalg.norm(beacons.positions_mm[:, None] - beacons.positions_mm[None], axis=-1)))
     grid = np.array(list(itertools.product((0.15, 0.5, 1.2), repeat=3))) * max(scale, 1.0)
+    allowed = None
+    if prior is not None and prior_cov is not None and prior_gate is not None and len(uv) == 3:
+        allowed = _prior_allowed(cams, beacons, cam_index, rays_b, prior, prior_cov, prior_gate)
     poses_C, poses_r = [], []
     for tri in _blob_triples(cam_index, max_triples if len(uv) < 6 else min(max_triples, 6)):
         tri = np.array(tri)
         c = np.stack([cams[cam_index[i]].r_bk_b for i in tri])
-        C, r, hyp = generalised_p3p(c, rays_b[tri], P, grid)
+        P_tri = P
+        if allowed is not None:
+            ok_perm = allowed[tri[0], perms[:, 0]] & allowed[tri[1], perms[:, 1]] & allowed[tri[2], perms[:, 2]]
+            if not ok_perm.any():
+                continue
+            P_tri = P[ok_perm]
+        C, r, hyp = generalised_p3p(c, rays_b[tri], P_tri, grid)
         if len(hyp) == 0:
             continue
         ok = np.ones(len(C), bool)
@@ -1074,6 +1086,27 @@ def search_hypotheses(rig: Rig, beacons: BeaconMap, cam_index: NDArray[np.intp],
     else:
         take(blob_order, keep)
     return out, scored
+
+
+def _prior_allowed(cams: list[RigCamera], beacons: BeaconMap, cam_index: NDArray[np.intp], rays_b: Array,
+                   prior: Pose, prior_cov: Array, gate: float) -> NDArray[np.bool_]:
+    """(M, N): may blob m be beacon n for a pose within ``gate`` (Mahalanobis) of the prior?
+
+    Within the gate the attitude is at most gate·σ_rot from the prior's and O_b at most
+    gate·σ_pos from its position (σ: the largest of the block's eigenvalues): the blob's ray
+    (body frame, from its camera's centre) must then lie within that angle plus the parallax
+    of that shift of the beacon's direction at the prior. A necessary test: it only prunes.
+    """
+    rot = gate * np.sqrt(max(np.linalg.eigvalsh(prior_cov[:3, :3]).max(), 0.0))
+    pos = gate * np.sqrt(max(np.linalg.eigvalsh(prior_cov[3:, 3:]).max(), 0.0))
+    centres = np.stack([cams[k].r_bk_b for k in cam_index])                              # (M, 3) body
+    q = (beacons.positions_mm - prior.r_wb_w) @ prior.C_w_b.T                            # (N, 3) body
+    v = q[None, :, :] - centres[:, None, :]                                              # (M, N, 3)
+    dist = np.linalg.norm(v, axis=-1)
+    cosang = np.einsum("mnj,mj->mn", v, rays_b) / np.maximum(dist, 1e-9)
+    ang = np.arccos(np.clip(cosang, -1.0, 1.0))
+    parallax = np.where(dist > pos, np.arcsin(np.clip(pos / np.maximum(dist, 1e-9), 0.0, 1.0)), np.pi)
+    return ang <= rot + parallax + np.radians(1.0)
 
 
 def _batch_prior_distance(C: Array, r: Array, prior: Pose, prior_cov: Array) -> Array:
