@@ -15,6 +15,7 @@ from solver.initial import ObservabilityError
 from solver.intrinsics import CalibrationError
 from solver.paper_method import PaperMethodError
 from solver.pipeline import solve_dataset
+from solver.uncertainty import write_covariance_beside
 
 
 def _detection_progress(done: int, total: int) -> None:
@@ -28,17 +29,16 @@ def summary_table(result: ResultDocument) -> str:
     """Euler angles (deg) and positions (mm) with 1σ per camera, and the turntable, as text."""
 
     def fmt(values, sigmas) -> str:  # noqa: ANN001
-        if sigmas is None:
+        if sigmas is None:  # not estimated (null in result.json)
             return "  ".join(f"{v:10.4f}" for v in values)
-        return "  ".join(f"{v:10.4f} ±{s:7.4f}" for v, s in zip(values, sigmas))
+        return "  ".join(f"{v:10.4f}" + ("" if s is None else f" ±{s:7.4f}") for v, s in zip(values, sigmas))
 
     lines = [f"method={result.method}   corner RMS {result.residuals.rms_px:.4f} px per coordinate"]
     lines.append(f"{'':10}{'Euler 2-1-3 phi, theta, psi (deg)':^62}   {'position in body (mm)':^62}")
     for cid, cam in result.cameras.items():
         s = cam.sigma
-        has_extrinsic_sigma = s is not None and any(s.position_in_body_mm)
-        lines.append(f"camera {cid:3} {fmt(cam.euler_213_deg, s.euler_213_deg if has_extrinsic_sigma else None)}   "
-                     f"{fmt(cam.position_in_body_mm, s.position_in_body_mm if has_extrinsic_sigma else None)}")
+        lines.append(f"camera {cid:3} {fmt(cam.euler_213_deg, s.euler_213_deg if s else None)}   "
+                     f"{fmt(cam.position_in_body_mm, s.position_in_body_mm if s else None)}")
     tt = result.turntable
     ts = tt.sigma
     lines.append(f"C_t^w      {fmt(tt.euler_213_deg, ts.euler_213_deg if ts else None)}   "
@@ -75,8 +75,9 @@ def solve(
     for cid, (w, h) in sizes.items():
         write_atomic(out / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
     write_atomic(out / "camchain.yaml", kalibr_camchain(result, sizes).encode())
+    sidecar = write_covariance_beside(out, result, sizes)
     typer.echo(summary_table(result))
-    typer.echo(f"wrote {out / 'result.json'}, camera-*.yml, camchain.yaml")
+    typer.echo(f"wrote {out / 'result.json'}, camera-*.yml, camchain.yaml" + (", covariance.json" if sidecar else ""))
 
 
 def crlb(
