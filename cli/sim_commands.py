@@ -65,7 +65,8 @@ def sim(
         async with SimulatedStation(station_truth, seed, modbus_port=modbus_port, control_port=control_port,
                                     rtu=rtu) as station:
             station_file.parent.mkdir(parents=True, exist_ok=True)
-            station_file.write_text(dump_station(station.station_file()), encoding="utf-8")
+            station_file.write_text(dump_station(stable_name(station.station_file(), station_truth.name)),
+                                    encoding="utf-8")
             typer.echo(f"simulated station {station_truth.name!r} running")
             typer.echo(f"turntable (Modbus TCP): {station.modbus_tcp_url}")
             if station.modbus_rtu_url:
@@ -112,12 +113,19 @@ async def simulated_run_context(station: str, scenario: str, seed: int, auto: bo
     yield station_file, factory
 
 
+def stable_name(station_file, scenario_name: str):  # noqa: ANN001, ANN201 - StationFile in, StationFile out
+    """The station file named after its scenario (``sim-paper``), never after a port: the name is
+    the station's identity in the run store, so it must not change from one start to the next
+    (with ``--control-port 0`` the port does)."""
+    return station_file.model_copy(update={"name": f"sim-{scenario_name}"})
+
+
 @contextmanager
 def simulated_station(scenario: str, seed: int, station_file: Path, *, modbus_port: int = 5020,
                       control_port: int = 8765, brisk: bool = False):  # noqa: ANN201
     """For ``mfns serve``: a simulated station on 127.0.0.1 in a background thread; yields its
-    station file (also written to ``station_file``). Fixed default ports keep its name, and so
-    its runs' history, the same from one start to the next. ``brisk``: a turntable at 90 deg/s
+    station file (also written to ``station_file``), named after the scenario (``sim-paper``)
+    whatever its ports, so its runs' history stays its own from one start to the next. ``brisk``: a turntable at 90 deg/s
     that settles in 0.05 s instead of the scenario's (for tests and demonstrations)."""
     from drivers.station_file import dump_station
     from simulators.station import StationThread
@@ -127,7 +135,7 @@ def simulated_station(scenario: str, seed: int, station_file: Path, *, modbus_po
         truth = truth.with_brisk_turntable()
     with StationThread(truth, seed, modbus_port=modbus_port,
                        control_port=control_port) as st:
-        sf = st.station_file()
+        sf = stable_name(st.station_file(), truth.name)
         station_file.parent.mkdir(parents=True, exist_ok=True)
         station_file.write_text(dump_station(sf), encoding="utf-8")
         yield sf

@@ -59,6 +59,12 @@ class Hub:
         self.tokens = TokenTable(tokens)
 
     def start(self) -> None:
+        """Mark every unfinished run interrupted (those of stations no longer served too: their
+        process stopped with this one's, and nothing else would ever end them), then start the
+        workers."""
+        for run_id in self.store.mark_interrupted():
+            log.warning("run %s was unfinished when the service stopped: it is interrupted now; resume it or "
+                        "abort it", run_id)
         for w in self.workers.values():
             w.start()
 
@@ -118,6 +124,37 @@ async def _no_receive() -> Message:  # pragma: no cover - a JSONResponse never r
     return {"type": "http.disconnect"}
 
 
+class SecurityHeaders:
+    """``X-Content-Type-Options: nosniff`` on every answer and a Content-Security-Policy on all but
+    the API docs. Plain ASGI (not ``@app.middleware("http")``, whose BaseHTTPMiddleware keeps a
+    streaming answer's generator blocked for ever once its client has gone: every dropped SSE
+    stream kept its subscription and buffer)."""
+
+    CSP = (b"default-src 'self'; img-src 'self' blob: data:; style-src 'self'; frame-ancestors 'none'")
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        docs = scope.get("path", "").startswith(("/docs", "/redoc"))
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers") or [])
+                names = {k.lower() for k, _ in headers}
+                if b"x-content-type-options" not in names:
+                    headers.append((b"x-content-type-options", b"nosniff"))
+                if not docs and b"content-security-policy" not in names:
+                    headers.append((b"content-security-policy", self.CSP))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
+
+
 def create_app(settings: ServiceSettings, stations: list[StationFile], tokens: list[Token] | None = None, *,
                worker_options: dict | None = None) -> FastAPI:
     hub = Hub(settings, stations, tokens if tokens is not None else settings.tokens, worker_options=worker_options)
@@ -162,16 +199,7 @@ def create_app(settings: ServiceSettings, stations: list[StationFile], tokens: l
                            allow_methods=["GET", "POST", "PUT", "DELETE"],
                            allow_headers=["Authorization", "Content-Type", "Last-Event-ID"])
 
-    @app.middleware("http")
-    async def security_headers(request: Request, call_next):  # noqa: ANN001, ANN202
-        response = await call_next(request)
-        response.headers.setdefault("X-Content-Type-Options", "nosniff")
-        if not request.url.path.startswith(("/docs", "/redoc")):
-            response.headers.setdefault("Content-Security-Policy",
-                                        "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; "
-                                        "frame-ancestors 'none'")
-        return response
-
+    app.add_middleware(SecurityHeaders)
     if WEB_ROOT.is_dir():
         with contextlib.suppress(RuntimeError):
             app.mount("/", StaticFiles(directory=WEB_ROOT, html=True), name="web")

@@ -19,7 +19,7 @@ class ErrorBody(BaseModel):
 
 
 #: the error statuses any operation may answer, for the OpenAPI document
-ERROR_RESPONSES: dict[int | str, dict] = {code: {"model": ErrorBody} for code in (400, 401, 403, 404, 409, 413, 422,
+ERROR_RESPONSES: dict[int | str, dict] = {code: {"model": ErrorBody} for code in (400, 401, 403, 404, 409, 413, 415, 422,
                                                                                  503, 504)}
 
 
@@ -30,6 +30,8 @@ class ApiError(Exception):
 
 
 def _json(status: int, error: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    if len(message) > MAX_MESSAGE_CHARS:  # never echo a huge input back
+        message = message[:MAX_MESSAGE_CHARS] + f"... ({len(message)} characters)"
     return JSONResponse({"error": error, "message": message}, status_code=status, headers=headers)
 
 
@@ -46,13 +48,29 @@ _STATUS_CODES = {400: "bad_request", 401: "unauthenticated", 403: "forbidden", 4
                  422: "invalid", 503: "unavailable", 504: "timeout"}
 
 
+def _content_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()[:100]
+
+
+def _body_not_json(request: Request, exc: RequestValidationError) -> bool:
+    """The body was not read as JSON (no or another Content-Type): the whole body is the raw bytes."""
+    return _content_type(request) != "application/json" and any(
+        tuple(e.get("loc", ())) == ("body",) and isinstance(e.get("input"), (bytes, str)) for e in exc.errors())
+
+
+MAX_MESSAGE_CHARS = 4000
+
+
 def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_request: Request, exc: ApiError) -> JSONResponse:
         return _json(exc.status, exc.error, exc.message, exc.headers)
 
     @app.exception_handler(RequestValidationError)
-    async def invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        if _body_not_json(request, exc):
+            return _json(415, "unsupported_media_type", "send the body as JSON, with Content-Type: "
+                         f"application/json (got {_content_type(request) or 'no Content-Type'})")
         return _json(422, "invalid", _validation_message(exc))
 
     @app.exception_handler(StarletteHTTPException)

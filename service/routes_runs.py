@@ -15,7 +15,7 @@ from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
 
 from solver.dataset import DatasetError
-from procedures.store import TERMINAL, EventRecord, FrameRecord, RunNotFound, RunRecord, RunState, StepRecord
+from procedures.store import ACTIVE, TERMINAL, EventRecord, FrameRecord, RunNotFound, RunRecord, RunState, StepRecord
 from service import auth
 from service.auth import Caller
 from service.errors import ERROR_RESPONSES, ApiError
@@ -34,6 +34,8 @@ router = APIRouter(tags=["runs"], responses=ERROR_RESPONSES)
 #: files of a run folder that may be downloaded one by one (anything else: the zip)
 RESULT_FILES = ("result.json", "result-paper.json", "camchain.yaml", "run.log")
 SSE_KEEPALIVE_S = 15.0
+#: how often a quiet stream looks whether its client is still there (and its subscription still needed)
+SSE_POLL_S = 1.0
 MAX_SEQ = 2**53  # event sequence numbers are SQLite integers; larger ones cannot name an event
 
 
@@ -41,17 +43,22 @@ def hub_of(request: Request) -> "Hub":
     return request.app.state.hub
 
 
+def shown(text: str, limit: int = 80) -> str:
+    """``text`` quoted for a message, cut to ``limit`` characters: an error never echoes a huge input."""
+    return repr(text) if len(text) <= limit else f"{text[:limit]!r}... ({len(text)} characters)"
+
+
 def get_run(hub: "Hub", run_id: str) -> RunRecord:
     try:
         return hub.store.get_run(run_id)
     except RunNotFound:
-        raise ApiError(404, "not_found", f"no run {run_id!r}; GET /api/runs lists the runs") from None
+        raise ApiError(404, "not_found", f"no run {shown(run_id)}; GET /api/runs lists the runs") from None
 
 
 def worker_of(hub: "Hub", station: str) -> "StationWorker":
     w = hub.workers.get(station)
     if w is None:
-        raise ApiError(404, "not_found", f"no station {station!r} in this service; it has {sorted(hub.workers)}")
+        raise ApiError(404, "not_found", f"no station {shown(station)} in this service; it has {sorted(hub.workers)}")
     return w
 
 
@@ -68,8 +75,13 @@ def result_files(hub: "Hub", record: RunRecord) -> list[str]:
     folder = run_folder(hub, record)
     if not folder.is_dir():
         return []
-    names = [n for n in RESULT_FILES if (folder / n).is_file()]
-    return names + sorted(p.name for p in folder.glob("camera-*.yml") if p.is_file())
+    names = [n for n in RESULT_FILES if _plain_file(folder / n)]
+    return names + sorted(p.name for p in folder.glob("camera-*.yml") if _plain_file(p))
+
+
+def _plain_file(path: Path) -> bool:
+    """A regular file itself, not a link to one (a link planted in a run folder could point anywhere)."""
+    return path.is_file() and not path.is_symlink()
 
 
 @router.post("/runs", status_code=201, response_model=RunOut, summary="Queue a run (or schedule it for a time)")
@@ -157,38 +169,53 @@ def _sse(event: EventRecord) -> bytes:
     return (f"id: {event.seq}\n" if event.seq else "").encode() + f"event: {event.type}\ndata: {data}\n\n".encode()
 
 
+async def _stored_events(hub: "Hub", run_id: str, after: int) -> AsyncIterator[bytes]:
+    """What the store holds after ``after``, then the end (a finished run, or one this service does not drive)."""
+    last = after
+    while batch := await asyncio.to_thread(hub.store.events, run_id, last):
+        for e in batch:
+            last = e.seq
+            yield _sse(e)
+
+
 @router.get("/runs/{run_id}/events/stream", summary="Live events (Server-Sent Events); resumes after Last-Event-ID",
             response_class=StreamingResponse, responses={200: {"content": {"text/event-stream": {}}}})
 async def run_event_stream(run_id: str, request: Request, after: int | None = Query(None, ge=0, le=MAX_SEQ),
                            last_event_id: str | None = Header(None, max_length=20),
                            _: Caller = Depends(auth.viewer)) -> StreamingResponse:
+    """The stream ends after the run's terminal ``state`` event; for a run already finished, after
+    what follows Last-Event-ID (nothing, when the client had it all: it does not wait for more).
+    A client that goes away is noticed within ``SSE_POLL_S`` and its subscription closed."""
     hub = hub_of(request)
     record = await asyncio.to_thread(get_run, hub, run_id)
     start = after if after is not None else int(last_event_id) if (last_event_id or "").isdigit() else 0
     start = min(start, MAX_SEQ)
     worker = hub.workers.get(record.station)
-    if worker is None:  # a run of a station this service does not drive: what the store holds, then the end
-        async def stored() -> AsyncIterator[bytes]:
-            last = start
-            while batch := await asyncio.to_thread(hub.store.events, run_id, last):
-                for e in batch:
-                    last = e.seq
-                    yield _sse(e)
-
-        return StreamingResponse(stored(), media_type="text/event-stream", headers={"Cache-Control": "no-store"})
-    subscription = await asyncio.to_thread(worker.engine.subscribe, run_id, after=start)
+    subscription = None
+    if worker is not None and record.state not in TERMINAL:
+        subscription = await asyncio.to_thread(worker.engine.subscribe, run_id, after=start)
+        # it may have ended between the two reads, its last event at or before ``start``: nothing would come
+        if (await asyncio.to_thread(hub.store.get_run, run_id)).state in TERMINAL:
+            subscription.close()
+            subscription = None
+    if subscription is None:
+        return StreamingResponse(_stored_events(hub, run_id, start), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-store"})
 
     async def stream() -> AsyncIterator[bytes]:
-        last = start
+        last, quiet_s = start, 0.0
         try:
             yield b"retry: 2000\n\n"
             while True:
                 try:
-                    event = await asyncio.wait_for(subscription.__anext__(), SSE_KEEPALIVE_S)
-                except TimeoutError:
+                    event = await asyncio.wait_for(subscription.__anext__(), SSE_POLL_S)
+                except TimeoutError:  # the subscription keeps what arrives meanwhile: nothing is lost
                     if await request.is_disconnected():
                         return
-                    yield b": keep-alive\n\n"
+                    quiet_s += SSE_POLL_S
+                    if quiet_s >= SSE_KEEPALIVE_S:
+                        quiet_s = 0.0
+                        yield b": keep-alive\n\n"
                     continue
                 except StopAsyncIteration:
                     return
@@ -211,8 +238,27 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
                              headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
 
 
+def _act_on_orphan(hub: "Hub", record: RunRecord, action: str) -> Accepted:
+    """A run of a station this service does not drive (renamed, removed): nothing executes it, so
+    an abort ends it at once, with the reason; pause and resume say why they cannot be done."""
+    if action != "abort":
+        raise ApiError(409, "conflict", f"run {record.id} belongs to station {record.station!r}, which this service "
+                       f"does not drive (it has {sorted(hub.workers)}): it cannot be {action}d; abort it")
+    if record.state in TERMINAL:
+        raise ApiError(409, "conflict", f"run {record.id} is {record.state.value} already")
+    if record.state in ACTIVE:  # another process may be executing it: only that process can abort it
+        raise ApiError(409, "conflict", f"run {record.id} is {record.state.value} on station {record.station!r}, "
+                       "which another process drives: abort it there")
+    message = f"aborted through the API: its station {record.station!r} is not driven by this service"
+    state = hub.store.set_state(record.id, RunState.aborted, message).state
+    hub.store.append_event(record.id, "state", {"state": state.value, "message": message})
+    return Accepted(run_id=record.id, action=action, state=state)
+
+
 def _act(hub: "Hub", run_id: str, action: str) -> Accepted:
     record = get_run(hub, run_id)
+    if record.station not in hub.workers:
+        return _act_on_orphan(hub, record, action)
     worker = worker_of(hub, record.station)
     executing = run_id in worker.engine.active()
     try:
@@ -272,7 +318,7 @@ def run_result(run_id: str, request: Request, method: str = Query("joint", patte
     record = get_run(hub, run_id)
     name = "result.json" if method == "joint" else "result-paper.json"
     path = run_folder(hub, record) / name
-    if not path.is_file():
+    if not _plain_file(path):  # a link planted in the folder is never followed
         raise ApiError(404, "not_found", f"run {run_id} has no {method} result yet (it is {record.state.value})")
     return Response(path.read_bytes(), media_type="application/json")
 
@@ -285,9 +331,13 @@ def run_file(run_id: str, name: str, request: Request, _: Caller = Depends(auth.
     record = get_run(hub, run_id)
     files = result_files(hub, record)
     if name not in files:  # a fixed list from the folder itself: no path from the request reaches the disk
-        raise ApiError(404, "not_found", f"run {run_id} has no file {name!r}; it has {files}")
+        raise ApiError(404, "not_found", f"run {run_id} has no file {shown(name)}; it has {files}")
     media = "application/json" if name.endswith(".json") else "text/plain; charset=utf-8"
-    return FileResponse(run_folder(hub, record) / name, media_type=media, filename=name)
+    folder = run_folder(hub, record)
+    path = folder / name
+    if path.is_symlink() or not path.resolve().is_relative_to(folder.resolve()):  # checked again: links never
+        raise ApiError(404, "not_found", f"run {run_id} has no file {name!r}; it has {files}")
+    return FileResponse(path, media_type=media, filename=name)
 
 
 def _zip_folder(folder: Path, run_id: str) -> Path:

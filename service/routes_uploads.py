@@ -25,8 +25,32 @@ UPLOAD_PATH = "/uploads/solve"
 
 
 def _solve(zip_path: Path, folder: Path, method: str, max_unpacked_bytes: int) -> bytes:
+    """The result document; the rejected frames' reasons name files relative to the zip, never the
+    service's folders."""
     root = unpack_capture(zip_path, folder, max_unpacked_bytes=max_unpacked_bytes)
-    return to_json(solve_dataset(load_dataset(root), method))
+    result = solve_dataset(load_dataset(root), method)
+    if result.rejected_frames:
+        result = result.model_copy(update={"rejected_frames": {
+            k: _without_server_paths(v, folder, zip_path.parent) for k, v in result.rejected_frames.items()}})
+    return to_json(result)
+
+
+def _without_server_paths(message: str, folder: Path, uploads: Path) -> str:
+    """The message with the service's own folders taken out: names relative to the zip stay."""
+    prefixes = [top for f in (folder.resolve(), folder) for top in _tops(f)] + [folder.resolve(), folder]
+    for prefix in prefixes:
+        message = message.replace(f"{prefix}/", "")
+    for root in (folder.resolve(), folder, uploads.resolve(), uploads):
+        message = message.replace(f"{root}/", "").replace(str(root), "the upload")
+    return message
+
+
+def _tops(folder: Path) -> list[Path]:
+    """The unpacked folder's one top-level folder (the zip's), if any: names inside it are the client's."""
+    try:
+        return [p for p in folder.iterdir() if p.is_dir()] if folder.is_dir() else []
+    except OSError:
+        return []
 
 
 @router.post(UPLOAD_PATH, response_class=Response, summary="Upload a capture folder (zip, DATASET.md) and solve it",
@@ -53,11 +77,12 @@ async def upload_and_solve(request: Request, method: str = Query("joint", patter
                                                # unpacked is generous, a bomb is not
                                                2 * hub.settings.max_upload_bytes)
     except (UploadError, DatasetError) as exc:
-        raise ApiError(422, "invalid", str(exc)) from None
+        raise ApiError(422, "invalid", _without_server_paths(str(exc), folder, uploads)) from None
     except ValueError as exc:  # the solver's refusals (observability, too few frames, ...)
-        raise ApiError(422, "invalid", f"the solver refused: {exc}") from None
+        raise ApiError(422, "invalid", f"the solver refused: {_without_server_paths(str(exc), folder, uploads)}") from None
     except OSError as exc:
-        raise ApiError(422, "invalid", f"the zip could not be unpacked: {exc}") from None
+        reason = exc.strerror or type(exc).__name__
+        raise ApiError(422, "invalid", f"the zip could not be unpacked: {reason}") from None
     finally:
         await asyncio.to_thread(shutil.rmtree, folder, True)  # the result goes back in the answer
     rejected = json.loads(data).get("rejected_frames", {})

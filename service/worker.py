@@ -367,8 +367,12 @@ class StationWorker:
         run that is due waits for it (and the monitor does not close the devices under it)."""
         async with self._hardware:  # type: ignore[union-attr]
             if self._run_task is not None:
-                raise StationBusy(f"station {self.name} is executing run {self._running_id}: {what} is refused "
-                                  "during a run; pause or abort it first")
+                run_id, state = self._running_id, "starting"
+                with contextlib.suppress(Exception):
+                    state = (await asyncio.to_thread(self.store.get_run, run_id)).state.value
+                raise StationBusy(f"station {self.name} is executing run {run_id} ({state}): {what} is refused "
+                                  "during a run, paused or not (the run owns the hardware until it ends); abort it "
+                                  "or wait for it to end")
             yield await self.devices()
 
     async def jog(self, main_deg: float, aux_deg: float, speed_deg_s: float | None) -> dict:

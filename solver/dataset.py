@@ -325,7 +325,11 @@ class Dataset:
         return self.root / frame.file
 
     def load_image(self, frame: Frame, verify_hash: bool = True) -> np.ndarray:
-        """The frame's image as a 2-D grey array (uint8 or uint16). Raises DatasetError if unreadable."""
+        """The frame's image as a 2-D grey array (uint8 or uint16). Raises DatasetError if unreadable.
+
+        The PNG header is read and checked against the camera's declared size (and grey) before
+        any pixel is decoded, so a small file whose header claims a huge image costs nothing;
+        decoding is then bounded by the declared size."""
         path = self.image_path(frame)
         inside(self.root, path, f"frames[{frame.id}].file {frame.file!r}")  # again: the folder may have changed
         try:
@@ -334,16 +338,44 @@ class Dataset:
             raise DatasetError(f"{path}: cannot read image of frame {frame.id!r}: {exc.strerror}") from exc
         if verify_hash and frame.sha256 and hashlib.sha256(data).hexdigest() != frame.sha256:
             raise DatasetError(f"{path}: sha256 does not match frames[{frame.id}].sha256 in manifest.json")
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+        header = png_header(data)
+        if header is None:
+            raise DatasetError(f"{path}: not a decodable image (no PNG header; frame {frame.id!r}, {len(data)} bytes)")
+        width, height, _depth, color_type = header
+        if color_type != 0:
+            channels = _PNG_CHANNELS.get(color_type, color_type)
+            raise DatasetError(f"{path}: image has {channels} channels; DATASET.md wants grey")
+        camera = next((c for c in self.manifest.cameras if c.id == frame.camera), None)
+        if camera is not None and (height, width) != (camera.height, camera.width):
+            raise DatasetError(f"{path}: image is {width} x {height}, camera {camera.id} is "
+                               f"{camera.width} x {camera.height} (frame {frame.id!r})")
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH)
         if image is None:
             raise DatasetError(f"{path}: not a decodable image (frame {frame.id!r}, {len(data)} bytes)")
-        if image.ndim == 3:
-            raise DatasetError(f"{path}: image has {image.shape[2]} channels; DATASET.md wants grey")
-        camera = next((c for c in self.manifest.cameras if c.id == frame.camera), None)
-        if camera is not None and image.shape != (camera.height, camera.width):
-            raise DatasetError(f"{path}: image is {image.shape[1]} x {image.shape[0]}, camera {camera.id} is "
-                               f"{camera.width} x {camera.height} (frame {frame.id!r})")
+        if image.shape != (height, width):  # pragma: no cover - the decoder keeps to the header
+            raise DatasetError(f"{path}: decoded {image.shape[1]} x {image.shape[0]}, its header says "
+                               f"{width} x {height} (frame {frame.id!r})")
         return image
+
+    def check_image_sizes(self) -> None:
+        """DatasetError when every image of a camera has a PNG header of another size than the
+        camera's declared one: the manifest, not the frames, is wrong (reads 33 bytes per image)."""
+        for camera in self.manifest.cameras:
+            sizes = []
+            for frame in self.manifest.frames_of(camera.id):
+                try:
+                    with open(self.image_path(frame), "rb") as fh:
+                        header = png_header(fh.read(_PNG_HEADER_BYTES))
+                except OSError:
+                    return  # unreadable images are rejected one by one, with the reason
+                if header is None:
+                    return
+                sizes.append(header[:2])
+            if sizes and all(size != (camera.width, camera.height) for size in sizes):
+                w, h = max(set(sizes), key=sizes.count)
+                raise DatasetError(f"{self.root / 'manifest.json'}: cameras: camera {camera.id} is declared "
+                                   f"{camera.width} x {camera.height} but none of its {len(sizes)} images is that "
+                                   f"size (most are {w} x {h})")
 
     def truth_frames(self) -> dict[str, TruthFrame]:
         """Per-frame truth (simulated data only; a solver never reads it)."""
@@ -355,6 +387,30 @@ class Dataset:
         if not truth:
             return None
         return ResultDocument.model_validate({k: v for k, v in truth.items() if k != "frames"})
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_HEADER_BYTES = 33  # signature (8), IHDR length and type (8), IHDR data (13), CRC (4)
+_PNG_CHANNELS = {2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels once decoded
+
+
+def png_header(data: bytes) -> tuple[int, int, int, int] | None:
+    """(width, height, bit depth, colour type) from a PNG's IHDR, or None if ``data`` does not start
+    like a PNG. Nothing is decoded."""
+    if len(data) < _PNG_HEADER_BYTES or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR":
+        return None
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    return width, height, data[24], data[25]
+
+
+def _json_text(text: str, source: str) -> Any:
+    """JSON text parsed; DatasetError naming ``source`` for bad or too deeply nested JSON."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{source}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise DatasetError(f"{source}: not valid JSON: nested too deeply") from None
 
 
 def parse_manifest(data: Any, source: str = "manifest.json") -> Manifest:
@@ -379,11 +435,11 @@ def load_dataset(folder: str | os.PathLike[str], check_images: bool = True) -> D
         raise DatasetError(f"{manifest_path}: missing; a capture folder holds manifest.json and images/") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{manifest_path}: cannot read: {exc}") from None
+    data = _json_text(text, str(manifest_path))
     try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise DatasetError(f"{manifest_path}: not valid JSON: {exc}") from None
-    manifest = parse_manifest(data, str(manifest_path))
+        manifest = parse_manifest(data, str(manifest_path))
+    except RecursionError:  # pragma: no cover - json.loads refuses such nesting first
+        raise DatasetError(f"{manifest_path}: nested too deeply") from None
     dataset = Dataset(root=root, manifest=manifest)
     if check_images:
         for n, frame in enumerate(manifest.frames):
@@ -394,6 +450,7 @@ def load_dataset(folder: str | os.PathLike[str], check_images: bool = True) -> D
                 raise DatasetError(f"{manifest_path}: frames[{n}].file {frame.file!r}: {exc.strerror}") from None
             if not is_file:
                 raise DatasetError(f"{manifest_path}: frames[{n}].file: missing image {frame.file!r} (frame {frame.id!r})")
+        dataset.check_image_sizes()
     return dataset
 
 
@@ -401,9 +458,10 @@ def load_result(path: str | os.PathLike[str]) -> ResultDocument:
     """Read a result.json; errors name the file and the field."""
     p = Path(path)
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{p}: cannot read result: {exc}") from None
+    data = _json_text(text, str(p))
     try:
         return ResultDocument.model_validate(data)
     except ValidationError as exc:

@@ -43,7 +43,7 @@ def test_serve_without_arguments_runs_the_simulated_station_and_prints_url_and_t
                 break
             except httpx.HTTPError:
                 time.sleep(0.2)
-        assert health["stations"][0].startswith("sim-paper-")
+        assert health["stations"] == ["sim-paper"]  # its scenario, not its (random) port
         who = httpx.get(url + "/api/whoami", headers={"Authorization": f"Bearer {tokens['admin']}"}).json()
         assert who == {"name": "admin", "role": "admin"}
         assert httpx.get(url + "/", timeout=5).status_code == 200  # the UI

@@ -100,3 +100,100 @@ def test_symlinks_garbage_bombs_and_wrong_types_are_refused(svc, tmp_path):
         assert r.status_code == 422 and "manifest" in r.json()["message"]
     with svc.client(Role.viewer) as c:
         assert post(c, b"").status_code == 403
+
+
+# --- issue 14: hostile uploads answer 422 with the reason, bounded, without server paths --------
+
+def _patched_png_header(data: bytes, width: int, height: int) -> bytes:
+    """The same PNG with its IHDR claiming ``width`` x ``height`` (the pixels stay small)."""
+    return data[:16] + width.to_bytes(4, "big") + height.to_bytes(4, "big") + data[24:]
+
+
+def _capture_zip(folder, *, frames=None, manifest_edit=None) -> bytes:
+    """The capture zipped, with ``frames`` {file: new bytes} (their sha256 updated in the manifest)."""
+    import hashlib
+
+    manifest = json.loads((folder / "manifest.json").read_text())
+    frames = frames or {}
+    for f in manifest["frames"]:
+        if f["file"] in frames:
+            f["sha256"] = hashlib.sha256(frames[f["file"]]).hexdigest()
+    if manifest_edit is not None:
+        manifest_edit(manifest)
+    text = json.dumps(manifest)
+    return zipped(folder, mangle=lambda rel, data: text.encode() if rel == "manifest.json" else frames.get(rel, data))
+
+
+def _no_server_path(svc, message: str) -> None:
+    root = str(svc.settings.runs_root.parent)
+    assert root not in message and "uploads/" not in message and "/tmp" not in message, message
+
+
+def test_a_frame_whose_header_claims_32768_squared_is_rejected_before_it_is_decoded(svc, rendered_capture):
+    import resource
+
+    folder = rendered_capture("paper", 1)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    victim = manifest["frames"][0]["file"]
+    huge = _patched_png_header((folder / victim).read_bytes(), 32768, 32768)
+    peak_before_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with svc.client(Role.technician) as c:
+        r = post(c, _capture_zip(folder, frames={victim: huge}))
+    assert r.status_code == 200, r.text
+    reason = r.json()["rejected_frames"][manifest["frames"][0]["id"]]
+    assert "32768 x 32768" in reason and "1280 x 1024" in reason, reason
+    _no_server_path(svc, reason)
+    # a decoded 32768² frame alone is 1 GiB; the peak of this whole process grew far less
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_before_kb < 300_000
+
+
+def test_a_manifest_declaring_cameras_of_another_size_than_its_images_is_refused_naming_it(svc, rendered_capture):
+    folder = rendered_capture("paper", 1)
+
+    def declare_huge(m):
+        for cam in m["cameras"]:
+            cam["width"] = cam["height"] = 32768
+
+    with svc.client(Role.technician) as c:
+        r = post(c, _capture_zip(folder, manifest_edit=declare_huge))
+    assert r.status_code == 422, r.text
+    message = r.json()["message"]
+    assert "declared 32768 x 32768" in message and "1280 x 1024" in message, message
+    _no_server_path(svc, message)
+
+
+def test_a_manifest_of_100000_nested_brackets_is_refused_as_json(svc, tmp_path):
+    with svc.client(Role.technician) as c:
+        r = post(c, zipped(tmp_path, top=None, extra={"manifest.json": "[" * 100_000 + "]" * 100_000}))
+    assert r.status_code == 422 and "nested too deeply" in r.json()["message"], r.text
+    _no_server_path(svc, r.json()["message"])
+
+
+def test_a_zip_entry_with_a_crc_mismatch_is_refused_naming_the_entry(svc, tmp_path):
+    payload = b"x" * 5000
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
+        z.writestr("manifest.json", "{}")
+        z.writestr("images/x/f.png", payload)
+    data = bytearray(buf.getvalue())
+    at = data.index(payload)
+    data[at + 100] ^= 0xFF  # one byte of the entry changed: its CRC no longer matches
+    with svc.client(Role.technician) as c:
+        r = post(c, bytes(data))
+    assert r.status_code == 422, r.text
+    assert "images/x/f.png" in r.json()["message"] and "corrupt" in r.json()["message"]
+    _no_server_path(svc, r.json()["message"])
+
+
+def test_a_zip_past_the_compression_ratio_is_refused_before_anything_is_written(svc):
+    bomb = io.BytesIO()  # 50 MB of zeros in about 50 kB: far under the size limit, far over the ratio
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("manifest.json", "{}")
+        with z.open("images/x/zero.png", "w") as f:
+            for _ in range(50):
+                f.write(bytes(1_000_000))
+    uploads = svc.settings.runs_root.parent / "uploads"
+    with svc.client(Role.technician) as c:
+        r = post(c, bomb.getvalue())
+    assert r.status_code == 422 and "times" in r.json()["message"] and "images/x/zero.png" in r.json()["message"]
+    assert not any(uploads.rglob("zero.png"))

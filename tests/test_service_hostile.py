@@ -1,0 +1,154 @@
+"""Issue 14: what a hostile or careless client sends gets a 4xx with a JSON reason, never a 5xx;
+a finished run's stream ends; a link planted in a run folder is never followed; a dropped
+stream lets go of what it held; a jog during a paused run says what to do."""
+
+from __future__ import annotations
+
+import os
+
+import httpx
+import pytest
+
+from service.settings import Role
+from service_helpers import ServiceThread, brisk, headers, wait_for
+from simulators.station import StationThread
+
+FAST = {"skip": ["levelling", "laser_alignment", "free_frames"], "turntable_frames_per_camera": 8}
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    with StationThread(brisk("paper", 6), 6) as st, \
+            ServiceThread(tmp_path_factory.mktemp("hostile"), [st.station_file()]) as s:
+        yield s
+
+
+def _state(c, run_id):
+    return c.get(f"/api/runs/{run_id}").json()["state"]
+
+
+@pytest.fixture(scope="module")
+def finished_run(svc):
+    """A run that started (its folder exists, it waited for the operator) and was aborted."""
+    with svc.client(Role.technician) as c:
+        run_id = c.post("/api/runs", json={"config": FAST}).json()["id"]
+        wait_for(lambda: _state(c, run_id) == "waiting_for_operator", what="the preparation prompt")
+        assert c.post(f"/api/runs/{run_id}/abort").status_code == 200
+        wait_for(lambda: _state(c, run_id) == "aborted", what="the abort")
+    return run_id
+
+
+@pytest.mark.parametrize("when", ["9999-12-31T23:59:59-23:59", "0001-01-01T00:00:00+23:59"])
+def test_a_schedule_outside_utc_years_is_422_and_creates_nothing(svc, when):
+    with svc.client(Role.scheduler) as c:
+        before = len(c.get("/api/runs").json())
+        r = c.post("/api/runs", json={"config": FAST, "scheduled_for": when})
+        assert r.status_code == 422 and "outside years 1..9999" in r.json()["message"], r.text
+        assert len(c.get("/api/runs").json()) == before
+
+
+def test_a_post_without_content_type_is_415_naming_json(svc):
+    with svc.client(Role.technician) as c:
+        r = c.post("/api/runs", content=b'{"config": {}}')
+        assert r.status_code == 415 and "application/json" in r.json()["message"], r.text
+        r = c.post("/api/runs", content=b'{"config": {}}', headers={"Content-Type": "text/plain"})
+        assert r.status_code == 415 and "text/plain" in r.json()["message"]
+
+
+def test_a_huge_run_id_is_not_echoed_in_the_404(svc):
+    import http.client
+    import json
+    from urllib.parse import urlsplit
+
+    huge = "r" * 100_000  # longer than httpx allows in a URL: sent with http.client
+    where = urlsplit(svc.url)
+    for path in (f"/api/runs/{huge}", f"/api/runs/{huge}/events", f"/api/runs/{huge}/files/run.log"):
+        conn = http.client.HTTPConnection(where.hostname, where.port, timeout=30)
+        try:
+            conn.request("GET", path, headers=headers(Role.viewer))
+            r = conn.getresponse()
+            body = json.loads(r.read())
+        finally:
+            conn.close()
+        assert r.status == 404 and len(body["message"]) < 300, (path, r.status, len(str(body)))
+        assert "100000 characters" in body["message"]
+
+
+def _stream(svc, run_id, **kw) -> list[str]:
+    """The raw lines of the run's SSE stream until the server ends it (a 30 s read timeout if it never does)."""
+    with httpx.stream("GET", f"{svc.url}/api/runs/{run_id}/events/stream", headers={**headers(Role.viewer), **kw},
+                      timeout=httpx.Timeout(30, connect=10)) as r:
+        assert r.status_code == 200
+        return list(r.iter_lines())
+
+
+def test_a_finished_runs_stream_resumed_at_its_last_event_ends_at_once(svc, finished_run):
+    with svc.client(Role.viewer) as c:
+        events = c.get(f"/api/runs/{finished_run}/events").json()
+    last = events[-1]["seq"]
+    assert events[-1]["type"] == "state" and events[-1]["payload"]["state"] == "aborted"
+    assert not [line for line in _stream(svc, finished_run, **{"Last-Event-ID": str(last)}) if line.startswith("id:")]
+    # resumed two events before its end: those two, then the end
+    ids = [line for line in _stream(svc, finished_run, **{"Last-Event-ID": str(last - 2)}) if line.startswith("id:")]
+    assert ids == [f"id: {last - 1}", f"id: {last}"]
+    ids = [line for line in _stream(svc, finished_run) if line.startswith("id:")]
+    assert ids == [f"id: {e['seq']}" for e in events]
+
+
+def test_a_link_planted_in_a_run_folder_is_never_served(svc, finished_run, tmp_path):
+    record = svc.hub.store.get_run(finished_run)
+    folder = next(iter(svc.hub.workers.values())).engine.folder_of(record)
+    secret = tmp_path / "secret.txt"
+    secret.write_text("the server's own file\n")
+    for name in ("result.json", "camera-evil.yml"):
+        (folder / name).unlink(missing_ok=True)
+        os.symlink(secret, folder / name)
+    with svc.client(Role.viewer) as c:
+        files = c.get(f"/api/runs/{finished_run}").json()["files"]
+        assert "result.json" not in files and "camera-evil.yml" not in files
+        for name in ("result.json", "camera-evil.yml"):
+            r = c.get(f"/api/runs/{finished_run}/files/{name}")
+            assert r.status_code == 404 and "server's own" not in r.text
+        r = c.get(f"/api/runs/{finished_run}/result")
+        assert "server's own" not in r.text
+
+
+def test_a_jog_while_the_run_is_paused_says_the_run_owns_the_station_until_it_ends(svc):
+    name = next(iter(svc.hub.workers))
+    with svc.client(Role.technician) as c:
+        run_id = c.post("/api/runs", json={"config": FAST}).json()["id"]
+        wait_for(lambda: _state(c, run_id) == "waiting_for_operator", what="the preparation prompt")
+        assert c.post(f"/api/runs/{run_id}/pause").status_code == 200
+        wait_for(lambda: _state(c, run_id) == "paused", what="the pause")
+        r = c.post(f"/api/stations/{name}/jog", json={"main_deg": 1, "aux_deg": 0})
+        message = r.json()["message"]
+        assert r.status_code == 409 and "(paused)" in message and "abort it or wait for it to end" in message
+        assert "pause or abort it first" not in message
+        c.post(f"/api/runs/{run_id}/abort")
+        wait_for(lambda: _state(c, run_id) == "aborted", what="the abort")
+
+
+def test_dropped_streams_let_go_of_their_subscriptions(svc):
+    import asyncio
+
+    worker = next(iter(svc.hub.workers.values()))
+    with svc.client(Role.technician) as c:
+        run_id = c.post("/api/runs", json={"config": FAST}).json()["id"]
+        wait_for(lambda: _state(c, run_id) == "waiting_for_operator", what="the preparation prompt")
+        before = len(worker.engine._subscriptions)
+
+        async def open_and_drop(n: int) -> None:
+            async with httpx.AsyncClient(base_url=svc.url, headers=headers(Role.viewer), timeout=30,
+                                         limits=httpx.Limits(max_connections=n)) as client:
+                async def one() -> None:
+                    async with client.stream("GET", f"/api/runs/{run_id}/events/stream") as r:
+                        async for _ in r.aiter_bytes():
+                            break
+
+                await asyncio.gather(*(one() for _ in range(n)))
+
+        asyncio.run(open_and_drop(50))
+        # the run waits for the operator: no event comes that would have woken a forgotten stream
+        wait_for(lambda: len(worker.engine._subscriptions) <= before, timeout_s=30, what="the subscriptions to close")
+        c.post(f"/api/runs/{run_id}/abort")
+        wait_for(lambda: _state(c, run_id) == "aborted", what="the abort")
