@@ -6,9 +6,11 @@ from pathlib import Path
 
 import typer
 
+from cli.errors import one_line_errors
 from solver.dataset import DatasetError, load_dataset
 
 
+@one_line_errors
 def validate(folder: Path = typer.Argument(..., help="capture folder holding manifest.json")) -> None:
     """Check a capture folder (manifest, images, hashes) and print what is wrong."""
     try:

@@ -8,10 +8,12 @@ from pathlib import Path
 
 import typer
 
+from cli.errors import check_port_free, one_line_errors
 from drivers.station_file import StationFileError, load_station
 from service.settings import SettingsError, generated_tokens, load_settings
 
 
+@one_line_errors
 def serve(
     host: str = typer.Option("127.0.0.1", help="address to listen on"),
     port: int = typer.Option(8000, help="port to listen on"),
@@ -38,6 +40,10 @@ def serve(
     except (SettingsError, StationFileError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    check_port_free(host, port, "--port")
+    if not stations:
+        check_port_free("127.0.0.1", sim_modbus_port, "--sim-modbus-port")
+        check_port_free("127.0.0.1", sim_control_port, "--sim-control-port")
     tokens = settings.tokens or generated_tokens()
     with contextlib.ExitStack() as stack:
         if not stations:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 
+from cli.errors import check_port_free, one_line_errors
 from simulators.capture import write_capture
 from simulators.scene import SCENARIO_FILES, load_scenario
 
@@ -21,6 +22,7 @@ def scenario_or_exit(name: str, seed: int):  # noqa: ANN201
         raise typer.Exit(2) from None
 
 
+@one_line_errors
 def render(
     out: Path = typer.Argument(..., help="folder to write the capture into (DATASET.md)"),
     scenario: str = typer.Option("paper", help=f"scenario: {', '.join(SCENARIO_FILES)} or random"),
@@ -43,6 +45,7 @@ def render(
     typer.echo(f"wrote {manifest}")
 
 
+@one_line_errors
 def sim(
     scenario: str = typer.Option("paper", help=f"scenario: {', '.join(SCENARIO_FILES)} or random"),
     seed: int = typer.Option(1, help="seed of the station's noise (and of the station, for random)"),
@@ -60,6 +63,8 @@ def sim(
     from simulators.station import SimulatedStation
 
     station_truth = scenario_or_exit(scenario, seed)
+    check_port_free("127.0.0.1", modbus_port, "--modbus-port")
+    check_port_free("127.0.0.1", control_port, "--control-port")
 
     async def serve() -> None:
         async with SimulatedStation(station_truth, seed, modbus_port=modbus_port, control_port=control_port,

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from cli.errors import one_line_errors
 from solver.crlb import cramer_rao
 from solver.dataset import DatasetError, ResultDocument, load_dataset, to_json, write_atomic
 from solver.exports import kalibr_camchain, opencv_yaml
@@ -54,6 +55,7 @@ def summary_table(result: ResultDocument) -> str:
     return "\n".join(lines)
 
 
+@one_line_errors
 def solve(
     dataset: Path = typer.Argument(..., help="capture folder (DATASET.md)"),
     method: str = typer.Option("joint", help="joint (default) or paper"),
@@ -79,6 +81,7 @@ def solve(
     typer.echo(f"wrote {out / 'result.json'}, camera-*.yml, camchain.yaml")
 
 
+@one_line_errors
 def crlb(
     dataset: Path = typer.Argument(..., help="simulated capture folder with truth"),
     noise: float = typer.Option(0.1, help="corner noise, px (1σ per coordinate)"),

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsError as EnvironmentParseError
 
 
 class Role(str, Enum):
@@ -96,6 +97,17 @@ def load_settings(path: Path | None = None, **overrides: object) -> ServiceSetti
 
     try:
         merged = _EnvOverFile(**data)  # the environment over the file
+    except EnvironmentParseError as exc:  # e.g. MFNS_TOKENS='not json'
+        field = str(exc).split('field "', 1)[-1].split('"', 1)[0] if 'field "' in str(exc) else ""
+        name = f"MFNS_{field.upper()}" if field else "an MFNS_* variable"
+        raise SettingsError(f"environment: {name} is not valid JSON (MFNS_TOKENS, MFNS_STATIONS and "
+                            "MFNS_CORS_ORIGINS are JSON lists)") from None
+    except ValidationError as exc:
+        where = f"{path}: " if path else ""
+        first = exc.errors()[0]
+        key = ".".join(str(p) for p in first["loc"])
+        raise SettingsError(f"{where}{key}: {first['msg']}") from None
+    try:
         given = {k: v for k, v in overrides.items() if v is not None}
         return ServiceSettings(**{**merged.model_dump(), **given})  # the command line over both
     except ValidationError as exc:
