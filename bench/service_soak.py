@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--frames", type=int, default=60, help="turntable frames per camera of the run that captures "
                     "meanwhile (enough to last the soak; it is aborted at the end)")
-    ap.add_argument("--no-run", action="store_true", help="no run captures meanwhile")
+    ap.add_argument("--no-run", action="store_true", help="no run captures meanwhile (it waits for the operator)")
     ap.add_argument("--nofile", type=int, default=256, help="the service's open-file limit")
     ap.add_argument("--idle", type=float, default=0.0, help="seconds of quiet after each burst (over 10: the "
                     "server's idle worker threads end and new ones serve the next burst)")
@@ -68,14 +68,14 @@ def main() -> None:
             wait_up(url)
             with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {SOAK_TOKEN}"}, timeout=60) as c:
                 name = c.get("/api/stations").json()[0]["name"]
-                config = {"skip": ["levelling", "laser_alignment", "free_frames", "turntable_capture", "solve"]} \
-                    if args.no_run else {"skip": ["levelling", "laser_alignment", "free_frames"],
+                config = {"skip": ["levelling", "laser_alignment", "free_frames"],
                           "turntable_frames_per_camera": args.frames}
                 run_id = c.post("/api/runs", json={"config": config}).json()["id"]
                 deadline = time.monotonic() + 60
                 while not c.get(f"/api/runs/{run_id}").json()["prompt"] and time.monotonic() < deadline:
                     time.sleep(0.2)
-                c.post(f"/api/runs/{run_id}/confirm", json={"step": "preparation", "inputs": {}})
+                if not args.no_run:  # else the run waits for the operator all along: nothing captures
+                    c.post(f"/api/runs/{run_id}/confirm", json={"step": "preparation", "inputs": {}})
                 while not args.no_run and not capturing(c, run_id) and time.monotonic() < deadline:
                     time.sleep(0.2)
                 paths = ["/api/health", "/api/runs?limit=20", f"/api/runs/{run_id}", f"/api/stations/{name}",

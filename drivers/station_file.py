@@ -41,6 +41,13 @@ DeviceUrlText = Annotated[str, AfterValidator(_url)]
 """A device URL, checked by drivers.urls.parse_device_url."""
 
 
+MAX_IMAGE_SIDE_PX = 65535
+"""A camera's width and height at most (DATASET.md's limit: a PNG of the capture must fit it)."""
+
+STATION_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+"""A station's name: 1 to 64 letters, digits, '_', '.' or '-', starting with a letter or digit, so
+it can never name a path outside a folder ('../../evil') or hide in a URL."""
+
 MAIN_LIMIT_DEG = 3600.0
 """The main axis's limits may span ten turns at most (DATASET.md's readings stop there)."""
 
@@ -79,8 +86,8 @@ class AccelerometerConfig(_Strict):
 class CameraConfig(_Strict):
     url: DeviceUrlText
     serial: str | None = None
-    width: Annotated[int, Field(gt=0)] = 1280
-    height: Annotated[int, Field(gt=0)] = 1024
+    width: Annotated[int, Field(gt=0, le=MAX_IMAGE_SIDE_PX)] = 1280
+    height: Annotated[int, Field(gt=0, le=MAX_IMAGE_SIDE_PX)] = 1024
     exposure_us: Annotated[float, Field(gt=0)] | None = None
     gain_db: float | None = None
     frame_timeout_s: Annotated[float, Field(gt=0, le=600)] = 5.0
@@ -107,7 +114,8 @@ class Tolerances(_Strict):
 
 
 class StationFile(_Strict):
-    name: str
+    name: Annotated[str, Field(pattern=STATION_NAME_PATTERN)]
+    """The station's identity in the run store and in paths: letters, digits, '_', '.', '-'."""
     turntable: TurntableConfig
     accelerometer: AccelerometerConfig | None = None
     cameras: Annotated[dict[str, CameraConfig], Field(min_length=1)]

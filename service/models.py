@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from procedures.cpc import MAX_FRAMES_PER_CAMERA, MIN_FRAMES_PER_CAMERA, TURNTABLE_FRAMES, cpc_sequence
 from procedures.store import EventRecord, FrameRecord, RunRecord, RunState, StepRecord
@@ -54,6 +54,16 @@ class RunConfig(_Request):
         description=f"turntable frames per camera (default {TURNTABLE_FRAMES})")
     note: str | None = Field(default=None, max_length=2000, description="free text kept with the run")
     navigation: NavigationConfig | None = None
+
+    @model_validator(mode="after")
+    def _has_a_result(self) -> "RunConfig":
+        """A run must end with something: the solve (a calibration), or a navigation with a
+        finished run's calibration. Otherwise it would end done with no result."""
+        if "solve" in self.skip and (self.navigation is None or self.navigation.result_of_run is None):
+            left = [n for n in STEP_NAMES if n not in self.skip and (n != "navigation" or self.navigation)]
+            raise ValueError(f"leaving out 'solve' leaves the run without a result (it would do only {left or 'nothing'}); "
+                             "keep 'solve', or navigate with navigation.result_of_run")
+        return self
 
 
 class RunCreate(_Request):

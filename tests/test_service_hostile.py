@@ -47,6 +47,16 @@ def test_a_schedule_outside_utc_years_is_422_and_creates_nothing(svc, when):
         assert len(c.get("/api/runs").json()) == before
 
 
+@pytest.mark.parametrize("skip", [["preparation", "levelling", "laser_alignment", "free_frames", "turntable_capture",
+                                   "solve", "verify", "report"], ["solve"], ["turntable_capture", "solve", "report"]])
+def test_a_run_that_would_end_done_without_a_result_is_refused(svc, skip):
+    with svc.client(Role.technician) as c:
+        before = len(c.get("/api/runs").json())
+        r = c.post("/api/runs", json={"config": {"skip": skip}})
+        assert r.status_code == 422 and "without a result" in r.json()["message"], r.text
+        assert len(c.get("/api/runs").json()) == before
+
+
 def test_a_post_without_content_type_is_415_naming_json(svc):
     with svc.client(Role.technician) as c:
         r = c.post("/api/runs", content=b'{"config": {}}')
