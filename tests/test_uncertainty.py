@@ -208,3 +208,35 @@ def test_systematic_check_inflates_only_what_the_views_disagree_on(left_views):
     views = _synthetic_views(np.random.default_rng(5), K, np.array([-0.2, 0.1, 0.0, 0.0, 0.0]), 0.3)
     synthetic = calibrate_intrinsics(views, (640, 480), systematic_check=True)
     assert all(f == 1.0 for f in synthetic.sigma_scales.values()), synthetic.jackknife_ratios
+
+
+def test_budget_sensitivities_match_re_solving_with_a_scaled_board_and_a_moved_gauge(rendered_capture):
+    """The budget's board-scale and gauge parts are linear sensitivities: re-solving the same corners
+    with the board 1000 ppm larger, or the gauge h 1 mm higher, moves r_bk^b and r_wt^w as they say."""
+    from dataclasses import replace
+
+    from solver.dataset import Gauge, load_dataset
+    from solver.pipeline import detect_dataset, solve_joint_dataset
+    from solver.uncertainty import uncertainty_budget
+
+    ds = load_dataset(rendered_capture("paper", 1))
+    detected = detect_dataset(ds)
+    base, solution = solve_joint_dataset(ds, detected)
+    budget = {r["name"]: r["budget"] for r in uncertainty_budget(solution, board_scale_ppm=1000.0,
+                                                                gauge_sigma_mm=1.0)["parameters"]}
+    eps = 1e-3
+    scaled = replace(detected, observations=[replace(f, object_points=f.object_points * (1 + eps))
+                                             for f in detected.observations])
+    bigger, _ = solve_joint_dataset(ds, scaled)
+    h = ds.manifest.gauge.mount_height_mm
+    moved_ds = replace(ds, manifest=ds.manifest.model_copy(update={"gauge": Gauge(mount_height_mm=h + 1.0)}))
+    moved, _ = solve_joint_dataset(moved_ds, detected)
+    for cid in base.cameras:
+        d_scale = np.array(bigger.cameras[cid].position_in_body_mm) - base.cameras[cid].position_in_body_mm
+        d_gauge = np.array(moved.cameras[cid].position_in_body_mm) - base.cameras[cid].position_in_body_mm
+        predicted = np.array([budget[f"{cid}.r_bk^b.{a}"]["board_scale"] for a in "xyz"])
+        np.testing.assert_allclose(np.abs(d_scale), predicted, atol=0.02 * np.abs(predicted).max() + 1e-4)
+        np.testing.assert_allclose(d_gauge, [0.0, 0.0, -1.0], atol=2e-3)
+        assert [budget[f"{cid}.r_bk^b.{a}"]["gauge_h"] for a in "xyz"] == [0.0, 0.0, 1.0]
+    d_wt = np.array(bigger.turntable.origin_in_world_mm) - base.turntable.origin_in_world_mm
+    np.testing.assert_allclose(np.abs(d_wt), [budget[f"r_wt^w.{a}"]["board_scale"] for a in "xyz"], rtol=0.02, atol=1e-3)
