@@ -1,7 +1,8 @@
 """One process that stands in for the whole station, over the devices' own wire protocols.
 
 - the turntable: a Modbus server on TCP 127.0.0.1 (and, when asked, RTU on a pseudo-terminal),
-  per HARDWARE.md's register map (simulators/turntable_server.py around turntable_model.py);
+  per HARDWARE.md's register map or any turntable profile (simulators/turntable_server.py around
+  turntable_model.py);
 - the accelerometer: its ASCII protocol on a pseudo-terminal (simulators/accelerometer_sim.py),
   reading where the simulated technician put it;
 - the cameras: rendered from the lab's truth at the turntable's true angles, served with the
@@ -24,7 +25,7 @@ import uvicorn
 from drivers.station_file import (
     AccelerometerConfig, BoardPlacement, CameraConfig, StationFile, TurntableConfig,
 )
-from drivers.turntable_protocol import SIMULATOR_MODEL_ID
+from drivers.turntable_profile import DEFAULT_PROFILE, load_profile
 from simulators.accelerometer_sim import SimulatedAccelerometer
 from simulators.control_api import create_app
 from simulators.lab import Lab
@@ -53,7 +54,8 @@ class SimulatedStation:
     """The simulated station; use as ``async with SimulatedStation(scenario) as station: ...``."""
 
     def __init__(self, scenario: Scenario, seed: int = 1, *, host: str = "127.0.0.1", modbus_port: int = 0,
-                 control_port: int = 0, rtu: bool = False) -> None:
+                 control_port: int = 0, rtu: bool = False, turntable_profile: str = DEFAULT_PROFILE,
+                 accelerometer_dialect: str = "mfns") -> None:
         if host != "127.0.0.1":
             raise ValueError("the simulated station serves on 127.0.0.1 only")
         self.scenario, self.host = scenario, host
@@ -64,11 +66,19 @@ class SimulatedStation:
         lit = scenario.beacons and scenario.navigation.beacons_lit
         self._true_beacons_n = scenario.true_beacons_w(seed) if lit else None
         tt = scenario.turntable
+        self.turntable_profile = turntable_profile
+        own = load_profile(turntable_profile).limits
+        # the controller's limits: the scenario's within the profile's
+        self.main_limits_deg = (max(tt.main_limits_deg[0], own.main_deg[0]), min(tt.main_limits_deg[1], own.main_deg[1]))
+        self.aux_limits_deg = (max(tt.aux_limits_deg[0], own.aux_deg[0]), min(tt.aux_limits_deg[1], own.aux_deg[1]))
+        self.max_speed_deg_s = min(tt.max_speed_deg_s, own.max_speed_deg_s)
         self.turntable = TurntableModel(
-            main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg, max_speed_deg_s=tt.max_speed_deg_s,
+            main_limits_deg=self.main_limits_deg, aux_limits_deg=self.aux_limits_deg,
+            max_speed_deg_s=self.max_speed_deg_s,
             accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s, reading_sigma_arcsec=tt.accuracy_arcsec, seed=seed)
-        self.turntable_server = TurntableServer(self.turntable, host=host, tcp_port=modbus_port, rtu=rtu)
-        self.accelerometer = SimulatedAccelerometer(seed=seed)
+        self.turntable_server = TurntableServer(self.turntable, profile=turntable_profile, host=host,
+                                                tcp_port=modbus_port, rtu=rtu)
+        self.accelerometer = SimulatedAccelerometer(seed=seed, dialect=accelerometer_dialect)
         self.accelerometer.set_gravity_source(lambda: self.lab.specific_force(*self.true_angles()))
         self._control_port = control_port
         self._http: uvicorn.Server | None = None
@@ -77,6 +87,8 @@ class SimulatedStation:
         self.capture_truth: dict[str, dict[int, dict]] = {c: {} for c in scenario.camera_ids}
         """Per camera and frame counter: the true turntable angles and the camera's true pose (simulator-only)."""
         self._camera_faults: dict[str, deque[str]] = {c: deque() for c in scenario.camera_ids}
+        self._camera_light: dict[str, float] = {c: 1.0 for c in scenario.camera_ids}
+        """Per camera, a factor on the light it gets (an injected fault: a lamp on the board, a sunlit window)."""
         self._t0 = time.monotonic()
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -151,7 +163,7 @@ class SimulatedStation:
         spot = (self.lab.laser_spot_w(main, aux)
                 if self.laser_on() and camera_id not in self.lab.held and self.lab.board_mounted else None)
         exposure = exposure_us or NOMINAL_EXPOSURE_US
-        gain = 10.0 ** ((gain_db or 0.0) / 20.0)
+        gain = 10.0 ** ((gain_db or 0.0) / 20.0) * self._camera_light[camera_id]
         with self._rng_lock:
             rng = np.random.default_rng(self._rng.integers(2**63))
             self._counters[camera_id] += 1
@@ -181,7 +193,9 @@ class SimulatedStation:
         queue = self._camera_faults[camera_id]
         return queue.popleft() if queue else None
 
-    TURNTABLE_FAULTS = ("modbus_drop", "modbus_exception", "modbus_silent", "estop", "following_error", "drive_fault")
+    TURNTABLE_FAULTS = ("modbus_drop", "modbus_exception", "modbus_silent", "estop", "following_error", "drive_fault",
+                        "encoder_stuck")
+    WRONG_MODEL_ID = 0x0BAD
 
     async def inject_fault(self, fault: str, *, camera: str | None = None, count: int = 1, code: int | None = None,
                            when: str = "now") -> None:
@@ -190,8 +204,11 @@ class SimulatedStation:
         ``modbus_drop`` closes every Modbus connection now and, with ``count`` > 1, drops the next
         ``count - 1`` requests unanswered too (each closing its connection), so a client's retries fail
         as well. ``modbus_ok`` clears every Modbus fault (exception replies, silence, pending drops,
-        armed injections). ``when="mid_move"`` (turntable faults only) arms the fault for halfway
-        through the next move the controller accepts.
+        armed injections) and a wrong model id. ``turntable_model_id`` makes the controller answer
+        model ``code`` (default 0x0BAD); ``encoder_stuck`` freezes the encoder readings while the axes
+        still move; ``camera_saturate`` puts ``count`` x 8 times the light on a camera's view (a lamp on the
+        board), ``camera_ok`` takes it off. ``when="mid_move"`` (turntable faults only) arms the fault
+        for halfway through the next move the controller accepts.
         """
         server, acc = self.turntable_server, self.accelerometer
 
@@ -204,13 +221,19 @@ class SimulatedStation:
             "modbus_drop": drop,
             "modbus_exception": lambda: server.set_exception_reply(code or 4),
             "modbus_silent": lambda: server.set_silent(True),
-            "modbus_ok": lambda: server.clear_faults(),
+            "modbus_ok": lambda: (server.clear_faults(), setattr(server, "model_id_override", None),
+                                  self.turntable.freeze_encoder(False)),
+            "turntable_model_id": lambda: setattr(server, "model_id_override", code or self.WRONG_MODEL_ID),
+            "encoder_stuck": lambda: self.turntable.freeze_encoder(),
+            "camera_saturate": lambda: self._camera_light.__setitem__(camera, 8.0 * count),
+            "camera_ok": lambda: (self._camera_light.__setitem__(camera, 1.0), self._camera_faults[camera].clear()),
             "estop": lambda: server.latch_estop(),
             "following_error": lambda: server.inject_following_error(),
             "drive_fault": lambda: server.inject_drive_fault(),
             "serial_garble": lambda: acc.garble_next(count),
             "serial_silence": lambda: acc.silence_next(count),
             "serial_error": lambda: acc.error_next(count, "simulated fault"),
+            "serial_ok": lambda: acc.clear_faults(),
             "camera_drop": lambda: self._camera_faults[camera].extend(["drop"] * count),
             "camera_stall": lambda: self._camera_faults[camera].extend(["stall"] * count),
         }
@@ -246,11 +269,12 @@ class SimulatedStation:
             name=f"sim-{sc.name}-{port}",  # unique per running simulator: runs of two never mix in a store
             simulator=self.control_url,
             turntable=TurntableConfig(
-                url=self.modbus_tcp_url, kinematics=tt.kinematics, mount_height_mm=tt.mount_height_mm,
-                accuracy_arcsec=tt.accuracy_arcsec, main_limits_deg=tt.main_limits_deg, aux_limits_deg=tt.aux_limits_deg,
-                max_speed_deg_s=tt.max_speed_deg_s, accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s,
-                expected_models=[SIMULATOR_MODEL_ID]),
-            accelerometer=AccelerometerConfig(url=self.accelerometer.url),
+                url=self.modbus_tcp_url, profile=self.turntable_profile, kinematics=tt.kinematics,
+                mount_height_mm=tt.mount_height_mm, accuracy_arcsec=tt.accuracy_arcsec,
+                main_limits_deg=self.main_limits_deg, aux_limits_deg=self.aux_limits_deg,
+                max_speed_deg_s=self.max_speed_deg_s, accel_deg_s2=tt.accel_deg_s2, settle_s=tt.settle_s,
+                expected_models=[self.turntable_server.model_id]),
+            accelerometer=AccelerometerConfig(url=self.accelerometer.url, dialect=self.accelerometer.dialect.name),
             cameras=cameras,
             board=sc.board.spec,
             board_placement=BoardPlacement(r_wt_w_mm=tuple(float(round(v, -1)) for v in tt.r_wt_w_mm)),
