@@ -148,14 +148,18 @@ def intrinsics(
             typer.echo(f"  rejected {n}: {why}", err=True)
         raise typer.Exit(1) from None
 
-    covariance, projection = projection_uncertainty(result, views, distance, valid_threshold)
+    try:
+        covariance, projection = projection_uncertainty(result, views, distance, valid_threshold)
+    except (np.linalg.LinAlgError, ValueError) as exc:  # singular normal matrix: say so, claim nothing
+        covariance, projection = None, None
+        typer.echo(f"warning: no covariance or projection uncertainty: {exc}", err=True)
     if as_json:
         typer.echo(json.dumps({
             "fx": result.fx, "fy": result.fy, "cx": result.cx, "cy": result.cy,
             "dist": [float(v) for v in result.dist], "rms_px": result.rms_px,
             "per_view_rms_px": result.per_view_rms_px, "rejected": rejected,
             "image_size": [width, height], "sigma": result.sigma,
-            "covariance": covariance, "projection_uncertainty": projection.to_json(),
+            "covariance": covariance, "projection_uncertainty": projection.to_json() if projection else None,
             "systematic_check": {"jackknife_ratios": result.jackknife_ratios, "sigma_scales": result.sigma_scales},
         }, allow_nan=False))
         return
@@ -164,10 +168,11 @@ def intrinsics(
     if inflated:
         typer.echo("σ inflated by the leave-one-view-out check (the views disagree beyond the corners' scatter): "
                    + ", ".join(f"{k} x{f:.2f}" for k, f in inflated.items()))
-    p = projection.summary()
-    typer.echo(f"projection 1σ at {p['distance_mm']:.0f} mm depth: median {p['median_observed_px']:.3f} px, "
-               f"max {p['max_observed_px']:.3f} px where the boards were; valid-intrinsics region "
-               f"(1σ <= {p['threshold_px']:g} px): {100 * p['valid_fraction']:.0f} % of the image")
+    p = projection.summary() if projection else None
+    if p is not None and p["median_observed_px"] is not None:
+        typer.echo(f"projection 1σ at {p['distance_mm']:.0f} mm depth: median {p['median_observed_px']:.3f} px, "
+                   f"max {p['max_observed_px']:.3f} px where the boards were; valid-intrinsics region "
+                   f"(1σ <= {p['threshold_px']:g} px): {100 * p['valid_fraction']:.0f} % of the image")
 
 
 def projection_uncertainty(result, views, distance_mm: float, threshold_px: float  # noqa: ANN001

@@ -240,3 +240,16 @@ def test_budget_sensitivities_match_re_solving_with_a_scaled_board_and_a_moved_g
         assert [budget[f"{cid}.r_bk^b.{a}"]["gauge_h"] for a in "xyz"] == [0.0, 0.0, 1.0]
     d_wt = np.array(bigger.turntable.origin_in_world_mm) - base.turntable.origin_in_world_mm
     np.testing.assert_allclose(np.abs(d_wt), [budget[f"r_wt^w.{a}"]["board_scale"] for a in "xyz"], rtol=0.02, atol=1e-3)
+
+
+def test_cli_intrinsics_says_what_the_systematic_check_did():
+    base = ["intrinsics", *map(str, OPENCV_LEFT), "--board", "9x6", "--square", "25"]
+    checked = CliRunner().invoke(app, base)
+    assert checked.exit_code == 0, checked.output
+    assert "σ inflated by the leave-one-view-out check" in checked.stdout and "cx x2." in checked.stdout
+    assert "projection 1σ at" in checked.stdout and "valid-intrinsics region" in checked.stdout
+    plain = CliRunner().invoke(app, [*base, "--no-systematic-check", "--json"])
+    out = json.loads(plain.stdout)
+    assert out["systematic_check"] == {"jackknife_ratios": None, "sigma_scales": None}
+    checked_json = json.loads(CliRunner().invoke(app, [*base, "--json"]).stdout)
+    assert checked_json["sigma"]["cx"] > 2 * out["sigma"]["cx"] and checked_json["cx"] == out["cx"]
