@@ -14,7 +14,6 @@ from enum import Enum
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 Mat3 = NDArray[np.float64]
 Vec3 = NDArray[np.float64]
@@ -126,17 +125,61 @@ def skew(v: ArrayLike) -> Mat3:
 
 
 def rotvec_to_matrix(rotvec_rad: ArrayLike) -> Mat3:
-    """Rodrigues: exp([v]x) for a rotation vector in radians."""
-    return Rotation.from_rotvec(np.asarray(rotvec_rad, dtype=float).ravel()).as_matrix()
+    """Rodrigues: exp([v]x) for a rotation vector in radians (Taylor terms below 1e-8 rad)."""
+    v = np.asarray(rotvec_rad, dtype=float).ravel()
+    theta = float(np.linalg.norm(v))
+    K = skew(v)
+    if theta < 1e-8:
+        a, b = 1.0 - theta**2 / 6.0, 0.5 - theta**2 / 24.0
+    else:
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta**2
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def rotation_vectors(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3), radians, of rotation matrices (..., 3, 3): the log map, batched.
+
+    Through the unit quaternion (Shepperd's choice of the largest component, as SciPy's
+    ``Rotation.from_matrix``, and normalised, so a nearly orthonormal matrix is accepted), accurate
+    near 0 (no arccos of a trace) and near π. NumPy only: SciPy's spatial module costs start-up.
+    """
+    R = np.asarray(R, dtype=float)
+    shape = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    d = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2], R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]], axis=1)
+    choice = np.argmax(d, axis=1)
+    q = np.empty((len(R), 4))                                       # (x, y, z, w)
+    for i in range(3):
+        m = choice == i
+        j, k = (i + 1) % 3, (i + 2) % 3
+        Rm = R[m]
+        q[m, i] = 1.0 - d[m, 3] + 2.0 * Rm[:, i, i]
+        q[m, j] = Rm[:, j, i] + Rm[:, i, j]
+        q[m, k] = Rm[:, k, i] + Rm[:, i, k]
+        q[m, 3] = Rm[:, k, j] - Rm[:, j, k]
+    m = choice == 3
+    Rm = R[m]
+    q[m, 0] = Rm[:, 2, 1] - Rm[:, 1, 2]
+    q[m, 1] = Rm[:, 0, 2] - Rm[:, 2, 0]
+    q[m, 2] = Rm[:, 1, 0] - Rm[:, 0, 1]
+    q[m, 3] = 1.0 + d[m, 3]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    s = np.linalg.norm(q[:, :3], axis=1)
+    angle = 2.0 * np.arctan2(s, q[:, 3])
+    small = angle < 1e-3
+    safe = np.where(small, 1.0, s)
+    scale = np.where(small, 2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0, angle / safe)
+    return (scale[:, None] * q[:, :3]).reshape(shape + (3,))
 
 
 def matrix_to_rotvec(R: ArrayLike) -> Vec3:
     """Inverse of :func:`rotvec_to_matrix`: the rotation vector (radians) of ``R``.
 
-    SciPy's, not cv2.Rodrigues: OpenCV returns an exact zero below about 5.7e-4°, which would
-    hide the small rotation errors this project measures.
+    Not cv2.Rodrigues: OpenCV returns an exact zero below about 5.7e-4°, which would hide the
+    small rotation errors this project measures; :func:`rotation_vectors` keeps them.
     """
-    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+    return rotation_vectors(np.asarray(R, dtype=float))
 
 
 def rotation_error_body_deg(C_est: ArrayLike, C_true: ArrayLike) -> Vec3:

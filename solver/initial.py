@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from solver.dataset import Gauge
-from solver.frames import C_b_t, Kinematics, Mat3, Vec3, nearest_rotation
+from solver.frames import C_b_t, Kinematics, Mat3, Vec3, nearest_rotation, rotation_vectors
 
 
 class ObservabilityError(ValueError):
@@ -39,42 +39,6 @@ class InitialRig:
     mount_height_mm: float
     C_k_b: dict[str, Mat3]
     r_bk_b: dict[str, Vec3]
-
-
-def rotation_vectors(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3), radians, of rotation matrices (..., 3, 3): the log map, batched.
-
-    Through the unit quaternion (Shepperd's choice of the largest component, as SciPy's
-    ``Rotation.from_matrix``), so it is accurate near 0 (no arccos of a trace) and near π.
-    """
-    R = np.asarray(R, dtype=float)
-    shape = R.shape[:-2]
-    R = R.reshape(-1, 3, 3)
-    d = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2], R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]], axis=1)
-    choice = np.argmax(d, axis=1)
-    q = np.empty((len(R), 4))                                       # (x, y, z, w)
-    for i in range(3):
-        m = choice == i
-        j, k = (i + 1) % 3, (i + 2) % 3
-        Rm = R[m]
-        q[m, i] = 1.0 - d[m, 3] + 2.0 * Rm[:, i, i]
-        q[m, j] = Rm[:, j, i] + Rm[:, i, j]
-        q[m, k] = Rm[:, k, i] + Rm[:, i, k]
-        q[m, 3] = Rm[:, k, j] - Rm[:, j, k]
-    m = choice == 3
-    Rm = R[m]
-    q[m, 0] = Rm[:, 2, 1] - Rm[:, 1, 2]
-    q[m, 1] = Rm[:, 0, 2] - Rm[:, 2, 0]
-    q[m, 2] = Rm[:, 1, 0] - Rm[:, 0, 1]
-    q[m, 3] = 1.0 + d[m, 3]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 3] < 0] *= -1.0
-    s = np.linalg.norm(q[:, :3], axis=1)
-    angle = 2.0 * np.arctan2(s, q[:, 3])
-    small = angle < 1e-3
-    safe = np.where(small, 1.0, s)
-    scale = np.where(small, 2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0, angle / safe)
-    return (scale[:, None] * q[:, :3]).reshape(shape + (3,))
 
 
 def _turntable_rotation(views: list[PoseView], kinematics: Kinematics) -> Mat3:

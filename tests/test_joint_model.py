@@ -164,11 +164,11 @@ def test_solution_is_the_one_finite_differences_give():
 
 
 def test_batched_log_map_matches_scipy_from_zero_to_pi():
-    """The closed-form start's batched rotation vectors (solver/initial.py) equal SciPy's to 1e-15
+    """The batched rotation vectors (solver/frames.py, used by the closed-form start) equal SciPy's to 1e-15
     relative, for tiny angles (1e-9 rad), ordinary ones and angles within 1e-7 of π."""
     from scipy.spatial.transform import Rotation
 
-    from solver.initial import rotation_vectors
+    from solver.frames import rotation_vectors
     rng = np.random.default_rng(0)
     unit = rng.normal(size=(300, 3))
     unit /= np.linalg.norm(unit, axis=1, keepdims=True)

@@ -109,3 +109,25 @@ def test_parallel_detection_equals_serial(rendered_capture):
         p = parallel[fid]
         assert s.ok and p.ok and s.reason == p.reason and s.sharpness == p.sharpness
         assert np.array_equal(s.image_points, p.image_points) and np.array_equal(s.ids, p.ids)
+
+
+def test_a_joint_solve_loads_no_scipy(tmp_path):
+    """SciPy costs start-up (its sparse and spatial modules); the solve path needs neither: the exact
+    Jacobian and the per-frame normal equations are NumPy, and so is the rotation log map. The
+    corners are simulated here (the simulators use SciPy) and solved in a fresh interpreter."""
+    import pickle
+
+    from simulators.capture import simulated_corners
+    from simulators.scene import load_scenario
+
+    manifest, observations = simulated_corners(load_scenario("paper"), 3)
+    problem = tmp_path / "problem.pickle"
+    problem.write_bytes(pickle.dumps((observations, {c.id: (c.width, c.height) for c in manifest.cameras},
+                                      manifest.gauge, manifest.turntable.kinematics)))
+    code = ("import pickle\nfrom solver.calibrate import calibrate_joint\n"
+            f"obs, sizes, gauge, kinematics = pickle.loads(open({str(problem)!r}, 'rb').read())\n"
+            "result, solution = calibrate_joint(obs, sizes, gauge, kinematics=kinematics)\n"
+            "assert solution.covariance.shape == (solution.layout.size, solution.layout.size)\n"
+            "assert abs(solution.sigma_px - 0.1) < 0.01, solution.sigma_px")
+    loaded = _heavy_modules_after(code)
+    assert "solver" in loaded and "scipy" not in loaded
