@@ -78,6 +78,12 @@ class SparseJacobian:
         return csr_matrix((values, (self.rows, self.cols)), shape=self.shape)
 
 
+FIRST_DAMPING = 1e-5
+"""Starting λ of the first pass, from the closed-form start (close: Gauss-Newton steps mostly succeed)."""
+WARM_DAMPING = 1e-6
+"""Starting λ of the second pass, which starts at the first's optimum. Measured on the rendered paper
+capture, paper-misaligned and a random station: 11 model evaluations in all instead of 21 with 1e-3
+for both passes, solutions within 5e-6 σ of each other."""
 HUBER_K = 3.0
 """Huber threshold in σ: a weighted residual beyond it counts linearly, not quadratically."""
 
@@ -104,11 +110,11 @@ def huber_cost(r: Array, k: float = HUBER_K) -> float:
 
 def levenberg_marquardt(fun: Callable[[Array], Array],
                         normal: Callable[[Array, Array, Array], tuple[Array, Array]], x0: Array,
-                        max_iterations: int = 50, rtol: float = 1e-10) -> Fit:
+                        max_iterations: int = 50, rtol: float = 1e-10, damping: float = 1e-3) -> Fit:
     """Robust Levenberg-Marquardt on the normal equations (J^T W J + λ diag) δ = -J^T W r.
 
     ``normal(x, w, r)`` returns (J^T W² J, J^T W² r) for residual weights ``w`` (the Huber loss's
-    IRLS weights) and residuals ``r`` at ``x``.
+    IRLS weights) and residuals ``r`` at ``x``. ``damping``: the starting λ (relative to diag(A)).
     Why not scipy.optimize.least_squares: on the paper capture (297 parameters, 11,088
     corner residuals) its trf/lsmr did not converge in 100 evaluations and trf/exact spent
     a dense SVD per step (91 s measured); with J sparse and only a few hundred parameters
@@ -117,7 +123,7 @@ def levenberg_marquardt(fun: Callable[[Array], Array],
     x = np.asarray(x0, dtype=float).copy()
     r = fun(x)
     cost = huber_cost(r)
-    lam, evaluations = 1e-3, 1
+    lam, evaluations = damping, 1
     for it in range(1, max_iterations + 1):
         A, g = normal(x, huber_weights(r), r)
         diag = np.maximum(np.diag(A), 1e-12)
@@ -229,7 +235,7 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         fun = lambda p, s=sigma_px: layout.residuals(p, s)  # noqa: E731
         normal = lambda p, w, r, s=sigma_px: layout.normal_equations(p, s, w, r)  # noqa: E731
         say(f"joint solve, pass {pass_no}: {layout.size} parameters, {2 * layout.n_corners} corner residuals")
-        fit = levenberg_marquardt(fun, normal, x)
+        fit = levenberg_marquardt(fun, normal, x, damping=FIRST_DAMPING if pass_no == 1 else WARM_DAMPING)
         x, nfev, message = fit.x, nfev + fit.evaluations, fit.message
         if not fit.converged:
             warnings.append(f"joint solve pass {pass_no}: {fit.message}")
