@@ -220,3 +220,43 @@ def test_mfns_sim_serves_a_foreign_profile_and_its_station_file_names_it(tmp_pat
     unknown = subprocess.run([str(ROOT / ".venv/bin/mfns"), "sim", "--turntable-profile", "acme",
                               "--station-file", str(tmp_path / "x.toml")], capture_output=True, text=True, timeout=60)
     assert unknown.returncode == 2 and "no profile 'acme'" in unknown.stderr
+
+
+def test_a_whole_cpc_run_on_a_foreign_profile_and_dialect_agrees_with_the_truth(tmp_path):
+    """float-coils (float32 low word first, coil commands) and inclino-g (g, CRLF, turned axes): the
+    whole sequence, levelling to report, with the simulated technician, through the drivers only."""
+    import numpy as np
+
+    from cli.run_commands import run_sequence
+    from procedures.store import SqliteRunStore
+    from simulators.scene import load_scenario
+    from simulators.station import StationThread
+    from simulators.technician import SimulatedTechnician
+    from solver.dataset import load_dataset, load_result
+    from solver.frames import rotation_error_body_deg
+
+    with StationThread(load_scenario("paper").with_brisk_turntable(), 4, turntable_profile="float-coils",
+                       accelerometer_dialect="inclino-g") as st:
+        sf = st.station_file()
+        assert (sf.turntable.profile, sf.accelerometer.dialect) == ("float-coils", "inclino-g")
+        store = SqliteRunStore(tmp_path / "runs.sqlite")
+        run_id = store.create_run({"station": sf.name, "turntable_frames_per_camera": 6}, station=sf.name,
+                                  requested_by="test")
+        tech = lambda confirm: SimulatedTechnician(st.control_url, st.scenario, confirm, seed=4)  # noqa: E731
+        state = asyncio.run(asyncio.wait_for(run_sequence(sf, store, tmp_path, run_id, tech), 900))
+        assert state == "done", store.get_run(run_id).message
+        log = st.turntable_server.log()
+        assert st.turntable_server.profile.name == "float-coils" and len(log["move_requests"]) >= 3 * 6
+        assert (1, True) in [tuple(c) for c in log["commands"]]  # moves accepted, given on the move coil
+        assert {"ID", "RD"} <= set(st.accelerometer.received)  # the foreign dialect on the wire
+    outputs = store.step_outputs(run_id)
+    assert outputs["levelling"]["within_tolerance"] and outputs["laser_alignment"]["within_tolerance"]
+    folder = tmp_path / run_id
+    truth, result = load_dataset(folder / "dataset").truth_result(), load_result(folder / "result.json")
+    for cid, cam in result.cameras.items():
+        t = truth.cameras[cid]
+        rot = rotation_error_body_deg(np.array(cam.rotation_cam_to_body), np.array(t.rotation_cam_to_body))
+        pos = np.array(cam.position_in_body_mm) - np.array(t.position_in_body_mm)
+        assert np.all(np.abs(rot) < 4 * np.array(cam.sigma.rotation_body_deg)), (cid, rot)
+        assert np.all(np.abs(pos) < 4 * np.array(cam.sigma.position_in_body_mm)), (cid, pos)
+    assert outputs["verify"]["max_rms_px"] < 0.3
