@@ -191,3 +191,21 @@ def test_the_doctor_on_a_foreign_turntable_profile_and_accelerometer_dialect():
         assert checks[("turntable", "small move")].status == "pass"
         assert checks[("accelerometer", "noise")].status == "pass"
         assert checks[("accelerometer", "identity")].values["serial"] == "SIM0001"
+
+
+def test_mfns_cameras_lists_the_gentl_devices_with_their_serials():
+    import genicam
+
+    viky = Path(genicam.__file__).parent / "viky.cti"
+    out = subprocess.run([str(ROOT / ".venv/bin/mfns"), "cameras", "--cti", str(viky), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    devices = json.loads(out.stdout)
+    assert sorted(d["serial"] for d in devices) == ["0", "1", "2"]
+    assert all(d["model"] == "Viky" and d["url"] == f"gentl://{d['serial']}?cti={viky.resolve()}" for d in devices)
+    # each URL opens that very camera
+    with camera_from_url(devices[1]["url"], name="y") as cam:
+        assert cam.info.serial == "1"
+    missing = subprocess.run([str(ROOT / ".venv/bin/mfns"), "cameras", "--cti", "/nonexistent/x.cti"],
+                             capture_output=True, text=True, timeout=120)
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
