@@ -100,8 +100,38 @@ def _small_target(position: float, limits: tuple[float, float], step: float) -> 
     return position + step if limits[0] <= position + step <= limits[1] else position - step
 
 
+Viewer = Callable[[], "dict[int, np.ndarray] | None"]
+"""Board corners (id -> pixel) seen by a camera now, or None when it does not see the board."""
+
+
+def board_viewer(camera: Camera, board, timeout_s: float) -> Viewer:  # noqa: ANN001
+    """A Viewer on an open camera: one frame, the board's corners by id."""
+    def look() -> dict[int, np.ndarray] | None:
+        detection = detect_board(camera.capture(timeout_s).image, board)
+        if not detection.ok:
+            return None
+        return {int(i): p for i, p in zip(detection.ids, detection.image_points)}
+    return look
+
+
+def image_shift_px(before: dict[int, np.ndarray] | None, after: dict[int, np.ndarray] | None) -> float | None:
+    """Median displacement (px) of the corners seen in both views, None unless both saw the board."""
+    if not before or not after:
+        return None
+    common = sorted(set(before) & set(after))
+    if not common:
+        return None
+    return float(np.median([np.linalg.norm(after[i] - before[i]) for i in common]))
+
+
+MIN_IMAGE_SHIFT_PX = 2.0
+"""A small move the camera that sees the board should see: 1 deg at 1600 px focal length is about 28 px."""
+
+
 async def check_turntable(station: StationFile, *, move_deg: float = 1.0, move: bool = True,
-                          request_timeout_s: float = 0.5, retries: int = 1) -> list[Check]:
+                          request_timeout_s: float = 0.5, retries: int = 1,
+                          viewer: tuple[str, Viewer] | None = None) -> list[Check]:
+    """The turntable's checks; ``viewer`` (camera name, Viewer) also looks for the small move in the image."""
     t = station.turntable
     dev = "turntable"
     out: list[Check] = []
@@ -141,14 +171,28 @@ async def check_turntable(station: StationFile, *, move_deg: float = 1.0, move: 
         out.append(Check(dev, "status", "pass", status.describe(), values=values))
         if not move:
             return out
-        out.append(await _small_move(table, station, status.main_deg, status.aux_deg, move_deg))
+        out.append(await _small_move(table, station, status.main_deg, status.aux_deg, move_deg, viewer))
     finally:
         await table.close()
     return out
 
 
-async def _small_move(table: Turntable, station: StationFile, main0: float, aux0: float, step: float) -> Check:
+async def _small_move(table: Turntable, station: StationFile, main0: float, aux0: float, step: float,
+                      viewer: tuple[str, Viewer] | None = None) -> Check:
     t = station.turntable
+    look = None if viewer is None else viewer[1]
+    before = await asyncio.to_thread(look) if look else None
+    shift: list[float | None] = [None]
+
+    async def seen_in_image() -> None:
+        if look is not None and before is not None:
+            shift[0] = image_shift_px(before, await asyncio.to_thread(look))
+
+    def image_text() -> str:
+        if viewer is None or before is None:
+            return ""
+        return (f"; camera {viewer[0]} saw the board move {shift[0]:.1f} px" if shift[0] is not None
+                else f"; camera {viewer[0]} lost the board")
     dev = "turntable"
     res = max(table.profile.field("position_main").resolution, table.profile.field("position_aux").resolution)
     tol = 5 * t.accuracy_arcsec / 3600.0 + 2 * res + 1e-4
@@ -156,14 +200,17 @@ async def _small_move(table: Turntable, station: StationFile, main0: float, aux0
     aux1 = _small_target(aux0, t.aux_limits_deg, step)
     speed = min(5.0, t.max_speed_deg_s)
     try:
-        await table.move_to(main1, aux1, speed)
+        try:
+            await table.move_to(main1, aux1, speed)
+        finally:
+            await seen_in_image()
         seen = await table.read_position()
         await table.move_to(main0, aux0, speed)
         back = await table.read_position()
     except DeviceFault as exc:
         text = exc.text
         if "was not made" in text:
-            return Check(dev, "small move", "fail", f"asked for {step:g} deg on each axis: {text}",
+            return Check(dev, "small move", "fail", f"asked for {step:g} deg on each axis: {text}{image_text()}",
                          "the encoder does not follow the axes: check the encoder cable and coupling (a "
                          "slipping coupling, an encoder unplugged), then the profile's position registers "
                          "and scale")
@@ -181,13 +228,19 @@ async def _small_move(table: Turntable, station: StationFile, main0: float, aux0
     err = max(abs(moved[0] - want[0]), abs(moved[1] - want[1]))
     back_err = max(abs(back[0] - main0), abs(back[1] - aux0))
     detail = (f"asked ({want[0]:+.4f}, {want[1]:+.4f}) deg, the encoder saw ({moved[0]:+.4f}, {moved[1]:+.4f}); "
-              f"back within {back_err * 3600:.1f} arcsec")
-    values = {"asked_deg": want, "seen_deg": moved, "error_deg": err, "return_error_deg": back_err, "tolerance_deg": tol}
+              f"back within {back_err * 3600:.1f} arcsec{image_text()}")
+    values = {"asked_deg": want, "seen_deg": moved, "error_deg": err, "return_error_deg": back_err, "tolerance_deg": tol,
+              "image_shift_px": shift[0]}
     if err > tol or back_err > tol:
         scale = [m / w for m, w in zip(moved, want) if abs(w) > 0]
         return Check(dev, "small move", "fail", detail,
                      f"the encoder moved {', '.join(f'{s:.3f}' for s in scale)} x what was asked: check the "
                      "profile's position scale and unit, and the encoder's resolution setting", values)
+    if viewer is not None and before is not None and (shift[0] is None or shift[0] < MIN_IMAGE_SHIFT_PX):
+        return Check(dev, "small move", "fail", detail,
+                     f"the encoder says the table moved but camera {viewer[0]} saw the board move "
+                     f"{'out of view' if shift[0] is None else f'{shift[0]:.1f} px'}: the axes may not be turning "
+                     "(a decoupled motor, a simulated axis) or the camera is not on the turntable", values)
     return Check(dev, "small move", "pass", detail, values=values)
 
 
@@ -431,6 +484,8 @@ def check_camera(station: StationFile, camera_id: str, *, frames: int = 10) -> l
                   f"{dropped} dropped or incomplete and retried, {len(failed)} failed")
         values = {"frames": frames, "good": len(got), "failed": len(failed), "retried": dropped,
                   "frames_per_s": rate, "counter_gaps": gaps}
+        if got:
+            values["bytes_per_s"] = float(got[-1].image.nbytes * rate)
         link_advice = ("frames are lost on the link: use jumbo frames (GevSCPSPacketSize 9000 and MTU 9000 on the "
                        "NIC), a dedicated NIC or switch port per camera, an inter-packet delay when three cameras "
                        "share a link, and check the cable")
@@ -538,11 +593,59 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
             if progress is not None:
                 progress(c)
 
-    add(await check_turntable(station, move_deg=move_deg, move=move))
+    viewer_camera = await asyncio.to_thread(_camera_seeing_the_board, station) if move else None
+    try:
+        viewer = None
+        if viewer_camera is not None:
+            cid, cam = viewer_camera
+            viewer = (cid, board_viewer(cam, station.board, station.cameras[cid].frame_timeout_s))
+        add(await check_turntable(station, move_deg=move_deg, move=move, viewer=viewer))
+    finally:
+        if viewer_camera is not None:
+            await asyncio.to_thread(viewer_camera[1].close)
     add(await asyncio.to_thread(check_accelerometer, station, samples=noise_samples))
+    rates: dict[str, float] = {}
     for cid in station.cameras:
-        add(await asyncio.to_thread(check_camera, station, cid, frames=frames))
+        found = await asyncio.to_thread(check_camera, station, cid, frames=frames)
+        add(found)
+        rates.update({cid: c.values["bytes_per_s"] for c in found if c.check == "frames" and "bytes_per_s" in c.values})
+    if rates:
+        add([_link_check(rates)])
     return checks
+
+
+GIGE_BYTES_PER_S = 125e6
+"""One gigabit Ethernet link's payload ceiling, bytes/s (before protocol overhead)."""
+
+
+def _link_check(rates: dict[str, float]) -> Check:
+    total = sum(rates.values())
+    share = total / GIGE_BYTES_PER_S
+    detail = (f"{len(rates)} cameras together {total / 1e6:.1f} MB/s at the frame rates measured "
+              f"({share:.1%} of one gigabit link); " + ", ".join(f"{c} {r / 1e6:.1f}" for c, r in rates.items()))
+    values = {"bytes_per_s": total, "share_of_gige": share, "per_camera": rates}
+    if share > 0.9:
+        return Check("cameras", "link", "warn", detail, "the cameras would saturate one GigE link: give each its "
+                                                        "own NIC port, or lower the frame rate", values)
+    return Check("cameras", "link", "pass", detail, values=values)
+
+
+def _camera_seeing_the_board(station: StationFile) -> tuple[str, Camera] | None:
+    """The first camera that sees the board now, opened (the caller closes it), or None."""
+    for cid, cfg in station.cameras.items():
+        try:
+            camera = camera_from_url(cfg.url, name=cid)
+            camera.open()
+        except (DeviceError, ValueError):
+            continue
+        try:
+            camera.configure(exposure_us=cfg.exposure_us, gain_db=cfg.gain_db, strict=False)
+            if board_viewer(camera, station.board, cfg.frame_timeout_s)() is not None:
+                return cid, camera
+        except DeviceError:
+            pass
+        camera.close()
+    return None
 
 
 def format_table(checks: list[Check]) -> str:

@@ -19,6 +19,8 @@ from drivers.station_file import dump_station, load_station
 from drivers.turntable import Turntable
 from procedures.commissioning import (
     MAX_SATURATED,
+    _camera_seeing_the_board,
+    board_viewer,
     MIN_CONTRAST,
     analyse_board_image,
     check_accelerometer,
@@ -84,6 +86,10 @@ def test_the_doctor_passes_on_the_simulated_station(sf, sim):
     move = found[("turntable", "small move")]
     assert move.status == "pass" and move.values["error_deg"] < move.values["tolerance_deg"]
     assert max(abs(a) for a in move.values["seen_deg"]) == pytest.approx(1.0, abs=0.01)
+    # and the camera that sees the board saw it move (1 deg on both axes: tens of pixels)
+    assert f"camera {BOARD_CAMERA} saw the board move" in move.detail and move.values["image_shift_px"] > 10
+    link = found[("cameras", "link")]
+    assert link.status == "pass" and set(link.values["per_camera"]) == set(sf.cameras)
     assert found[("turntable", "identity")].values["model_id"] == 0x5153
     noise = found[("accelerometer", "noise")]
     assert noise.status == "pass" and 0.5 < noise.values["ratio"] < 2.0
@@ -115,9 +121,16 @@ def test_a_wrong_model_id_is_named(sf, sim):
 
 def test_an_encoder_that_does_not_follow_is_named(sf, sim):
     fault(sim, "encoder_stuck")
-    checks = by_check(asyncio.run(check_turntable(sf)))
+    seeing = _camera_seeing_the_board(sf)
+    assert seeing is not None and seeing[0] == BOARD_CAMERA
+    try:
+        viewer = (seeing[0], board_viewer(seeing[1], sf.board, 5.0))
+        checks = by_check(asyncio.run(check_turntable(sf, viewer=viewer)))
+    finally:
+        seeing[1].close()
     move = checks[("turntable", "small move")]
     assert move.status == "fail" and "was not made" in move.detail and "encoder does not follow" in move.advice
+    assert move.detail.endswith("px") and f"camera {BOARD_CAMERA} saw the board move" in move.detail  # it did turn
     fault(sim, "modbus_ok")
     home(sf)  # the axes moved while the encoder was stuck: back to zero for the next checks
 
