@@ -614,6 +614,58 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
     return checks
 
 
+async def preparation_checks(devices, *, readings: int = 5) -> list[Check]:  # noqa: ANN001 - StationDevices
+    """The doctor's fast subset on a run's open devices (no motion): the turntable's status, the
+    accelerometer's noise over ``readings`` readings, one frame per camera and its histogram when the
+    board is in view. Failures are reported, never raised: the run's own steps refuse what they cannot use."""
+    station = devices.station
+    out: list[Check] = []
+    try:
+        status = await devices.turntable.read_status()
+        out.append(Check("turntable", "status", "fail" if status.fault or status.estop_latched else "pass",
+                         status.describe(), "clear the fault and reset it" if status.fault else ""))
+    except DeviceError as exc:
+        out.append(Check("turntable", "status", "fail", exc.text, _link_advice(station.turntable.url)))
+    if devices.accelerometer is not None:
+        try:
+            forces = [await devices.measure() for _ in range(readings)]
+            d, n = devices.accelerometer.dialect, devices.accelerometer.averaging or 1
+            spec = d.noise_density_ug * 1e-6 * G0 * math.sqrt(d.sample_rate_hz / 2) / math.sqrt(n)
+            sd = max(statistics.stdev([getattr(f, a) for f in forces]) for a in ("ax", "ay", "az"))
+            out.append(Check("accelerometer", "noise", "warn" if sd > 4 * spec else "pass",
+                             f"{readings} readings: sigma {sd * 1e3:.3f} mm/s^2, spec {spec * 1e3:.3f}",
+                             "vibration or a loose mount: levelling will be slow" if sd > 4 * spec else ""))
+        except DeviceError as exc:
+            out.append(Check("accelerometer", "noise", "fail", exc.text, "check the sensor's line"))
+    for cid, camera in devices.cameras.items():
+        try:
+            frame = await devices.capture(cid)
+        except DeviceError as exc:
+            out.append(Check(f"camera {cid}", "frames", "fail", exc.text, "check the camera's link"))
+            continue
+        seen = await asyncio.to_thread(analyse_board_image, frame, station.board)
+        if seen.seen or seen.saturated_fraction > 0.05:
+            out += [c for c in _board_checks(f"camera {cid}", seen, station.cameras[cid].exposure_us)
+                    if c.check == "histogram"]
+    return out
+
+
+async def commissioning_warnings(ctx) -> list[dict]:  # noqa: ANN001 - a procedures.engine StepContext
+    """For a run's Preparation: :func:`preparation_checks` on the run's devices, each one not passing emitted
+    as a ``warning`` event with what to do; returns the checks as dicts (the step's output)."""
+    try:
+        checks = await preparation_checks(ctx.devices)
+    except Exception as exc:  # noqa: BLE001 - a check that breaks must not stop the run it only advises
+        log.exception("commissioning checks failed")
+        ctx.emit("warning", message=f"the commissioning checks could not run: {exc!r}")
+        return []
+    for c in checks:
+        if c.status != "pass":
+            ctx.emit("warning", message=f"{c.device}: {c.check} {c.status}: {c.detail}"
+                                        + (f"; {c.advice}" if c.advice else ""))
+    return [{"device": c.device, "check": c.check, "status": c.status, "detail": c.detail} for c in checks]
+
+
 GIGE_BYTES_PER_S = 125e6
 """One gigabit Ethernet link's payload ceiling, bytes/s (before protocol overhead)."""
 
@@ -663,4 +715,6 @@ def format_table(checks: list[Check]) -> str:
 
 
 __all__ = ["Check", "commission", "check_turntable", "check_accelerometer", "check_camera", "format_table", "worst",
-           "analyse_board_image", "propose_exposure", "setup_cameras_in_file", "BoardImage", "ExposureProposal"]
+           "analyse_board_image", "propose_exposure", "setup_cameras_in_file", "preparation_checks", "commissioning_warnings",
+           "BoardImage",
+           "ExposureProposal"]

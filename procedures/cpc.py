@@ -28,6 +28,7 @@ import numpy as np
 from drivers.accelerometer import SpecificForce, tilt
 from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, LimitError, ProtocolError
 from drivers.station_file import StationFile
+from procedures.commissioning import commissioning_warnings
 from procedures.devices import HOME_POSE_DEG, StationDevices, check_pose, go_home, go_to_pose
 from procedures.engine import PauseRequested, RedoOffered, Step, StepContext, StepFailed
 from procedures.guidance import (
@@ -193,9 +194,10 @@ class Preparation(Step):
             "hand-held board out of the cameras' views and put the accelerometer on the turntable's mounting "
             f"surface; check that the station file '{station.name}' names these devices. Confirm when ready.",
             kind="prepare_station")
+        checks = await commissioning_warnings(ctx)  # the doctor's fast subset (procedures/commissioning.py)
         status = await guarded("turntable", go_home(ctx.devices))
         return {"identities": ctx.devices.identities, "homed": bool(status.homed),
-                "pose_deg": [status.main_deg, status.aux_deg], "lab_reset": found}
+                "pose_deg": [status.main_deg, status.aux_deg], "lab_reset": found, "checks": checks}
 
 
 PLACEMENT_NOISE_SIGMAS = 5.0

@@ -222,3 +222,20 @@ def test_mfns_cameras_lists_the_gentl_devices_with_their_serials():
     missing = subprocess.run([str(ROOT / ".venv/bin/mfns"), "cameras", "--cti", "/nonexistent/x.cti"],
                              capture_output=True, text=True, timeout=120)
     assert missing.returncode == 2 and "does not exist" in missing.stderr
+
+
+def test_the_fast_subset_on_a_runs_open_devices_names_a_saturated_board(sf, sim):
+    from procedures.commissioning import preparation_checks
+    from procedures.devices import open_devices
+
+    async def go():
+        async with open_devices(sf) as devices:
+            clean = by_check(await preparation_checks(devices))
+            fault(sim, "camera_saturate", camera=BOARD_CAMERA)
+            bright = by_check(await preparation_checks(devices))
+        return clean, bright
+    clean, bright = asyncio.run(asyncio.wait_for(go(), 120))
+    assert clean[("turntable", "status")].status == "pass" and clean[("accelerometer", "noise")].status == "pass"
+    assert clean[(f"camera {BOARD_CAMERA}", "histogram")].status == "pass"
+    assert bright[(f"camera {BOARD_CAMERA}", "histogram")].status == "fail"
+    assert "saturated" in bright[(f"camera {BOARD_CAMERA}", "histogram")].detail
