@@ -11,8 +11,10 @@ states them, never the truth):
 Predicted σ is the bound at the truth for the plan's frames (what the estimator can reach);
 measured σ is the RMS error of method=joint against the truth over ``--trials`` Monte Carlo
 trials (corners at the truth projection plus 0.1 px noise, readings off by the table's 8 arcsec).
-Prints per plan: frames, motion time, the worst and median of measured/predicted over the 24
-extrinsic components, and the worst extrinsic σ relative to today's (predicted).
+Prints per plan: frames, motion time, measured/predicted over the 24 extrinsic components (min,
+median, max, how many within 20 %, and pooled: the RMS of the 24 ratios, whose sampling error
+is about 1/sqrt(48 trials) where a single component's is 1/sqrt(2 trials)), and the extrinsic σ
+relative to today's (predicted).
 
     .venv/bin/python bench/info_planner.py [--trials 20] [--random 10] [--random-trials 6] [--json OUT]
 """
@@ -150,7 +152,7 @@ def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
             "motion_s": round(frame_motion[name], 1),
             "solved": solved,
             "measured_over_predicted": {"min": float(ratio.min()), "median": float(np.median(ratio)),
-                                        "max": float(ratio.max()),
+                                        "max": float(ratio.max()), "pooled": float(np.sqrt(np.mean(ratio**2))),
                                         "within_20pct": int(np.sum(np.abs(ratio - 1) <= 0.2))},
             "predicted_over_today": {"max": float(np.max(pred / today_pred)), "median": float(np.median(pred / today_pred))},
             "measured_over_today_predicted": {"max": float(np.max(meas / today_pred))},
@@ -166,11 +168,11 @@ def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
 def print_station(doc: dict) -> None:
     print(f"\n== {doc['station']}  (prepare {doc['plan_prepare_s']} s, plan {doc['plan_s']} s each)")
     print(f"{'plan':<15} {'tt':>3} {'free':>4} {'motion s':>8} {'MC n':>4}  {'meas/pred min med max':>22} {'≤20%':>5}"
-          f"  {'pred/today max med':>18}  {'rot° max':>8} {'pos mm max':>10}")
+          f" {'pool':>5}  {'pred/today max med':>18}  {'rot° max':>8} {'pos mm max':>10}")
     for name, r in doc["plans"].items():
         m, p = r["measured_over_predicted"], r["predicted_over_today"]
         print(f"{name:<15} {r['turntable_frames']:>3} {r['free_frames']:>4} {r['motion_s']:>8.1f} {r['solved']:>4}  "
-              f"{m['min']:>6.2f} {m['median']:>6.2f} {m['max']:>6.2f}   {m['within_20pct']:>2}/24"
+              f"{m['min']:>6.2f} {m['median']:>6.2f} {m['max']:>6.2f}   {m['within_20pct']:>2}/24 {m['pooled']:>5.2f}"
               f"  {p['max']:>8.2f} {p['median']:>8.2f}  {r['worst_predicted_rotation_deg']:>8.4f} "
               f"{r['worst_predicted_position_mm']:>10.3f}")
     pj = doc["projection_px_nominal"]
@@ -210,7 +212,9 @@ def main() -> None:
               f"(median {np.median(t_ratio):.2f}); predicted σ / today's, worst component: "
               f"{min(r['predicted_over_today']['max'] for r in rs):.2f}..{max(r['predicted_over_today']['max'] for r in rs):.2f}, "
               f"median component {np.median([r['predicted_over_today']['median'] for r in rs]):.2f}; "
-              f"measured/predicted median {np.median([r['measured_over_predicted']['median'] for r in rs]):.2f}")
+              f"measured/predicted median {np.median([r['measured_over_predicted']['median'] for r in rs]):.2f}, "
+              f"pooled (RMS over components) {np.min([r['measured_over_predicted']['pooled'] for r in rs]):.2f}.."
+              f"{np.max([r['measured_over_predicted']['pooled'] for r in rs]):.2f}")
     allr = np.array([[r["measured_over_predicted"]["median"] for r in d["plans"].values()] for d in docs[:2]]).ravel()
     print(f"measured/predicted, median per plan on paper and paper-misaligned: {np.round(allr, 2).tolist()}")
     print(f"total {time.perf_counter() - t0:.0f} s")

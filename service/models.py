@@ -53,7 +53,7 @@ class RunConfig(_Request):
         default=None, ge=MIN_FRAMES_PER_CAMERA, le=MAX_FRAMES_PER_CAMERA,
         description=f"turntable frames per camera (default {TURNTABLE_FRAMES})")
     note: str | None = Field(default=None, max_length=2000, description="free text kept with the run")
-    free_frames: bool = Field(default=True, description="false: hands-free, no hand-held frames; the turntable "
+    free_frames: bool = Field(default=True, strict=True, description="false: hands-free, no hand-held frames; the turntable "
                               "poses come from the information planner (solver/info_planner.py)")
     navigation: NavigationConfig | None = None
 

@@ -9,7 +9,6 @@ Planning a station takes a few seconds, so plans are made once per module.
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import json
 import re
@@ -20,11 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cli.run_commands import run_sequence
 from procedures.cpc import info_plan
 from simulators.scene import load_scenario
 from simulators.station import StationThread
-from simulators.technician import SimulatedTechnician
 from simulators.turntable_model import trapezoid_pieces
 from solver.crlb import cramer_rao
 from solver.dataset import load_dataset, load_result
@@ -166,23 +163,32 @@ def brisk_paper():
         yield st
 
 
-def test_a_hands_free_run_completes_and_agrees_with_the_truth_within_3_sigma(tmp_path, brisk_paper):
-    """free_frames = false: no hand-held frames, the planner's poses, then solve and verify; every
-    camera parameter and the turntable within 3σ of the simulator's truth."""
-    from procedures.store import SqliteRunStore
+def test_a_hands_free_run_through_the_service_completes_and_agrees_with_the_truth_within_3_sigma(tmp_path, brisk_paper):
+    """Run config free_frames = false through the REST API: no hand-held frames, the planner's poses
+    with the bound after each frame in the events, then solve and verify; every camera parameter
+    and the turntable within 3σ of the simulator's truth."""
+    from service.settings import Role
+    from service_helpers import ServiceThread, follow_run
 
     sf = brisk_paper.station_file()
-    store = SqliteRunStore(tmp_path / "runs.sqlite")
-    run_id = store.create_run({"station": sf.name, "free_frames": False, "skip": ["levelling", "laser_alignment"]},
-                              station=sf.name, requested_by="test")
-    tech = lambda confirm: SimulatedTechnician(brisk_paper.control_url, brisk_paper.scenario, confirm, seed=4)  # noqa: E731
-    state = asyncio.run(asyncio.wait_for(run_sequence(sf, store, tmp_path, run_id, tech), 900))
-    assert state == "done", store.get_run(run_id).message
+    with ServiceThread(tmp_path, [sf]) as svc:
+        with svc.client(Role.technician) as c:
+            assert c.post("/api/runs", json={"config": {"free_frames": "no"}}).status_code == 422
+            r = c.post("/api/runs", json={"config": {"free_frames": False, "skip": ["levelling", "laser_alignment"]}})
+            assert r.status_code in (200, 201), r.text
+            run_id = r.json()["id"]
+        events = follow_run(svc, run_id)
+        store = svc.hub.store
+        assert store.get_run(run_id).state.value == "done", store.get_run(run_id).message
+    assert not [e for e in events if e["type"] == "operator_prompt" and e["payload"].get("kind") == "hold_board"]
     frames = store.frames(run_id)
     assert not [f for f in frames if f.kind == "free"]
     planned = capture_order(info_plan(sf))
     assert [f.frame_id for f in frames if f.kind == "turntable"] == [p[0] for p in planned]
-    folder = tmp_path / run_id
+    bound = [e["payload"] for e in events if e["type"] == "predicted_sigma"]
+    assert [b["frame_id"] for b in bound] == [p[0] for p in planned]
+    assert bound[-1]["worst_ratio"] < bound[0]["worst_ratio"]
+    folder = tmp_path / "runs" / run_id
     ds = load_dataset(folder / "dataset")
     truth, result = ds.truth_result(), load_result(folder / "result.json")
     for cid, cam in result.cameras.items():
