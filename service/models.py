@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import datetime, timezone
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from procedures.cpc import MAX_FRAMES_PER_CAMERA, MIN_FRAMES_PER_CAMERA, TURNTABLE_FRAMES, cpc_sequence
 from procedures.store import EventRecord, FrameRecord, RunRecord, RunState, StepRecord
@@ -65,11 +65,26 @@ class RunCreate(_Request):
     scheduled_for: datetime | None = Field(default=None, description="not before this time (UTC if no zone given); "
                                            "needs the scheduler role")
 
+    @field_validator("scheduled_for")
+    @classmethod
+    def _expressible_in_utc(cls, value: datetime | None) -> datetime | None:
+        if value is not None and value.tzinfo is not None:
+            try:
+                value.astimezone(timezone.utc)
+            except OverflowError:
+                raise ValueError("the time is outside years 1..9999 once converted to UTC") from None
+        return value
+
 
 class ConfirmRequest(_Request):
     step: StepName
     inputs: dict[str, Any] = Field(default_factory=dict, description="the prompt's inputs, as its schema says "
                                    "(e.g. {'accept': true, 'reason': '...'} to accept out of tolerance)")
+
+
+class RedoRequest(_Request):
+    step: StepName | None = Field(default=None, description="the step to redo: by default the one that failed; an "
+                                  "earlier step of the run goes back to it (the steps after it run again)")
 
 
 class JogRequest(_Request):
@@ -107,6 +122,13 @@ class PromptOut(BaseModel):
     seq: int
     kind: str | None = Field(default=None, description="what is asked, e.g. place_accelerometer_board, hold_board")
     camera: str | None = None
+    confirm_allowed: bool = Field(default=True, description="whether a plain confirm ({} inputs) is accepted now; "
+                                  "when false, POST confirm answers 422 with confirm_refusal")
+    confirm_refusal: str | None = Field(default=None, description="why a plain confirm is refused now, and what to do")
+    requirements: dict[str, Any] | None = Field(
+        default=None, description="what the step requires before a confirm, e.g. for free frames: camera, frames, "
+        "min_frames, target_frames, coverage_good_enough, target_met, override_allowed (confirm with "
+        "{'override': true, 'reason': '...'} below the target), progress, covered_fraction")
 
     model_config = ConfigDict(populate_by_name=True)
 
@@ -114,8 +136,13 @@ class PromptOut(BaseModel):
 class RunDetail(RunOut):
     steps: list[StepRecord]
     prompt: PromptOut | None = Field(default=None, description="the operator prompt waiting for an answer")
+    redo: dict[str, Any] | None = Field(default=None, description="while paused after a step failed for want of "
+                                        "data: {step, message, redoable}; POST /api/runs/{id}/redo redoes it")
     last_progress: dict[str, Any] | None = None
     files: list[str] = Field(default_factory=list, description="result files ready to download")
+    export_warnings: dict[str, list[str]] = Field(
+        default_factory=dict, description="per export file, what it cannot hold of the result (e.g. camchain.yaml: "
+        "Kalibr's radtan model has no k3); empty when an export holds everything")
 
 
 class StationOut(BaseModel):
@@ -146,6 +173,6 @@ class Accepted(BaseModel):
     state: RunState
 
 
-__all__ = ["BeaconIn", "NavigationConfig", "RunConfig", "RunCreate", "ConfirmRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
+__all__ = ["BeaconIn", "NavigationConfig", "RunConfig", "RunCreate", "ConfirmRequest", "RedoRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
            "RunDetail", "PromptOut", "StationOut", "Health", "WhoAmI", "Accepted", "EventRecord",
            "FrameRecord", "StepRecord", "STEP_NAMES"]
