@@ -144,7 +144,7 @@ def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
     for name, frames in frame_sets.items():
         pred = truth_bound(truth, frames)[ext]
         today_pred = pred if name == "today" else today_pred
-        meas, solved = monte_carlo(scenario, truth, frames, trials, seed)
+        meas, solved = monte_carlo(scenario, truth, frames, trials, seed) if trials else (np.full(24, np.nan), 0)
         ratio = meas / pred
         rows[name] = {
             "turntable_frames": sum(c.kind == "turntable" for c in frames),
@@ -153,9 +153,9 @@ def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
             "solved": solved,
             "measured_over_predicted": {"min": float(ratio.min()), "median": float(np.median(ratio)),
                                         "max": float(ratio.max()), "pooled": float(np.sqrt(np.mean(ratio**2))),
-                                        "within_20pct": int(np.sum(np.abs(ratio - 1) <= 0.2))},
+                                        "within_20pct": int(np.sum(np.abs(ratio - 1) <= 0.2))} if solved else None,
             "predicted_over_today": {"max": float(np.max(pred / today_pred)), "median": float(np.median(pred / today_pred))},
-            "measured_over_today_predicted": {"max": float(np.max(meas / today_pred))},
+            "measured_over_today_predicted": {"max": float(np.max(meas / today_pred))} if solved else None,
             "worst_predicted_rotation_deg": float(np.degrees(max(pred[i] for i in range(24) if (i % 6 < 3 and i < 18) or 18 <= i < 21))),
             "worst_predicted_position_mm": float(max(pred[i] for i in range(24) if (i < 18 and i % 6 >= 3) or i >= 21)),
         }
@@ -171,8 +171,10 @@ def print_station(doc: dict) -> None:
           f" {'pool':>5}  {'pred/today max med':>18}  {'rot° max':>8} {'pos mm max':>10}")
     for name, r in doc["plans"].items():
         m, p = r["measured_over_predicted"], r["predicted_over_today"]
+        mc = (f"{m['min']:>6.2f} {m['median']:>6.2f} {m['max']:>6.2f}   {m['within_20pct']:>2}/24 {m['pooled']:>5.2f}"
+              if m else f"{'(no Monte Carlo)':>37}")
         print(f"{name:<15} {r['turntable_frames']:>3} {r['free_frames']:>4} {r['motion_s']:>8.1f} {r['solved']:>4}  "
-              f"{m['min']:>6.2f} {m['median']:>6.2f} {m['max']:>6.2f}   {m['within_20pct']:>2}/24 {m['pooled']:>5.2f}"
+              f"{mc}"
               f"  {p['max']:>8.2f} {p['median']:>8.2f}  {r['worst_predicted_rotation_deg']:>8.4f} "
               f"{r['worst_predicted_position_mm']:>10.3f}")
     pj = doc["projection_px_nominal"]
@@ -187,7 +189,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=20, help="Monte Carlo trials on paper and paper-misaligned")
     ap.add_argument("--random", type=int, default=10, help="random stations (seeds 1..N)")
-    ap.add_argument("--random-trials", type=int, default=6, help="Monte Carlo trials per random station")
+    ap.add_argument("--random-trials", type=int, default=6, help="Monte Carlo trials per random station (0: predicted only)")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure as JSON")
     args = ap.parse_args()
     docs = []
@@ -204,19 +206,21 @@ def main() -> None:
     # Summary: time for today's σ, and σ in today's time.
     print("\n== summary over stations")
     for name in ("info+free", "info+free@T", "hands-free", "hands-free+req"):
-        rs = [d["plans"][name] for d in docs if name in d["plans"]]
-        if not rs:
+        pairs = [(d, d["plans"][name]) for d in docs if name in d["plans"]]
+        if not pairs:
             continue
-        t_ratio = [r["motion_s"] / d["plans"]["today"]["motion_s"] for d, r in zip(docs, rs)]
+        rs = [r for _, r in pairs]
+        t_ratio = [r["motion_s"] / d["plans"]["today"]["motion_s"] for d, r in pairs]
         print(f"{name:<15} stations {len(rs):>2}: motion / today's {np.min(t_ratio):.2f}..{np.max(t_ratio):.2f} "
               f"(median {np.median(t_ratio):.2f}); predicted σ / today's, worst component: "
               f"{min(r['predicted_over_today']['max'] for r in rs):.2f}..{max(r['predicted_over_today']['max'] for r in rs):.2f}, "
               f"median component {np.median([r['predicted_over_today']['median'] for r in rs]):.2f}; "
-              f"measured/predicted median {np.median([r['measured_over_predicted']['median'] for r in rs]):.2f}, "
-              f"pooled (RMS over components) {np.min([r['measured_over_predicted']['pooled'] for r in rs]):.2f}.."
-              f"{np.max([r['measured_over_predicted']['pooled'] for r in rs]):.2f}")
-    allr = np.array([[r["measured_over_predicted"]["median"] for r in d["plans"].values()] for d in docs[:2]]).ravel()
-    print(f"measured/predicted, median per plan on paper and paper-misaligned: {np.round(allr, 2).tolist()}")
+              f"frames {min(r['turntable_frames'] for r in rs)}..{max(r['turntable_frames'] for r in rs)} + "
+              f"{min(r['free_frames'] for r in rs)}..{max(r['free_frames'] for r in rs)} hand-held; "
+              + (f"measured/predicted median {np.median([r['measured_over_predicted']['median'] for r in mcs]):.2f}, "
+                 f"pooled (RMS over components) {np.min([r['measured_over_predicted']['pooled'] for r in mcs]):.2f}.."
+                 f"{np.max([r['measured_over_predicted']['pooled'] for r in mcs]):.2f} on {len(mcs)} stations"
+                 if (mcs := [r for r in rs if r["measured_over_predicted"]]) else ""))
     print(f"total {time.perf_counter() - t0:.0f} s")
 
 
