@@ -191,15 +191,17 @@ class StepContext:
     """
 
     def __init__(self, *, engine: "Engine", control: _Control, run_id: str, step: str, config: dict,
-                 outputs: dict[str, dict], devices: Any, folder: Path, store: RunStore, attempt: int) -> None:
+                 outputs: dict[str, dict], devices: Any, folder: Path, store: RunStore, attempt: int,
+                 title: str | None = None) -> None:
         self.run_id, self.step, self.config, self.outputs = run_id, step, config, outputs
+        self.title = title or step  # the step's title, for messages a person reads (never its internal name)
         self.devices, self.folder, self.store, self.attempt = devices, folder, store, attempt
         self.log = control.log
         self._engine, self._control = engine, control
 
     async def checkpoint(self) -> None:
         """A safe point: Aborted if an abort was requested; if a pause was, wait here until resumed."""
-        await self._engine._checkpoint(self._control, f"paused by request during {self.step}")
+        await self._engine._checkpoint(self._control, f"paused by request during {self.title}")
 
     async def operator(self, prompt: str, *, guidance: Callable[[], Awaitable[dict]] | None = None,
                        interval_s: float = 0.5, schema: dict | None = None, kind: str | None = None,
@@ -798,7 +800,7 @@ class Engine:
                         folder: Path) -> dict:
         """Run one step to completion, through pauses it asks for; returns its outputs as stored."""
         while True:
-            await self._checkpoint(c, f"paused by request before {step.name}")
+            await self._checkpoint(c, f"paused by request before {getattr(step, 'title', step.name)}")
             self.store.start_step(c.run_id, step.name)
             attempt = next((s.attempts for s in self.store.steps(c.run_id) if s.name == step.name), 1)
             title = getattr(step, "title", step.name)
@@ -806,7 +808,8 @@ class Engine:
             self._emit(c, "step_started", {"step": step.name, "title": title, "operator": bool(step.operator),
                                            "attempt": attempt})
             ctx = StepContext(engine=self, control=c, run_id=c.run_id, step=step.name, config=config,
-                              outputs=outputs, devices=devices, folder=folder, store=self.store, attempt=attempt)
+                              outputs=outputs, devices=devices, folder=folder, store=self.store, attempt=attempt,
+                              title=title)
             try:
                 result = await self._execute(c, step, ctx)
                 if result is None:
@@ -828,7 +831,7 @@ class Engine:
                     with c.lock:
                         c.redo_offer = {"step": step.name, "message": message, "redoable": redoable}
                     self._emit(c, "redo_offered", {"step": step.name, "message": message, "redoable": redoable})
-                    message = f"{step.name} failed: {message}. Redo the step when ready (nothing taken before is lost)"
+                    message = f"{title} failed: {message}. Redo the step when ready (nothing taken before is lost)"
                 else:
                     c.log.warning("step %s asks for a pause: %s", step.name, exc)
                 try:

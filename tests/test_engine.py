@@ -284,7 +284,7 @@ def test_pause_takes_effect_at_the_next_checkpoint_and_resume_continues(make, st
         assert store.get_run(run_id).state is S.running  # deferred to the checkpoint
         gate.set()
         paused = await until(sub, "state", state="paused")
-        assert iterations == [0, 1, 2] and paused.payload["message"] == "paused by request during loop"
+        assert iterations == [0, 1, 2] and paused.payload["message"] == "paused by request during a fake step"
         assert store.get_run(run_id).state is S.paused
         engine.resume(run_id)
         await until(sub, "state", state="running")
@@ -655,3 +655,74 @@ def test_a_run_may_name_its_own_folder(tmp_path):
     assert engine.folder_of(store.get_run(run_id)) == tmp_path / "mine"
     other = store.create_run({}, station="s", requested_by="t")
     assert engine.folder_of(store.get_run(other)) == tmp_path / "root" / other
+
+
+# --- recovery: redo a step short of data, refuse a confirm the step would refuse ---------------
+
+def test_a_step_short_of_data_pauses_offers_a_redo_and_an_earlier_step_can_be_redone(make, store, station):
+    from procedures.engine import RedoOffered
+    attempts = []
+
+    async def short(ctx):
+        attempts.append(ctx.attempt)
+        if len(attempts) == 1:
+            raise RedoOffered("camera x: 3 free frames; Zhang's method needs at least 4")
+        return {"ok": True}
+
+    first, second = FnStep("first"), FnStep("second", short)
+    engine, run_id = make(first, second, FnStep("third"))
+
+    async def main():
+        sub = engine.subscribe(run_id)
+        task = asyncio.create_task(engine.run(run_id))
+        offer = await until(sub, "redo_offered")
+        paused = await until(sub, "state", state="paused")
+        steps = {s.name: s for s in store.steps(run_id)}
+        with pytest.raises(ValueError, match="cannot be redone"):
+            engine.redo(run_id, "third")  # has not run
+        detail = engine.redo_offer(run_id)
+        assert engine.redo(run_id, "first") == "first"  # go back to the step before it
+        return offer, paused, steps, detail, await task
+
+    offer, paused, steps, detail, state = run_async(main())
+    assert state is S.done
+    assert offer.payload == {"step": "second", "message": "camera x: 3 free frames; Zhang's method needs at least 4",
+                             "redoable": ["first", "second"]}
+    assert detail == offer.payload and "a fake step failed" in paused.payload["message"]
+    assert steps["second"].state == "failed" and steps["second"].message == offer.payload["message"]
+    assert first.runs == 2 and attempts == [1, 2] and station.log == ["open", ("cleanup", S.running), "close"]
+    assert [(s.name, s.state) for s in store.steps(run_id)] == [("first", "done"), ("second", "done"), ("third", "done")]
+
+
+def test_a_confirm_the_step_would_refuse_is_refused_with_the_reason_and_the_prompt_waits(make, store):
+    from procedures.engine import ConfirmRefused
+    taken = {"frames": 3}
+
+    def refusal(inputs):
+        if taken["frames"] < 4:
+            return f"{taken['frames']} frames; at least 4 are needed"
+        return None
+
+    async def ask(ctx):
+        return await ctx.operator("Take frames", accept=refusal, requirements=lambda: {"frames": taken["frames"],
+                                                                                       "min_frames": 4})
+
+    engine, run_id = make(FnStep("frames", ask, operator=True))
+
+    async def main():
+        sub = engine.subscribe(run_id)
+        task = asyncio.create_task(engine.run(run_id))
+        await until(sub, "operator_prompt")
+        before = engine.prompt_status(run_id, "frames")
+        with pytest.raises(ConfirmRefused, match="at least 4 are needed"):
+            engine.confirm(run_id, "frames", {})
+        taken["frames"] = 4
+        after = engine.prompt_status(run_id, "frames")
+        engine.confirm(run_id, "frames", {})  # the same prompt, still waiting, now accepts
+        return before, after, await task
+
+    before, after, state = run_async(main())
+    assert state is S.done
+    assert before == {"frames": 3, "min_frames": 4, "confirm_allowed": False,
+                      "confirm_refusal": "3 frames; at least 4 are needed"}
+    assert after == {"frames": 4, "min_frames": 4, "confirm_allowed": True, "confirm_refusal": None}
