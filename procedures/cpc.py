@@ -340,6 +340,8 @@ class LaserAlignment(Step):
         try:
             for iteration in range(1, MAX_ADJUSTMENTS + 1):
                 points, used, poses = [], [], []
+                # a new sweep: what the last one showed no longer holds (the board was turned since)
+                ctx.emit("sweep_started", sweep=iteration, aux_deg=list(sweep), main_deg=plan.facing_deg[0], camera=ref)
                 for n, aux in enumerate(sweep):
                     await ctx.checkpoint()
                     pose = await guarded("turntable", go_to_pose(dev, plan.facing_deg[0], aux, f"laser sweep {n + 1}"))

@@ -339,3 +339,5 @@ def test_laser_alignment_measures_at_its_sweep_poses_whatever_the_table_was_left
     sweeps = [e.payload for e in events if e.type == "guidance" and e.payload.get("step") == "laser_alignment"]
     assert sweeps and [g["sweep"] for g in sweeps] == list(range(1, len(sweeps) + 1))
     assert all(len(g["pose_deg"]) == len(g["trace_mm"]) for g in sweeps)
+    started = [e.payload["sweep"] for e in events if e.type == "sweep_started"]
+    assert started == [g["sweep"] for g in sweeps]  # each sweep announced before its guidance
