@@ -57,8 +57,9 @@ def wrap(a: np.ndarray) -> np.ndarray:
 PRIOR_LEVELS_DEG = (0.5, 2.0, 5.0, 10.0)
 """Heading error SD of the priors (a turntable whose zero is not the beacon frame's); position SD PRIOR_POSITION_MM."""
 PRIOR_POSITION_MM = 30.0
-RIGHT_DEG, RIGHT_MM = 1.0, 10.0
-"""A pose is right when its beacons are the ones in view and it is within these of the truth (poses are ~0.15°, ~1.5 mm)."""
+RIGHT_SIGMA = 5.0
+"""A pose is right when its beacons are the ones in view and every component is within this many of its reported σ
+of the truth (a weak geometry has a σ of 0.7° and 7 mm: a fixed bound would call its right poses wrong)."""
 
 
 def run_draw(args: tuple[int, str | None, float, tuple[float, ...]]) -> list[dict]:
@@ -131,7 +132,7 @@ def run_draw(args: tuple[int, str | None, float, tuple[float, ...]]) -> list[dic
 def _right(out: dict, visible: dict[str, list[str]]) -> bool:
     ids_ok = all(set(out["ids"].get(k, [])) <= set(v) for k, v in visible.items())
     err = np.asarray(out["err"])
-    return bool(ids_ok and np.all(np.abs(err[:3]) < RIGHT_DEG) and np.all(np.abs(err[3:]) < RIGHT_MM))
+    return bool(ids_ok and np.all(np.abs(err) <= RIGHT_SIGMA * np.asarray(out["sigma"])))
 
 
 def _pose_record(nav, psi: float) -> dict:  # noqa: ANN001
@@ -182,7 +183,7 @@ def main() -> None:
     print("    beacons in view:  " + "  ".join(f"{n}: {c}" for n, c in enumerate(counts) if c))
     print(f"    >= 3 beacons: {len(enough)} of {len(recs)} ({len(enough) / a.draws:.1f} of {n_head} headings per draw)")
     print(f"    priors: heading error ~ N(0, SD), position error ~ N(0, {PRIOR_POSITION_MM:g} mm) per axis, "
-          f"passed as the prior's 1σ; right = the beacons in view and within {RIGHT_DEG:g}° / {RIGHT_MM:g} mm")
+          f"passed as the prior's 1σ; right = the beacons in view and within {RIGHT_SIGMA:g}σ (reported) of the truth")
     print(f"    {'prior SD':>9} {'wrong poses':>12} {'right (>=3)':>14} {'refused (>=3)':>24} {'< 3 beacons':>24}")
     for level in levels:
         got = [r["priors"][level] for r in recs]
