@@ -115,9 +115,8 @@ def projection_heatmap_svg(pu: dict, cell: int = 16) -> str:
     samples outside the valid-intrinsics region crossed."""
     sigma = pu["sigma_px"]
     rows, cols = len(sigma), len(sigma[0])
-    vmax = max(pu["threshold_px"] * 2, max(max(r) for r in sigma) if pu.get("max_observed_px") is None
-               else pu["max_observed_px"] * 2)
-    w, h = cols * cell, rows * cell + 18
+    vmax = pu["threshold_px"]                       # red at the valid-intrinsics threshold and beyond
+    w, h = max(cols * cell, 330), rows * cell + 30
     out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" role="img" '
            f'aria-label="projection uncertainty">']
     for i in range(rows):
@@ -130,8 +129,9 @@ def projection_heatmap_svg(pu: dict, cell: int = 16) -> str:
             if not pu["valid"][i][j]:
                 out.append(f'<path d="M{x + 3} {y + 3}L{x + cell - 3} {y + cell - 3}M{x + cell - 3} {y + 3}'
                            f'L{x + 3} {y + cell - 3}" stroke="#fff" stroke-width="1.2"/>')
-    out.append(f'<text x="0" y="{h - 5}" font-size="9">blue 0 to red {vmax:.3f} px; outlined: boards seen; '
-               f'crossed: 1σ &gt; {pu["threshold_px"]:g} px</text></svg>')
+    out.append(f'<text x="0" y="{h - 17}" font-size="9">blue 0 to red {vmax:g} px and more; outlined: boards seen;</text>'
+               f'<text x="0" y="{h - 5}" font-size="9">crossed: 1σ &gt; {pu["threshold_px"]:g} px (outside the '
+               'valid-intrinsics region)</text></svg>')
     return "".join(out)
 
 
