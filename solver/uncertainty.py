@@ -96,13 +96,19 @@ def image_grid(width: int, height: int, grid: tuple[int, int] = GRID) -> tuple[A
 
 
 def observed_mask(points_px: Array, hulls: Sequence[Array]) -> NDArray[np.bool_]:
-    """Which points (N, 2) px lie inside at least one board outline (each an (M, 2) set of corners)."""
-    inside = np.zeros(len(points_px), dtype=bool)
-    for pts in hulls:
-        hull = cv2.convexHull(np.asarray(pts, np.float32).reshape(-1, 1, 2))
-        for n, (u, v) in enumerate(points_px):
-            if not inside[n] and cv2.pointPolygonTest(hull, (float(u), float(v)), False) >= 0:
-                inside[n] = True
+    """Which points (N, 2) px lie inside at least one board outline: the convex hull (cv2.convexHull)
+    of each (M, 2) set of corners; a point is inside when no hull edge has it on its outer side."""
+    pts = np.asarray(points_px, float)
+    inside = np.zeros(len(pts), dtype=bool)
+    for corners in hulls:
+        hull = cv2.convexHull(np.asarray(corners, np.float32).reshape(-1, 1, 2)).reshape(-1, 2).astype(float)
+        if len(hull) < 3:
+            continue
+        edges = np.roll(hull, -1, axis=0) - hull                          # (H, 2)
+        rel = pts[:, None, :] - hull[None, :, :]                          # (N, H, 2)
+        cross = edges[None, :, 0] * rel[..., 1] - edges[None, :, 1] * rel[..., 0]
+        orient = np.sign(edges[0, 0] * (hull[2, 1] - hull[0, 1]) - edges[0, 1] * (hull[2, 0] - hull[0, 0])) or 1.0
+        inside |= np.all(cross * orient >= 0, axis=1)
     return inside
 
 
@@ -306,11 +312,11 @@ def uncertainty_budget(solution: Any, *, board_scale_ppm: float | None = None, g
     idx, names, units, scale = reported_parameters(lay)
     R = np.arange(lay.o_readings, lay.o_free)
     s_r = lay.options.reading_sigma_arcsec
-    cov_read = (cov[:, R] @ cov[R, :]) / s_r**2 if len(R) else np.zeros_like(cov)
-    cov_corner = cov - cov_read
-    sub = np.ix_(idx, idx)
-    u_corner = np.sqrt(np.clip(np.diag(cov_corner[sub]), 0, None)) * scale
-    u_read = np.sqrt(np.clip(np.diag(cov_read[sub]), 0, None)) * scale
+    C_iR = cov[np.ix_(idx, R)]
+    var_read = np.einsum("ij,ij->i", C_iR, C_iR) / s_r**2 if len(R) else np.zeros(len(idx))
+    var_total = np.diag(cov)[idx]
+    u_corner = np.sqrt(np.clip(var_total - var_read, 0, None)) * scale
+    u_read = np.sqrt(np.clip(var_read, 0, None)) * scale
     eps = (board_scale_ppm if board_scale_ppm is not None else ASSUMED_BOARD_SCALE_PPM) * 1e-6
     s_h = gauge_sigma_mm if gauge_sigma_mm is not None else ASSUMED_GAUGE_SIGMA_MM
     h = lay.mount_height(x)
