@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 
+from cli.errors import check_port_free, one_line_errors
 from simulators.capture import write_capture
 from simulators.scene import SCENARIO_FILES, load_scenario
 
@@ -21,6 +22,7 @@ def scenario_or_exit(name: str, seed: int):  # noqa: ANN201
         raise typer.Exit(2) from None
 
 
+@one_line_errors
 def render(
     out: Path = typer.Argument(..., help="folder to write the capture into (DATASET.md)"),
     scenario: str = typer.Option("paper", help=f"scenario: {', '.join(SCENARIO_FILES)} or random"),
@@ -43,6 +45,7 @@ def render(
     typer.echo(f"wrote {manifest}")
 
 
+@one_line_errors
 def sim(
     scenario: str = typer.Option("paper", help=f"scenario: {', '.join(SCENARIO_FILES)} or random"),
     seed: int = typer.Option(1, help="seed of the station's noise (and of the station, for random)"),
@@ -75,13 +78,16 @@ def sim(
     except (ProfileError, DialectError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    check_port_free("127.0.0.1", modbus_port, "--modbus-port")
+    check_port_free("127.0.0.1", control_port, "--control-port")
 
     async def serve() -> None:
         async with SimulatedStation(station_truth, seed, modbus_port=modbus_port, control_port=control_port,
                                     rtu=rtu, turntable_profile=turntable_profile,
                                     accelerometer_dialect=accelerometer_dialect) as station:
             station_file.parent.mkdir(parents=True, exist_ok=True)
-            station_file.write_text(dump_station(station.station_file()), encoding="utf-8")
+            station_file.write_text(dump_station(stable_name(station.station_file(), station_truth.name)),
+                                    encoding="utf-8")
             typer.echo(f"simulated station {station_truth.name!r} running")
             typer.echo(f"turntable (Modbus TCP): {station.modbus_tcp_url}")
             typer.echo(f"turntable profile: {turntable_profile}")
@@ -130,12 +136,19 @@ async def simulated_run_context(station: str, scenario: str, seed: int, auto: bo
     yield station_file, factory
 
 
+def stable_name(station_file, scenario_name: str):  # noqa: ANN001, ANN201 - StationFile in, StationFile out
+    """The station file named after its scenario (``sim-paper``), never after a port: the name is
+    the station's identity in the run store, so it must not change from one start to the next
+    (with ``--control-port 0`` the port does)."""
+    return station_file.model_copy(update={"name": f"sim-{scenario_name}"})
+
+
 @contextmanager
 def simulated_station(scenario: str, seed: int, station_file: Path, *, modbus_port: int = 5020,
                       control_port: int = 8765, brisk: bool = False):  # noqa: ANN201
     """For ``mfns serve``: a simulated station on 127.0.0.1 in a background thread; yields its
-    station file (also written to ``station_file``). Fixed default ports keep its name, and so
-    its runs' history, the same from one start to the next. ``brisk``: a turntable at 90 deg/s
+    station file (also written to ``station_file``), named after the scenario (``sim-paper``)
+    whatever its ports, so its runs' history stays its own from one start to the next. ``brisk``: a turntable at 90 deg/s
     that settles in 0.05 s instead of the scenario's (for tests and demonstrations)."""
     from drivers.station_file import dump_station
     from simulators.station import StationThread
@@ -145,7 +158,7 @@ def simulated_station(scenario: str, seed: int, station_file: Path, *, modbus_po
         truth = truth.with_brisk_turntable()
     with StationThread(truth, seed, modbus_port=modbus_port,
                        control_port=control_port) as st:
-        sf = st.station_file()
+        sf = stable_name(st.station_file(), truth.name)
         station_file.parent.mkdir(parents=True, exist_ok=True)
         station_file.write_text(dump_station(sf), encoding="utf-8")
         yield sf
