@@ -32,6 +32,9 @@ import tempfile
 import time
 from pathlib import Path
 
+# As cli/main.py does for mfns: the solver's small matrices on one BLAS thread (this process's
+# in-process breakdown; the child processes set their own).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 OUT = ROOT / "bench" / "out"
@@ -121,8 +124,10 @@ def station(name: str) -> Path:
     return folder
 
 
-def run_process(cmd: list[str]) -> tuple[float, float]:
-    """Wall time (s) and peak resident memory (MB) of one child process; raises if it fails."""
+def run_process(cmd: list[str]) -> tuple[float, float, float]:
+    """Wall time (s), peak resident memory (MB) and CPU time (user + system, s) of one child process.
+
+    Raises if it fails."""
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -132,7 +137,7 @@ def run_process(cmd: list[str]) -> tuple[float, float]:
     proc.stderr.close()
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {err[-2000:]}")
-    return wall, usage.ru_maxrss / 1024.0
+    return wall, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime
 
 
 def mfns() -> list[str]:
@@ -178,8 +183,9 @@ def main() -> None:
         opencv_pipeline(args.opencv_pipeline)
         return
     folders = {name: station(name) for name in args.stations}
-    help_s = [run_process(mfns() + ["--help"])[0] for _ in range(args.repeat)]
-    print(f"mfns --help: median {statistics.median(help_s):.2f} s over {args.repeat} (target < 0.5 s)")
+    helps = [run_process(mfns() + ["--help"]) for _ in range(args.repeat)]
+    print(f"mfns --help: median {statistics.median(h[0] for h in helps):.2f} s wall, "
+          f"{statistics.median(h[2] for h in helps):.2f} s CPU over {args.repeat} (target < 0.5 s)")
     medians = {}
     for name, folder in folders.items():
         with tempfile.TemporaryDirectory() as tmp:
@@ -191,14 +197,16 @@ def main() -> None:
         peer = statistics.median(r[1][0] for r in rows)
         ours_mb = max(r[0][1] for r in rows)
         peer_mb = max(r[1][1] for r in rows)
+        ours_cpu = statistics.median(r[0][2] for r in rows)
+        peer_cpu = statistics.median(r[1][2] for r in rows)
         detect_s, start_s, joint_s, n_frames = in_process_breakdown(folder)
         medians[name] = (ours, n_frames)
         print(f"{name} ({n_frames} frames), whole process, median of {args.repeat}:")
-        print(f"  mfns solve --method joint  {ours:6.2f} s  peak {ours_mb:5.0f} MB   "
+        print(f"  mfns solve --method joint  {ours:6.2f} s wall  {ours_cpu:6.2f} s CPU  peak {ours_mb:5.0f} MB   "
               f"(runs: {', '.join(f'{r[0][0]:.2f}' for r in rows)})")
-        print(f"  OpenCV pipeline            {peer:6.2f} s  peak {peer_mb:5.0f} MB   "
+        print(f"  OpenCV pipeline            {peer:6.2f} s wall  {peer_cpu:6.2f} s CPU  peak {peer_mb:5.0f} MB   "
               f"(runs: {', '.join(f'{r[1][0]:.2f}' for r in rows)})")
-        print(f"  mfns / OpenCV: {ours / peer:.2f} (target <= 1)")
+        print(f"  mfns / OpenCV: {ours / peer:.2f} in wall time (target <= 1), {ours_cpu / peer_cpu:.2f} in CPU time")
         print(f"  in process: detection {detect_s:.2f} s, Zhang + start {start_s:.2f} s, "
               f"joint solve {joint_s:.2f} s (target well under 1 s)")
     if "paper" in medians and "paper-201" in medians:

@@ -84,6 +84,57 @@ WARM_DAMPING = 1e-6
 """Starting λ of the second pass, which starts at the first's optimum. Measured on the rendered paper
 capture, paper-misaligned and a random station: 11 model evaluations in all instead of 21 with 1e-3
 for both passes, solutions within 5e-6 σ of each other."""
+class StructuredSolver:
+    """Solves with the normal matrix by the Schur complement of its block-diagonal per-frame part.
+
+    The shared parameters (the first ``n_shared``) couple with everything; each per-frame block
+    (``blocks``: index arrays (n, k), see ``ParameterLayout.nuisance_blocks``) only with itself and
+    the shared ones. Eliminating the blocks (n small k x k inverses) leaves an n_shared x
+    n_shared system, so a step costs time linear in the frames instead of cubic in the parameters
+    (the bundle adjusters' trick): on 201 frames, 849 parameters, 51 of them shared.
+    """
+
+    def __init__(self, A: Array, n_shared: int, blocks: list[Array]) -> None:
+        s = n_shared
+        self.s, self.blocks, self.size = s, blocks, len(A)
+        self.A_sf = A[:s, s:]
+        self.inv_blocks = [np.linalg.inv(A[idx[:, :, None], idx[:, None, :]]) for idx in blocks]
+        # W = A_sf M^-1, block by block
+        self.W = np.zeros_like(self.A_sf)
+        for idx, inv in zip(blocks, self.inv_blocks):
+            cols = idx - s
+            self.W[:, cols] = np.einsum("snk,nkj->snj", self.A_sf[:, cols], inv)
+        self.S = A[:s, :s] - self.W @ self.A_sf.T
+
+    def _m_inv(self, v: Array) -> Array:
+        out = np.zeros_like(v)
+        for idx, inv in zip(self.blocks, self.inv_blocks):
+            cols = idx - self.s
+            out[cols] = np.einsum("nkj,nj...->nk...", inv, v[cols])
+        return out
+
+    def solve(self, b: Array) -> Array:
+        """x with A x = b."""
+        s = self.s
+        x_s = np.linalg.solve(self.S, b[:s] - self.W @ b[s:])
+        return np.concatenate([x_s, self._m_inv(b[s:] - self.A_sf.T @ x_s)])
+
+    def inverse(self) -> Array:
+        """A^-1, dense: [[S^-1, -S^-1 W], [-W^T S^-1, M^-1 + W^T S^-1 W]]."""
+        s = self.s
+        S_inv = np.linalg.inv(self.S)
+        SW = S_inv @ self.W
+        out = np.empty((self.size, self.size))
+        out[:s, :s] = S_inv
+        out[:s, s:] = -SW
+        out[s:, :s] = -SW.T
+        out[s:, s:] = self.W.T @ SW
+        for idx, inv in zip(self.blocks, self.inv_blocks):
+            cols = idx - s
+            out[s + cols[:, :, None], s + cols[:, None, :]] += inv
+        return out
+
+
 HUBER_K = 3.0
 """Huber threshold in σ: a weighted residual beyond it counts linearly, not quadratically."""
 
@@ -110,11 +161,13 @@ def huber_cost(r: Array, k: float = HUBER_K) -> float:
 
 def levenberg_marquardt(fun: Callable[[Array], Array],
                         normal: Callable[[Array, Array, Array], tuple[Array, Array]], x0: Array,
-                        max_iterations: int = 50, rtol: float = 1e-10, damping: float = 1e-3) -> Fit:
+                        max_iterations: int = 50, rtol: float = 1e-10, damping: float = 1e-3,
+                        solve: Callable[[Array, Array], Array] | None = None) -> Fit:
     """Robust Levenberg-Marquardt on the normal equations (J^T W J + λ diag) δ = -J^T W r.
 
     ``normal(x, w, r)`` returns (J^T W² J, J^T W² r) for residual weights ``w`` (the Huber loss's
     IRLS weights) and residuals ``r`` at ``x``. ``damping``: the starting λ (relative to diag(A)).
+    ``solve(M, b)``: M^-1 b for the damped normal matrix (default: a dense solve).
     Why not scipy.optimize.least_squares: on the paper capture (297 parameters, 11,088
     corner residuals) its trf/lsmr did not converge in 100 evaluations and trf/exact spent
     a dense SVD per step (91 s measured); with J sparse and only a few hundred parameters
@@ -128,7 +181,7 @@ def levenberg_marquardt(fun: Callable[[Array], Array],
         A, g = normal(x, huber_weights(r), r)
         diag = np.maximum(np.diag(A), 1e-12)
         while True:
-            step = np.linalg.solve(A + lam * np.diag(diag), -g)
+            step = (solve or np.linalg.solve)(A + lam * np.diag(diag), -g)
             x_new = x + step
             r_new = fun(x_new)
             evaluations += 1
@@ -214,7 +267,8 @@ def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float, inlier
     A, _ = layout.normal_equations(x, sigma_px, keep.astype(float))
     norms = np.sqrt(np.diag(A))
     norms[norms == 0] = 1.0
-    return np.linalg.inv(A / np.outer(norms, norms)) / np.outer(norms, norms)
+    scaled = A / np.outer(norms, norms)
+    return StructuredSolver(scaled, layout.o_readings, layout.nuisance_blocks()).inverse() / np.outer(norms, norms)
 
 
 def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
@@ -231,11 +285,14 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         warnings.append(f"poorly conditioned: the scaled Jacobian's condition number is {condition:.2g}")
 
     x, sigma_px, nfev, message = x0.copy(), sigma_px0, 0, ""
+    blocks = layout.nuisance_blocks()
+    structured = lambda M, b: StructuredSolver(M, layout.o_readings, blocks).solve(b)  # noqa: E731
     for pass_no in (1, 2):
         fun = lambda p, s=sigma_px: layout.residuals(p, s)  # noqa: E731
         normal = lambda p, w, r, s=sigma_px: layout.normal_equations(p, s, w, r)  # noqa: E731
         say(f"joint solve, pass {pass_no}: {layout.size} parameters, {2 * layout.n_corners} corner residuals")
-        fit = levenberg_marquardt(fun, normal, x, damping=FIRST_DAMPING if pass_no == 1 else WARM_DAMPING)
+        fit = levenberg_marquardt(fun, normal, x, damping=FIRST_DAMPING if pass_no == 1 else WARM_DAMPING,
+                                  solve=structured)
         x, nfev, message = fit.x, nfev + fit.evaluations, fit.message
         if not fit.converged:
             warnings.append(f"joint solve pass {pass_no}: {fit.message}")

@@ -446,6 +446,18 @@ class ParameterLayout:
             cols[:, 14] = self.o_nonorth
         return c, cols, J_X[c] @ dX
 
+    def nuisance_blocks(self) -> list[Array]:
+        """Index arrays (n, k) of the per-frame parameters: each turntable frame's two reading
+        corrections, each free frame's pose. In the normal matrix every such block couples only with
+        itself and with the shared parameters (cameras, turntable, ε, all before ``o_readings``), so
+        the nuisance part is block diagonal."""
+        out = []
+        if self.tt_frames:
+            out.append(self.o_readings + np.arange(2 * len(self.tt_frames)).reshape(-1, 2))
+        if self.free_frames:
+            out.append(self.o_free + np.arange(6 * len(self.free_frames)).reshape(-1, 6))
+        return out
+
     def sparsity(self) -> csr_matrix:
         """Which residual depends on which parameter (for scipy's grouped finite differences)."""
         from scipy.sparse import coo_matrix

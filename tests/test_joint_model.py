@@ -179,3 +179,23 @@ def test_batched_log_map_matches_scipy_from_zero_to_pi():
     want = Rotation.from_matrix(R).as_rotvec()
     assert got.shape == want.shape
     assert np.all(np.abs(got - want) <= 1e-15 + 1e-14 * np.linalg.norm(want, axis=1, keepdims=True))
+
+
+def test_structured_solver_equals_the_dense_one():
+    """The Schur-complement solve and inverse of the normal matrix (per-frame blocks eliminated)
+    equal NumPy's dense solve and inverse to 1e-9 relative on the paper station."""
+    from solver.joint import StructuredSolver
+
+    _, _, solution = _solve(load_scenario("paper"))
+    lay = solution.layout
+    A, g = lay.normal_equations(solution.x, solution.sigma_px, r=lay.residuals(solution.x, solution.sigma_px))
+    damped = A + 1e-3 * np.diag(np.diag(A))
+    structured = StructuredSolver(damped, lay.o_readings, lay.nuisance_blocks())
+    dense = np.linalg.solve(damped, g)
+    assert np.abs(structured.solve(g) - dense).max() < 1e-9 * np.abs(dense).max()
+    norms = np.sqrt(np.diag(A))
+    scaled = A / np.outer(norms, norms)
+    inverse = np.linalg.inv(scaled)
+    got = StructuredSolver(scaled, lay.o_readings, lay.nuisance_blocks()).inverse()
+    assert np.abs(got - inverse).max() < 1e-9 * np.abs(inverse).max()
+    np.testing.assert_allclose(got, got.T, rtol=0, atol=1e-9 * np.abs(inverse).max())
