@@ -84,7 +84,8 @@ class TurntableConfig(_Strict):
     max_speed_deg_s: Annotated[float, Field(gt=0, le=100)] = 20.0
     accel_deg_s2: Annotated[float, Field(gt=0, le=1000)] = 10.0
     settle_s: Annotated[float, Field(ge=0, le=60)] = 0.3
-    expected_models: list[int] = Field(default_factory=lambda: [0x0902])
+    expected_models: list[int] = Field(default_factory=list)
+    """Model ids accepted on connecting; empty: the profile's (``mfns``: 0x0902, a 902E-class table)."""
 
     @model_validator(mode="after")
     def _limits_ordered(self) -> "TurntableConfig":
@@ -97,7 +98,10 @@ class TurntableConfig(_Strict):
         if not (-MAIN_LIMIT_DEG <= self.main_limits_deg[0] and self.main_limits_deg[1] <= MAIN_LIMIT_DEG):
             raise ValueError(f"main_limits_deg must lie within -{MAIN_LIMIT_DEG:g}..{MAIN_LIMIT_DEG:g} "
                              "(ten turns; a reading beyond is no dataset's)")
-        own = load_profile(self.profile).limits
+        profile = load_profile(self.profile)
+        if not self.expected_models:
+            self.expected_models = [0x0902] if profile.name == DEFAULT_PROFILE else list(profile.identity.model_ids)
+        own = profile.limits
         for name, (lo, hi) in (("main_limits_deg", own.main_deg), ("aux_limits_deg", own.aux_deg)):
             mine = getattr(self, name)
             if not (lo <= mine[0] and mine[1] <= hi):

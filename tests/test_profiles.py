@@ -260,3 +260,13 @@ def test_a_whole_cpc_run_on_a_foreign_profile_and_dialect_agrees_with_the_truth(
         assert np.all(np.abs(rot) < 4 * np.array(cam.sigma.rotation_body_deg)), (cid, rot)
         assert np.all(np.abs(pos) < 4 * np.array(cam.sigma.position_in_body_mm)), (cid, pos)
     assert outputs["verify"]["max_rms_px"] < 0.3
+
+
+def test_expected_models_default_to_the_profiles():
+    base = tomllib.loads(STATION)
+    assert parse_station(base).turntable.expected_models == [0x0902]  # mfns: a 902E-class table, as before
+    foreign = copy.deepcopy(base)
+    foreign["turntable"].update(profile="float-coils", aux_limits_deg=[-95.0, 95.0])
+    assert parse_station(foreign).turntable.expected_models == [0x0A17]
+    foreign["turntable"]["expected_models"] = [7]
+    assert parse_station(foreign).turntable.expected_models == [7]
