@@ -45,9 +45,10 @@ from solver.detection import detect_board
 from solver.initial import ObservabilityError
 from solver.intrinsics import CalibrationError
 from solver.paper_method import PaperMethodError
-from solver.exports import kalibr_camchain, opencv_yaml
+from solver.exports import kalibr_camchain, kalibr_losses, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
+from solver.certificate import certificate_from_folder
 from solver.uncertainty import write_covariance_beside
 from solver.planning import board_view, order_for_travel, plan_camera
 
@@ -563,6 +564,8 @@ class TurntableCapture(Step):
 
     async def run(self, ctx: StepContext) -> dict:
         station, dev = station_of(ctx), ctx.devices
+        if hands_free(ctx.config):  # a few seconds of planning: off the event loop, then cached
+            await asyncio.to_thread(info_plan, station)
         planned = checked_plan(ctx)
         bound = ([(p.worst_ratio, p.worst) for p in info_plan(station).poses if p.kind == "turntable"]
                  if hands_free(ctx.config) else None)
@@ -659,6 +662,9 @@ class Solve(Step):
                 write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
             write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
             write_covariance_beside(ctx.folder, result, sizes)  # covariance.json (docs/FORMATS.md)
+        export_warnings = {"camchain.yaml": kalibr_losses(result, sizes)}
+        for message in export_warnings["camchain.yaml"]:
+            ctx.emit("warning", message=message)
         paper_note = None
         try:  # the baseline is for the record: whatever it does, it cannot fail the run
             paper = await asyncio.to_thread(solve_dataset, dataset, "paper")
@@ -667,7 +673,8 @@ class Solve(Step):
             paper_note = f"method=paper did not give a result: {type(exc).__name__}: {exc}"
             ctx.emit("warning", message=paper_note)
         return {"result": "result.json", "rms_px": result.residuals.rms_px, "paper": paper_note or "result-paper.json",
-                "rejected_frames": result.rejected_frames, "warnings": result.warnings}
+                "rejected_frames": result.rejected_frames, "warnings": result.warnings,
+                "export_warnings": {k: v for k, v in export_warnings.items() if v}}
 
 
 class Verify(Step):
@@ -716,8 +723,20 @@ class Report(Step):
         summary = {cid: {"euler_213_deg": c["euler_213_deg"], "position_in_body_mm": c["position_in_body_mm"],
                          "sigma": {k: c["sigma"][k] for k in ("euler_213_deg", "rotation_body_deg", "position_in_body_mm")}}
                    for cid, c in result["cameras"].items()}
+        lev, laser = ctx.outputs.get("levelling", {}), ctx.outputs.get("laser_alignment", {})
+        solve = ctx.outputs.get("solve", {})
+        preconditions = {  # where each precondition was measured, as read back (deg), and how it ended
+            "levelling": {k: lev.get(k) for k in ("pose_deg", "surface_pose_deg", "tilt_arcsec", "within_tolerance",
+                                                   "override", "placement_override")} if lev else None,
+            "laser_alignment": {k: laser.get(k) for k in ("sweep_pose_deg", "within_tolerance", "override")}
+            if laser else None,
+        }
+        write_atomic(ctx.folder / "report.html", certificate_from_folder(  # the printable certificate (docs/FORMATS.md)
+            ctx.folder, run_id=ctx.run_id, station=station_of(ctx).model_dump(mode="json"),
+            operator=ctx.store.get_run(ctx.run_id).requested_by, outputs=ctx.outputs).encode())
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
-                "verify": ctx.outputs.get("verify", {})}
+                "verify": ctx.outputs.get("verify", {}), "preconditions": preconditions,
+                "export_warnings": solve.get("export_warnings", {})}
 
 
 def cpc_sequence(config: dict) -> list[Step]:

@@ -180,3 +180,76 @@ def test_covariance_sidecar_refuses_what_it_cannot_trust(solved, tmp_path):
         load_covariance(tmp_path / "c.json")
     with pytest.raises(CovarianceError, match="no parameter"):
         load_covariance(solved / "covariance.json").camera_pose("q")
+
+
+def test_systematic_check_inflates_only_what_the_views_disagree_on(left_views):
+    """Real images: OpenCV's left views disagree on cx beyond the corners' scatter (jackknife ratio
+    2.5), so cx's σ is inflated and the covariance with it (what moves with cx moves along, so the
+    projection uncertainty where the boards were stays put); synthetic views with independent
+    corner noise only are left alone."""
+    plain = calibrate_intrinsics(left_views, (640, 480))
+    checked = calibrate_intrinsics(left_views, (640, 480), systematic_check=True)
+    assert checked.fx == plain.fx and checked.cx == plain.cx              # estimates unchanged
+    assert checked.jackknife_ratios["cx"] > 2.0 and checked.sigma_scales["cx"] == checked.jackknife_ratios["cx"]
+    assert checked.sigma["cx"] == pytest.approx(plain.sigma["cx"] * checked.sigma_scales["cx"], rel=1e-3)
+    assert checked.sigma_scales["fx"] == 1.0 and checked.sigma["fx"] == pytest.approx(plain.sigma["fx"], rel=0.1)
+    cov, names = intrinsics_covariance(checked, left_views)
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)[:4]), [checked.sigma[k] for k in ("fx", "fy", "cx", "cy")], rtol=1e-6)
+    assert np.linalg.eigvalsh(cov).min() > -1e-9 * np.abs(cov).max()
+
+    def observed_median(r, c):
+        pu = mean_frames_projection_uncertainty(np.r_[r.fx, r.fy, r.cx, r.cy, r.dist], [r.rvecs[n] for n in names],
+                                                [r.tvecs[n] for n in names], c, 640, 480, 320.0,
+                                                [left_views[n][1] for n in names])
+        return float(np.median(pu.sigma_px[pu.observed]))
+
+    assert observed_median(checked, cov) < 1.3 * observed_median(plain, intrinsics_covariance(plain, left_views)[0])
+    K = np.array([[800.0, 0, 322.0], [0, 800.0, 238.0], [0, 0, 1]])
+    views = _synthetic_views(np.random.default_rng(5), K, np.array([-0.2, 0.1, 0.0, 0.0, 0.0]), 0.3)
+    synthetic = calibrate_intrinsics(views, (640, 480), systematic_check=True)
+    assert all(f == 1.0 for f in synthetic.sigma_scales.values()), synthetic.jackknife_ratios
+
+
+def test_budget_sensitivities_match_re_solving_with_a_scaled_board_and_a_moved_gauge(rendered_capture):
+    """The budget's board-scale and gauge parts are linear sensitivities: re-solving the same corners
+    with the board 1000 ppm larger, or the gauge h 1 mm higher, moves r_bk^b and r_wt^w as they say."""
+    from dataclasses import replace
+
+    from solver.dataset import Gauge, load_dataset
+    from solver.pipeline import detect_dataset, solve_joint_dataset
+    from solver.uncertainty import uncertainty_budget
+
+    ds = load_dataset(rendered_capture("paper", 1))
+    detected = detect_dataset(ds)
+    base, solution = solve_joint_dataset(ds, detected)
+    budget = {r["name"]: r["budget"] for r in uncertainty_budget(solution, board_scale_ppm=1000.0,
+                                                                gauge_sigma_mm=1.0)["parameters"]}
+    eps = 1e-3
+    scaled = replace(detected, observations=[replace(f, object_points=f.object_points * (1 + eps))
+                                             for f in detected.observations])
+    bigger, _ = solve_joint_dataset(ds, scaled)
+    h = ds.manifest.gauge.mount_height_mm
+    moved_ds = replace(ds, manifest=ds.manifest.model_copy(update={"gauge": Gauge(mount_height_mm=h + 1.0)}))
+    moved, _ = solve_joint_dataset(moved_ds, detected)
+    for cid in base.cameras:
+        d_scale = np.array(bigger.cameras[cid].position_in_body_mm) - base.cameras[cid].position_in_body_mm
+        d_gauge = np.array(moved.cameras[cid].position_in_body_mm) - base.cameras[cid].position_in_body_mm
+        predicted = np.array([budget[f"{cid}.r_bk^b.{a}"]["board_scale"] for a in "xyz"])
+        np.testing.assert_allclose(np.abs(d_scale), predicted, atol=0.02 * np.abs(predicted).max() + 1e-4)
+        np.testing.assert_allclose(d_gauge, [0.0, 0.0, -1.0], atol=2e-3)
+        assert [budget[f"{cid}.r_bk^b.{a}"]["gauge_h"] for a in "xyz"] == [0.0, 0.0, 1.0]
+    d_wt = np.array(bigger.turntable.origin_in_world_mm) - base.turntable.origin_in_world_mm
+    np.testing.assert_allclose(np.abs(d_wt), [budget[f"r_wt^w.{a}"]["board_scale"] for a in "xyz"], rtol=0.02, atol=1e-3)
+
+
+def test_cli_intrinsics_says_what_the_systematic_check_did():
+    base = ["intrinsics", *map(str, OPENCV_LEFT), "--board", "9x6", "--square", "25"]
+    checked = CliRunner().invoke(app, base)
+    assert checked.exit_code == 0, checked.output
+    assert "σ inflated by the leave-one-view-out check" in checked.stdout and "cx x2." in checked.stdout
+    assert "projection 1σ at" in checked.stdout and "valid-intrinsics region" in checked.stdout
+    plain = CliRunner().invoke(app, [*base, "--no-systematic-check", "--json"])
+    out = json.loads(plain.stdout)
+    assert out["systematic_check"] == {"jackknife_ratios": None, "sigma_scales": None}
+    checked_json = json.loads(CliRunner().invoke(app, [*base, "--json"]).stdout)
+    assert checked_json["sigma"]["cx"] > 2 * out["sigma"]["cx"] and checked_json["cx"] == out["cx"]
