@@ -706,7 +706,7 @@ class Planning:
     baseline: Baseline
 
 
-def prepare(station: PlannerStation, step_deg: float = 5.0, free_per_camera: int = 10, seed: int = 0) -> Planning:
+def prepare(station: PlannerStation, step_deg: float = 2.5, free_per_camera: int = 10, seed: int = 0) -> Planning:
     """Candidates (turntable grid, today's readings, hand-held grid, today's free frames), their
     information, each camera's observable area, and today's plan with its bound."""
     today = today_readings(station)

@@ -180,8 +180,8 @@ def test_a_hands_free_run_through_the_service_completes_and_agrees_with_the_trut
         events = follow_run(svc, run_id)
         store = svc.hub.store
         assert store.get_run(run_id).state.value == "done", store.get_run(run_id).message
+        frames = store.frames(run_id)
     assert not [e for e in events if e["type"] == "operator_prompt" and e["payload"].get("kind") == "hold_board"]
-    frames = store.frames(run_id)
     assert not [f for f in frames if f.kind == "free"]
     planned = capture_order(info_plan(sf))
     assert [f.frame_id for f in frames if f.kind == "turntable"] == [p[0] for p in planned]
