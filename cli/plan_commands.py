@@ -13,6 +13,8 @@ from pathlib import Path
 
 import typer
 
+from cli.errors import one_line_errors
+
 
 def _station_file(station: str, scenario: str, seed: int):  # noqa: ANN202 - a drivers.station_file.StationFile
     import asyncio
@@ -90,6 +92,7 @@ def _print(doc: dict) -> None:
                        f"{r['distance_mm']:.0f} mm away, tilted {r['tilt_deg']:.0f}° about {r['tilt_axis']}")
 
 
+@one_line_errors
 def plan(
     station: str = typer.Option("sim", help="a station file, or 'sim' for the simulated station's nominal file"),
     scenario: str = typer.Option("paper", help="scenario of the simulated station (with --station sim)"),
