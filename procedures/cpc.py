@@ -598,7 +598,15 @@ class TurntableCapture(Step):
             if bound is not None:  # the information planner's bound once this frame is in: worst σ / target
                 ctx.emit("predicted_sigma", frame_id=fid, worst_ratio=bound[n - 1][0], worst=bound[n - 1][1],
                          target_met=bound[n - 1][0] <= 1.0)
-        return {"frames": len(planned), "retaken": retaken}
+        out = {"frames": len(planned), "retaken": retaken}
+        if bound is not None:  # hands-free: the planner's bound for the captured plan, for the report
+            plan = info_plan(station)
+            finite = lambda d: {k: (v if np.isfinite(v) else None) for k, v in d.items()}  # noqa: E731
+            out["predicted"] = {"sigma": finite(plan.prediction.extrinsics()),
+                                "projection_px": finite(plan.prediction.projection_px),
+                                "worst_ratio": bound[-1][0] if bound else None, "met": plan.met,
+                                "shortfall": plan.shortfall}
+        return out
 
 
 def write_manifest(ctx: StepContext, truth: dict | None) -> Path:
@@ -736,7 +744,8 @@ class Report(Step):
             operator=ctx.store.get_run(ctx.run_id).requested_by, outputs=ctx.outputs).encode())
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
                 "verify": ctx.outputs.get("verify", {}), "preconditions": preconditions,
-                "export_warnings": solve.get("export_warnings", {})}
+                "export_warnings": solve.get("export_warnings", {}),
+                "predicted": ctx.outputs.get("turntable_capture", {}).get("predicted")}
 
 
 def cpc_sequence(config: dict) -> list[Step]:

@@ -181,6 +181,7 @@ def test_a_hands_free_run_through_the_service_completes_and_agrees_with_the_trut
         store = svc.hub.store
         assert store.get_run(run_id).state.value == "done", store.get_run(run_id).message
         frames = store.frames(run_id)
+        report = store.step_outputs(run_id)["report"]
     assert not [e for e in events if e["type"] == "operator_prompt" and e["payload"].get("kind") == "hold_board"]
     assert not [f for f in frames if f.kind == "free"]
     planned = capture_order(info_plan(sf))
@@ -188,6 +189,9 @@ def test_a_hands_free_run_through_the_service_completes_and_agrees_with_the_trut
     bound = [e["payload"] for e in events if e["type"] == "predicted_sigma"]
     assert [b["frame_id"] for b in bound] == [p[0] for p in planned]
     assert bound[-1]["worst_ratio"] < bound[0]["worst_ratio"]
+    # The report carries the planner's bound of the captured plan beside the result's σ.
+    assert report["predicted"]["worst_ratio"] == pytest.approx(bound[-1]["worst_ratio"])
+    assert len(report["predicted"]["sigma"]) == 24 and report["predicted"]["shortfall"]
     folder = tmp_path / "runs" / run_id
     ds = load_dataset(folder / "dataset")
     truth, result = ds.truth_result(), load_result(folder / "result.json")
