@@ -12,9 +12,10 @@ import typer
 from solver.beacons import BlobSettings, detect_blobs
 from solver.dataset import DatasetError, decode_png, load_result
 from solver.navigation import (
-    PRIOR_GATE_SIGMA, PRIOR_SIGMA_DEG, PRIOR_SIGMA_MM, NavigationError, NavigationRefused, Pose, Rig, load_beacons_csv,
-    navigate,
+    PRIOR_GATE_SIGMA, PRIOR_SIGMA_DEG, PRIOR_SIGMA_MM, NavigationError, NavigationRefused, Pose, Rig,
+    calibration_covariance_from, load_beacons_csv, navigate, unknown_sigma_cameras,
 )
+from solver.uncertainty import CovarianceError, load_covariance
 
 JSON_KEYS = ("euler_213_deg", "position_mm", "sigma", "beacons", "rms_px", "source")
 """``--json`` prints exactly these (issue 7's, and ``source``); rejected, missing and unidentified blobs go to stderr."""
@@ -71,6 +72,17 @@ def human(result) -> str:  # noqa: ANN001 - NavigationResult
     return "\n".join(lines)
 
 
+def _calibration_covariance(given: Path | None, result: Path, rig: Rig) -> np.ndarray | None:
+    """The (6K, 6K) covariance of the rig's poses from covariance.json, or None without one."""
+    path = given if given is not None else result.with_name("covariance.json")
+    if given is None and not path.is_file():
+        return None
+    try:
+        return calibration_covariance_from(load_covariance(path), rig.ids)
+    except (CovarianceError, NavigationError) as exc:
+        _fail(str(exc))
+
+
 def _fail(message: str) -> None:
     """One line on stderr, exit EXIT_BAD_INPUT: no traceback, no usage box."""
     typer.echo(f"error: {message}", err=True)
@@ -99,6 +111,10 @@ def navigate_command(
              "level): without a prior, resolves three beacons where one candidate alone is inside the bound."),
     no_calibration_sigma: bool = typer.Option(False, "--no-calibration-sigma",
                                               help="Leave the result's calibration 1σ out of the pose's 1σ."),
+    covariance: Path | None = typer.Option(
+        None, "--covariance",
+        help="The calibration's full covariance (covariance.json, docs/FORMATS.md), cross-camera terms included; "
+             "default: covariance.json beside --result when it exists, else the result's 1σ as independent."),
 ) -> None:
     """Pose of the body (Euler 2-1-3 of C_w^b, O_b in mm) and its 1σ, beacons identified automatically.
 
@@ -135,6 +151,12 @@ def navigate_command(
     t1 = time.perf_counter()
     rig = Rig.from_result(doc, sizes)
     rig = Rig({cid: rig.cameras[cid] for cid in doc.cameras})
+    calibration_covariance = None
+    if not no_calibration_sigma:
+        calibration_covariance = _calibration_covariance(covariance, result, rig)
+        for cid in unknown_sigma_cameras(doc):
+            typer.echo(f"note: {result} has no σ for camera {cid}'s pose (not estimated): its calibration "
+                       "uncertainty is left out of the pose's σ", err=True)
     prior = None
     if prior_euler is not None or prior_position is not None:
         prior = Pose.from_euler(_triple(prior_euler, "--prior-euler") or [0.0, 0.0, 0.0],
@@ -143,7 +165,7 @@ def navigate_command(
         nav = navigate(detections, rig, beacon_map, prior=prior, prior_sigma_deg=prior_sigma_deg,
                        prior_sigma_mm=prior_sigma_mm, centroid_sigma_px=centroid_sigma,
                        include_calibration=not no_calibration_sigma, fallback_to_prior=prior is not None,
-                       max_tilt_deg=max_tilt_deg)
+                       max_tilt_deg=max_tilt_deg, calibration_covariance=calibration_covariance)
     except NavigationRefused as exc:
         typer.echo(f"no pose: {exc}", err=True)
         raise typer.Exit(EXIT_REFUSED) from None

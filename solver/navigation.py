@@ -60,7 +60,7 @@ import itertools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import TYPE_CHECKING, Iterable, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -70,6 +70,9 @@ from solver.dataset import ResultDocument
 from solver.frames import (
     Mat3, Vec3, euler213_sigma_deg, euler213_to_matrix, matrix_to_euler213, matrix_to_rotvec, rotvec_to_matrix,
 )
+
+if TYPE_CHECKING:  # only for the annotation: navigation reads a sidecar through its public methods
+    from solver.uncertainty import Covariance
 
 Array = NDArray[np.float64]
 
@@ -574,6 +577,29 @@ def diagonal_calibration_covariance(rig: Rig, extrinsics_only: bool = False) -> 
     """
     cols = [CALIBRATION_BLOCK.index(n) for n in (EXTRINSIC_PARAMETERS if extrinsics_only else CALIBRATION_BLOCK)]
     return np.diag(np.concatenate([rig.cameras[c].sigma[cols] ** 2 for c in rig.ids]))
+
+
+def calibration_covariance_from(covariance: "Covariance", ids: Sequence[str]) -> Array:
+    """(6K, 6K) calibration covariance for ``navigate`` from a covariance.json sidecar (docs/FORMATS.md).
+
+    ``covariance`` is solver.uncertainty.Covariance; cameras in ``ids`` order (Rig.ids), each block
+    EXTRINSIC_PARAMETERS: rotation of C_k^b about the body axes (rad), then r_bk^b (mm), with the
+    cross-camera blocks the joint solve estimated (they come from the shared C_t^w and gauge).
+    """
+    missing = [c for c in ids if c not in covariance.cameras]
+    if missing:
+        raise NavigationError(f"the covariance file has no camera {missing} (it has {covariance.cameras})")
+    return np.block([[covariance.cross(a, b, angles="rad") for b in ids] for a in ids])
+
+
+def unknown_sigma_cameras(result: ResultDocument) -> list[str]:
+    """Cameras of ``result`` with a σ the solver did not estimate (null in result.json, e.g. method=paper):
+    their calibration uncertainty is left out of a pose's σ, and a caller should say so."""
+    out = []
+    for cid, c in result.cameras.items():
+        if c.sigma is None or bool(np.isnan(c.sigma.vector()[9:]).any()):
+            out.append(cid)
+    return out
 
 
 def _check_calibration_covariance(rig: Rig, cov: ArrayLike | None) -> Array | None:
