@@ -19,6 +19,7 @@ import dataclasses
 import errno
 import hashlib
 import json
+import logging
 import shutil
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,8 @@ from solver.pipeline import solve_dataset
 from solver.certificate import certificate_from_folder
 from solver.uncertainty import write_covariance_beside
 from solver.planning import board_view, order_for_travel, plan_camera
+
+log = logging.getLogger(__name__)
 
 MAX_ADJUSTMENTS = 12
 LEVELLING_READINGS = 3
@@ -164,8 +167,18 @@ async def capture_frame(ctx: StepContext, camera_id: str):  # noqa: ANN201 - a d
     raise AssertionError("unreachable")
 
 
+async def measure_force(devices: StationDevices) -> SpecificForce:
+    """One accelerometer reading; a garbled exchange the driver could not resynchronise from (a
+    ProtocolError: never a number) is asked once more before it pauses the run."""
+    try:
+        return await devices.measure()
+    except ProtocolError as exc:
+        log.warning("accelerometer: %s; asking once more", exc)
+        return await devices.measure()
+
+
 async def averaged_force(devices: StationDevices, n: int = LEVELLING_READINGS) -> SpecificForce:
-    forces = [await devices.measure() for _ in range(n)]
+    forces = [await measure_force(devices) for _ in range(n)]
     return SpecificForce(*np.mean([[f.ax, f.ay, f.az] for f in forces], axis=0).tolist())
 
 
@@ -220,7 +233,7 @@ class Placement:
 
 
 async def measure_placement(devices: StationDevices, n: int = LEVELLING_READINGS) -> Placement:
-    forces = np.array([[f.ax, f.ay, f.az] for f in [await devices.measure() for _ in range(n)]])
+    forces = np.array([[f.ax, f.ay, f.az] for f in [await measure_force(devices) for _ in range(n)]])
     return Placement(SpecificForce(*forces.mean(axis=0).tolist()), tuple(forces.std(axis=0, ddof=1).tolist()))
 
 

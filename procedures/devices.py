@@ -130,9 +130,11 @@ def check_pose(devices: "StationDevices", reading: tuple[float, float], target: 
 
 
 async def go_to_pose(devices: "StationDevices", main_deg: float, aux_deg: float, what: str) -> tuple[float, float]:
-    """Command (main, aux) degrees, wait until in position and read the pose back; returns the
-    reading (deg). PoseNotReached if it is outside ``pose_tolerance_deg``; the driver's errors pass."""
-    await devices.turntable.wait_idle()  # a table left moving (a jog, a crash mid-move) ends its motion first
+    """Command (main, aux) degrees (homing first if the controller has lost its reference), wait
+    until in position and read the pose back; returns the reading (deg). PoseNotReached if it is outside ``pose_tolerance_deg``; the driver's errors pass."""
+    status = await devices.turntable.wait_idle()  # a table left moving (a jog, a crash mid-move) ends its motion first
+    if not status.homed:  # a controller without its reference refuses moves: home it first
+        await go_home(devices)
     await devices.turntable.move_to(main_deg, aux_deg)
     reading = await devices.turntable.read_position()
     return check_pose(devices, reading, (main_deg, aux_deg), what)
