@@ -57,8 +57,9 @@ def wrap(a: np.ndarray) -> np.ndarray:
 PRIOR_LEVELS_DEG = (0.5, 2.0, 5.0, 10.0)
 """Heading error SD of the priors (a turntable whose zero is not the beacon frame's); position SD PRIOR_POSITION_MM."""
 PRIOR_POSITION_MM = 30.0
-RIGHT_DEG, RIGHT_MM = 1.0, 10.0
-"""A pose is right when its beacons are the ones in view and it is within these of the truth (poses are ~0.15°, ~1.5 mm)."""
+RIGHT_SIGMA = 5.0
+"""A pose is right when its beacons are the ones in view and every component is within this many of its reported σ
+of the truth (a weak geometry has a σ of 0.7° and 7 mm: a fixed bound would call its right poses wrong)."""
 
 
 def run_draw(args: tuple[int, str | None, float, tuple[float, ...]]) -> list[dict]:
@@ -131,7 +132,7 @@ def run_draw(args: tuple[int, str | None, float, tuple[float, ...]]) -> list[dic
 def _right(out: dict, visible: dict[str, list[str]]) -> bool:
     ids_ok = all(set(out["ids"].get(k, [])) <= set(v) for k, v in visible.items())
     err = np.asarray(out["err"])
-    return bool(ids_ok and np.all(np.abs(err[:3]) < RIGHT_DEG) and np.all(np.abs(err[3:]) < RIGHT_MM))
+    return bool(ids_ok and np.all(np.abs(err) <= RIGHT_SIGMA * np.asarray(out["sigma"])))
 
 
 def _pose_record(nav, psi: float) -> dict:  # noqa: ANN001
@@ -158,11 +159,16 @@ def main() -> None:
     levels = tuple(float(x) for x in a.levels.split(","))
     t0 = time.perf_counter()
     jobs = [(d, a.result, a.centroid_sigma, levels) for d in range(1, a.draws + 1)]
-    if a.workers > 1:
-        with ProcessPoolExecutor(a.workers) as ex:
-            per_draw = list(ex.map(run_draw, jobs))
-    else:
-        per_draw = [run_draw(j) for j in jobs]
+    per_draw = []
+    with ProcessPoolExecutor(max(a.workers, 1)) as ex:
+        for recs_d in ex.map(run_draw, jobs):      # a line per draw as it completes (partial figures if cut short)
+            per_draw.append(recs_d)
+            enough_d = [r for r in recs_d if r["n_true"] >= 3]
+            print(f"draw {recs_d[0]['draw']}: {len(enough_d)} headings with >= 3 beacons; per prior SD "
+                  "wrong / right: " + ", ".join(
+                      f"{lv:g}° {sum('err' in r['priors'][lv] and not r['priors'][lv]['right'] for r in recs_d)}"
+                      f" / {sum(r['priors'][lv].get('right', False) for r in enough_d)}" for lv in levels)
+                  + f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
     recs = [r for d in per_draw for r in d]
     elapsed = time.perf_counter() - t0
     n_head = len(per_draw[0])
@@ -177,7 +183,7 @@ def main() -> None:
     print("    beacons in view:  " + "  ".join(f"{n}: {c}" for n, c in enumerate(counts) if c))
     print(f"    >= 3 beacons: {len(enough)} of {len(recs)} ({len(enough) / a.draws:.1f} of {n_head} headings per draw)")
     print(f"    priors: heading error ~ N(0, SD), position error ~ N(0, {PRIOR_POSITION_MM:g} mm) per axis, "
-          f"passed as the prior's 1σ; right = the beacons in view and within {RIGHT_DEG:g}° / {RIGHT_MM:g} mm")
+          f"passed as the prior's 1σ; right = the beacons in view and within {RIGHT_SIGMA:g}σ (reported) of the truth")
     print(f"    {'prior SD':>9} {'wrong poses':>12} {'right (>=3)':>14} {'refused (>=3)':>24} {'< 3 beacons':>24}")
     for level in levels:
         got = [r["priors"][level] for r in recs]

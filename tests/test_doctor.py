@@ -19,6 +19,8 @@ from drivers.station_file import dump_station, load_station
 from drivers.turntable import Turntable
 from procedures.commissioning import (
     MAX_SATURATED,
+    _camera_seeing_the_board,
+    board_viewer,
     MIN_CONTRAST,
     analyse_board_image,
     check_accelerometer,
@@ -84,6 +86,10 @@ def test_the_doctor_passes_on_the_simulated_station(sf, sim):
     move = found[("turntable", "small move")]
     assert move.status == "pass" and move.values["error_deg"] < move.values["tolerance_deg"]
     assert max(abs(a) for a in move.values["seen_deg"]) == pytest.approx(1.0, abs=0.01)
+    # and the camera that sees the board saw it move (1 deg on both axes: tens of pixels)
+    assert f"camera {BOARD_CAMERA} saw the board move" in move.detail and move.values["image_shift_px"] > 10
+    link = found[("cameras", "link")]
+    assert link.status == "pass" and set(link.values["per_camera"]) == set(sf.cameras)
     assert found[("turntable", "identity")].values["model_id"] == 0x5153
     noise = found[("accelerometer", "noise")]
     assert noise.status == "pass" and 0.5 < noise.values["ratio"] < 2.0
@@ -115,9 +121,16 @@ def test_a_wrong_model_id_is_named(sf, sim):
 
 def test_an_encoder_that_does_not_follow_is_named(sf, sim):
     fault(sim, "encoder_stuck")
-    checks = by_check(asyncio.run(check_turntable(sf)))
+    seeing = _camera_seeing_the_board(sf)
+    assert seeing is not None and seeing[0] == BOARD_CAMERA
+    try:
+        viewer = (seeing[0], board_viewer(seeing[1], sf.board, 5.0))
+        checks = by_check(asyncio.run(check_turntable(sf, viewer=viewer)))
+    finally:
+        seeing[1].close()
     move = checks[("turntable", "small move")]
     assert move.status == "fail" and "was not made" in move.detail and "encoder does not follow" in move.advice
+    assert move.detail.endswith("px") and f"camera {BOARD_CAMERA} saw the board move" in move.detail  # it did turn
     fault(sim, "modbus_ok")
     home(sf)  # the axes moved while the encoder was stuck: back to zero for the next checks
 
@@ -191,3 +204,38 @@ def test_the_doctor_on_a_foreign_turntable_profile_and_accelerometer_dialect():
         assert checks[("turntable", "small move")].status == "pass"
         assert checks[("accelerometer", "noise")].status == "pass"
         assert checks[("accelerometer", "identity")].values["serial"] == "SIM0001"
+
+
+def test_mfns_cameras_lists_the_gentl_devices_with_their_serials():
+    import genicam
+
+    viky = Path(genicam.__file__).parent / "viky.cti"
+    out = subprocess.run([str(ROOT / ".venv/bin/mfns"), "cameras", "--cti", str(viky), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    devices = json.loads(out.stdout)
+    assert sorted(d["serial"] for d in devices) == ["0", "1", "2"]
+    assert all(d["model"] == "Viky" and d["url"] == f"gentl://{d['serial']}?cti={viky.resolve()}" for d in devices)
+    # each URL opens that very camera
+    with camera_from_url(devices[1]["url"], name="y") as cam:
+        assert cam.info.serial == "1"
+    missing = subprocess.run([str(ROOT / ".venv/bin/mfns"), "cameras", "--cti", "/nonexistent/x.cti"],
+                             capture_output=True, text=True, timeout=120)
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
+
+
+def test_the_fast_subset_on_a_runs_open_devices_names_a_saturated_board(sf, sim):
+    from procedures.commissioning import preparation_checks
+    from procedures.devices import open_devices
+
+    async def go():
+        async with open_devices(sf) as devices:
+            clean = by_check(await preparation_checks(devices))
+            fault(sim, "camera_saturate", camera=BOARD_CAMERA)
+            bright = by_check(await preparation_checks(devices))
+        return clean, bright
+    clean, bright = asyncio.run(asyncio.wait_for(go(), 120))
+    assert clean[("turntable", "status")].status == "pass" and clean[("accelerometer", "noise")].status == "pass"
+    assert clean[(f"camera {BOARD_CAMERA}", "histogram")].status == "pass"
+    assert bright[(f"camera {BOARD_CAMERA}", "histogram")].status == "fail"
+    assert "saturated" in bright[(f"camera {BOARD_CAMERA}", "histogram")].detail
