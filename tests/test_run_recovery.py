@@ -33,8 +33,8 @@ def sim(tech: httpx.Client, station_name: str, action: str, **body) -> None:
 
 def test_an_early_confirm_is_refused_and_a_failed_step_is_redone_to_completion(svc, station):
     name = station.station_file().name
-    per_camera = 3
-    config = {"skip": ["levelling", "laser_alignment", "solve", "verify", "report"],
+    per_camera = 4
+    config = {"skip": ["levelling", "laser_alignment", "verify", "report"],
               "turntable_frames_per_camera": per_camera}
     seen: dict = {"refusals": [], "frames": [], "offers": [], "detail_prompt": None}
     with svc.client(Role.technician) as tech:
@@ -75,6 +75,8 @@ def test_an_early_confirm_is_refused_and_a_failed_step_is_redone_to_completion(s
                     assert tech.post(f"/api/runs/{run_id}/confirm", json={"step": p["step"], "inputs": {}}).status_code == 200
             elif ev["type"] == "redo_offered":
                 seen["offers"].append(p)
+            elif ev["type"] == "state" and p["state"] == "paused" and len(seen["offers"]) > 1:
+                tech.post(f"/api/runs/{run_id}/abort")  # a second offer: not this test's; the asserts say which
             elif ev["type"] == "state" and p["state"] == "paused" and seen["offers"] and "redo_detail" not in seen:
                 seen["redo_detail"] = tech.get(f"/api/runs/{run_id}").json()
                 # a redo of a step that has not run is refused with the reason
@@ -86,7 +88,7 @@ def test_an_early_confirm_is_refused_and_a_failed_step_is_redone_to_completion(s
                 break
         final = tech.get(f"/api/runs/{run_id}").json()
         frames = tech.get(f"/api/runs/{run_id}/frames").json()
-    assert final["state"] == "done", final["message"]
+    assert final["state"] == "done", (final["message"], seen["offers"])
 
     # the early confirm: refused with the reason, and the detail said so before it was tried
     (code, body), (code2, body2) = seen["refusals"]
@@ -122,6 +124,9 @@ def test_an_early_confirm_is_refused_and_a_failed_step_is_redone_to_completion(s
 def test_home_from_a_dirty_pose_ends_homed_at_the_home_pose(svc, station):
     name = station.station_file().name
     with svc.client(Role.technician) as tech:
+        # the controller may not have its reference yet (a fresh station): Home establishes it first
+        first = tech.post(f"/api/stations/{name}/home")
+        assert first.status_code == 200 and first.json()["reached"]["homed"], first.text
         r = tech.post(f"/api/stations/{name}/jog", json={"main_deg": 30.0, "aux_deg": 10.0})
         assert r.status_code == 200, r.text
         main, aux = station.true_angles()
@@ -141,8 +146,8 @@ def test_home_from_a_dirty_pose_ends_homed_at_the_home_pose(svc, station):
 
 def test_a_preview_inside_its_own_run_is_served_and_never_a_500_around_an_abort(svc, station):
     name = station.station_file().name
-    config = {"skip": ["levelling", "laser_alignment", "free_frames", "solve", "verify", "report"],
-              "turntable_frames_per_camera": 3}
+    config = {"skip": ["levelling", "laser_alignment", "free_frames", "verify", "report"],
+              "turntable_frames_per_camera": 3}  # aborted during the capture, long before the solve
     with svc.client(Role.technician) as tech:
         run_id = tech.post("/api/runs", json={"station": name, "config": config}).json()["id"]
         wait_for(lambda: tech.get(f"/api/runs/{run_id}").json()["state"] == "waiting_for_operator", 120, "the prompt")
