@@ -293,7 +293,7 @@ def test_the_device_panel_says_what_it_did(page, service):
     expect(page.locator("#status-table")).to_contain_text("Main axis")
     page.click("#home")
     expect(page.locator("main .message.info")).to_contain_text("Homing both axes")  # said at once
-    expect(page.locator("main .message.info")).to_have_text(re.compile(r"^Homed: main -?\d+\.\d{4}°, aux -?\d+\.\d{4}°\.$"))
+    expect(page.locator("main .message.info")).to_have_text(re.compile(r"^Homed: main -?0\.00\d\d°, aux -?0\.00\d\d°\.$"))  # at home
     expect(page.locator("#jog")).to_be_enabled()
     shots(page, "homed")
     page.fill("#jog-main", "20")

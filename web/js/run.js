@@ -7,6 +7,7 @@ import { go, may, onLeave, session } from "./app.js";
 import { act, button, clear, fmt, fmtDuration, fmtTime, h, messageBox } from "./dom.js";
 import { bubbleLevel, coverageMap, dial, laserTrace } from "./plot.js";
 import { STEPS, stateBadge } from "./runs.js";
+import { nearGimbalLock } from "./results.js";
 import { ActiveClock, STATUS_BADGE, STATUS_TEXT, TERMINAL, humanize, overall, stepDurations, stepStatus, stepTitle, wasAborted } from "./runclock.js";
 
 const OPERATOR_STEPS = new Set(["preparation", "levelling", "laser_alignment", "free_frames", "navigation"]);
@@ -167,6 +168,8 @@ export async function runPage(el, runId) {
   function currentProgress() {
     const name = st.live;
     if (!name || TERMINAL.has(st.state)) return null;
+    const elapsed0 = st.stepStarted[name] !== undefined ? (st.clock.at() - st.stepStarted[name]) / 1000 : 0;
+    if (["failed", "aborted"].includes(status(name))) return { name, fraction: 0, leftS: null, elapsedS: elapsed0 };  // to be redone
     const p = st.progress, s0 = st.progressStart;
     const elapsedS = st.stepStarted[name] !== undefined ? (st.clock.at() - st.stepStarted[name]) / 1000 : 0;
     let leftS = null, fraction = null;
@@ -676,10 +679,13 @@ export async function runPage(el, runId) {
           if (k === key) return;  // rebuilt only when it changes: a click on a download stays a click
           key = k;
           clear(out, h("p", {}, "The run is complete. ", h("a", { href: `#/results/${encodeURIComponent(runId)}`, id: "report-results" }, "Open the results page"), "."),
-            h("table", { class: "table compact", id: "report-table" }, h("thead", {}, h("tr", {}, ["Camera", "Euler 2-1-3 (°)", "1σ (°)", "Position in body (mm)", "1σ (mm)"].map((t) => h("th", { scope: "col" }, t)))),
-              h("tbody", {}, Object.entries(o.summary || {}).map(([c, v]) => h("tr", {}, h("th", { scope: "row" }, c),
-                h("td", {}, v.euler_213_deg.map((x) => fmt(x, 3)).join(", ")), h("td", {}, v.sigma.euler_213_deg.map((x) => fmt(x, 4)).join(", ")),
+            h("table", { class: "table compact", id: "report-table" }, h("thead", {}, h("tr", {}, ["Camera", "Rotation 1σ about body X, Y, Z (°)", "Euler 2-1-3 (°)", "Euler 1σ (°)", "Position in body (mm)", "1σ (mm)"].map((t) => h("th", { scope: "col" }, t)))),
+              h("tbody", {}, Object.entries(o.summary || {}).map(([c, v]) => h("tr", { dataset: { camera: c, gimbal: nearGimbalLock(v) ? "near" : "" } }, h("th", { scope: "row" }, c),
+                h("td", { class: "lead" }, (v.sigma.rotation_body_deg || []).map((x) => fmt(x, 4)).join(", ")),
+                h("td", {}, v.euler_213_deg.map((x) => fmt(x, 3)).join(", ")),
+                h("td", { class: nearGimbalLock(v) ? "ill" : null }, v.sigma.euler_213_deg.map((x) => fmt(x, 4)).join(", "), nearGimbalLock(v) ? h("span", { class: "ill-mark" }, " †") : null),
                 h("td", {}, v.position_in_body_mm.map((x) => fmt(x, 2)).join(", ")), h("td", {}, v.sigma.position_in_body_mm.map((x) => fmt(x, 3)).join(", ")))))),
+            Object.values(o.summary || {}).some(nearGimbalLock) ? h("p", { class: "note", id: "report-gimbal-note" }, `† ${Object.entries(o.summary).filter(([, v]) => nearGimbalLock(v)).map(([c, v]) => `camera ${c}: φ = ${fmt(v.euler_213_deg[0], 2)}°`).join(", ")}, within 5° of 90°: its 2-1-3 Euler angles are near gimbal lock (θ and ψ trade off, so their σ are large); the σ about the body axes is the measure to read.`) : null,
             downloads(runId, box, detail.files?.length ? detail.files : undefined, reportResult));
         },
       };
@@ -687,7 +693,10 @@ export async function runPage(el, runId) {
   };
 
   /** The live step's progress event, marked live (its time left runs on the active clock). */
-  function liveProgress() { return st.progress ? { ...st.progress, live: true } : null; }
+  function liveProgress() {
+    const failed = st.live && ["failed", "aborted"].includes(status(st.live));  // its progress is no longer true
+    return st.progress && !failed ? { ...st.progress, live: true } : null;
+  }
 
   function progressView() {
     const bar = h("progress", { max: 1, value: 0, id: "progress-bar", "aria-label": "Progress" });
