@@ -19,6 +19,7 @@ import dataclasses
 import errno
 import hashlib
 import json
+import logging
 import shutil
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ import numpy as np
 from drivers.accelerometer import SpecificForce, tilt
 from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, LimitError, ProtocolError
 from drivers.station_file import StationFile
+from procedures.commissioning import commissioning_warnings
 from procedures.devices import HOME_POSE_DEG, StationDevices, check_pose, go_home, go_to_pose
 from procedures.engine import PauseRequested, RedoOffered, Step, StepContext, StepFailed
 from procedures.guidance import (
@@ -44,10 +46,14 @@ from solver.detection import detect_board
 from solver.initial import ObservabilityError
 from solver.intrinsics import CalibrationError
 from solver.paper_method import PaperMethodError
-from solver.exports import kalibr_camchain, opencv_yaml
+from solver.exports import kalibr_camchain, kalibr_losses, opencv_yaml
 from solver.model import FrameObservation
 from solver.pipeline import solve_dataset
-from solver.planning import order_for_travel, plan_camera
+from solver.certificate import certificate_from_folder
+from solver.uncertainty import write_covariance_beside
+from solver.planning import board_view, order_for_travel, plan_camera
+
+log = logging.getLogger(__name__)
 
 MAX_ADJUSTMENTS = 12
 LEVELLING_READINGS = 3
@@ -162,8 +168,18 @@ async def capture_frame(ctx: StepContext, camera_id: str):  # noqa: ANN201 - a d
     raise AssertionError("unreachable")
 
 
+async def measure_force(devices: StationDevices) -> SpecificForce:
+    """One accelerometer reading; a garbled exchange the driver could not resynchronise from (a
+    ProtocolError: never a number) is asked once more before it pauses the run."""
+    try:
+        return await devices.measure()
+    except ProtocolError as exc:
+        log.warning("accelerometer: %s; asking once more", exc)
+        return await devices.measure()
+
+
 async def averaged_force(devices: StationDevices, n: int = LEVELLING_READINGS) -> SpecificForce:
-    forces = [await devices.measure() for _ in range(n)]
+    forces = [await measure_force(devices) for _ in range(n)]
     return SpecificForce(*np.mean([[f.ax, f.ay, f.az] for f in forces], axis=0).tolist())
 
 
@@ -192,9 +208,10 @@ class Preparation(Step):
             "hand-held board out of the cameras' views and put the accelerometer on the turntable's mounting "
             f"surface; check that the station file '{station.name}' names these devices. Confirm when ready.",
             kind="prepare_station")
+        checks = await commissioning_warnings(ctx)  # the doctor's fast subset (procedures/commissioning.py)
         status = await guarded("turntable", go_home(ctx.devices))
         return {"identities": ctx.devices.identities, "homed": bool(status.homed),
-                "pose_deg": [status.main_deg, status.aux_deg], "lab_reset": found}
+                "pose_deg": [status.main_deg, status.aux_deg], "lab_reset": found, "checks": checks}
 
 
 PLACEMENT_NOISE_SIGMAS = 5.0
@@ -218,7 +235,7 @@ class Placement:
 
 
 async def measure_placement(devices: StationDevices, n: int = LEVELLING_READINGS) -> Placement:
-    forces = np.array([[f.ax, f.ay, f.az] for f in [await devices.measure() for _ in range(n)]])
+    forces = np.array([[f.ax, f.ay, f.az] for f in [await measure_force(devices) for _ in range(n)]])
     return Placement(SpecificForce(*forces.mean(axis=0).tolist()), tuple(forces.std(axis=0, ddof=1).tolist()))
 
 
@@ -338,6 +355,8 @@ class LaserAlignment(Step):
         try:
             for iteration in range(1, MAX_ADJUSTMENTS + 1):
                 points, used, poses = [], [], []
+                # a new sweep: what the last one showed no longer holds (the board was turned since)
+                ctx.emit("sweep_started", sweep=iteration, aux_deg=list(sweep), main_deg=plan.facing_deg[0], camera=ref)
                 for n, aux in enumerate(sweep):
                     await ctx.checkpoint()
                     pose = await guarded("turntable", go_to_pose(dev, plan.facing_deg[0], aux, f"laser sweep {n + 1}"))
@@ -490,6 +509,38 @@ def planned_turntable_frames(station: StationFile, per_camera: int = TURNTABLE_F
     return [by_reading[r].pop(0) for r in order]
 
 
+def planner_station(station: StationFile, corner_noise_px: float = 0.1) -> "PlannerStation":
+    """The station file as solver/info_planner.py sees it: nominal geometry, board corners, motion profile."""
+    from solver.info_planner import MotionProfile, PlannerStation
+
+    tt = station.turntable
+    return PlannerStation(station.geometry(), station.board.object_points(),
+                          MotionProfile(tt.max_speed_deg_s, tt.accel_deg_s2, tt.settle_s),
+                          tt.accuracy_arcsec, corner_noise_px, station.tolerances.capture_margin_px)
+
+
+_INFO_PLANS: dict[str, Any] = {}
+
+
+def info_plan(station: StationFile, free_frames: bool = False):  # noqa: ANN201 - a solver.info_planner.InfoPlan
+    """The information-based plan of this station (solver/info_planner.py), computed once per
+    station file and process (a few seconds), so the capture, a resume and the verify step see one plan."""
+    from solver.info_planner import plan_capture, prepare
+
+    key = f"{free_frames}:{station.model_dump_json()}"
+    if key not in _INFO_PLANS:
+        _INFO_PLANS[key] = plan_capture(prepare(planner_station(station)), free_frames=free_frames)
+    return _INFO_PLANS[key]
+
+
+def hands_free(config: dict) -> bool:
+    """The run config's ``free_frames = false``: no hand-held frames, the turntable poses from the information planner."""
+    value = config.get("free_frames", True)
+    if not isinstance(value, bool):
+        raise StepFailed(f"run config: free_frames must be true or false, not {value!r}")
+    return not value
+
+
 def frames_per_camera(config: dict) -> int:
     """The run config's ``turntable_frames_per_camera`` (default 11), checked: StepFailed says what is wrong."""
     n = config.get("turntable_frames_per_camera", TURNTABLE_FRAMES)
@@ -506,9 +557,12 @@ def checked_plan(ctx: StepContext) -> list[tuple[str, str, float, float]]:
     """The planned turntable frames of this run, every target checked against the station's limits
     before anything moves: a run never starts a capture it would have to break off at a limit."""
     station = station_of(ctx)
-    n = frames_per_camera(ctx.config)
     try:
-        planned = planned_turntable_frames(station, n)
+        if hands_free(ctx.config):
+            from solver.info_planner import capture_order
+            planned = capture_order(info_plan(station))
+        else:
+            planned = planned_turntable_frames(station, frames_per_camera(ctx.config))
     except ValueError as exc:  # the planner: no pose within the limits shows a camera the whole board
         raise StepFailed(f"capture plan: {exc}") from exc
     limits = ctx.devices.limits
@@ -525,7 +579,11 @@ class TurntableCapture(Step):
 
     async def run(self, ctx: StepContext) -> dict:
         station, dev = station_of(ctx), ctx.devices
+        if hands_free(ctx.config):  # a few seconds of planning: off the event loop, then cached
+            await asyncio.to_thread(info_plan, station)
         planned = checked_plan(ctx)
+        bound = ([(p.worst_ratio, p.worst) for p in info_plan(station).poses if p.kind == "turntable"]
+                 if hands_free(ctx.config) else None)
         done = {f.frame_id for f in ctx.store.frames(ctx.run_id)}
         retaken = []
         # A resumed run may find the table still moving (a crash mid-move) or without its reference:
@@ -552,7 +610,18 @@ class TurntableCapture(Step):
             save_frame(ctx, fid, cid, "turntable", frame.image, reading, frame_counter=frame.frame_counter,
                        planned_deg=[main, aux])
             ctx.progress(n, len(planned), f"{fid} at main {reading[0]:.4f}°, aux {reading[1]:.4f}°")
-        return {"frames": len(planned), "retaken": retaken}
+            if bound is not None:  # the information planner's bound once this frame is in: worst σ / target
+                ctx.emit("predicted_sigma", frame_id=fid, worst_ratio=bound[n - 1][0], worst=bound[n - 1][1],
+                         target_met=bound[n - 1][0] <= 1.0)
+        out = {"frames": len(planned), "retaken": retaken}
+        if bound is not None:  # hands-free: the planner's bound for the captured plan, for the report
+            plan = info_plan(station)
+            finite = lambda d: {k: (v if np.isfinite(v) else None) for k, v in d.items()}  # noqa: E731
+            out["predicted"] = {"sigma": finite(plan.prediction.extrinsics()),
+                                "projection_px": finite(plan.prediction.projection_px),
+                                "worst_ratio": bound[-1][0] if bound else None, "met": plan.met,
+                                "shortfall": plan.shortfall}
+        return out
 
 
 def write_manifest(ctx: StepContext, truth: dict | None) -> Path:
@@ -615,6 +684,10 @@ class Solve(Step):
             for cid, (w, h) in sizes.items():
                 write_atomic(ctx.folder / f"camera-{cid}.yml", opencv_yaml(result, cid, w, h).encode())
             write_atomic(ctx.folder / "camchain.yaml", kalibr_camchain(result, sizes).encode())
+            write_covariance_beside(ctx.folder, result, sizes)  # covariance.json (docs/FORMATS.md)
+        export_warnings = {"camchain.yaml": kalibr_losses(result, sizes)}
+        for message in export_warnings["camchain.yaml"]:
+            ctx.emit("warning", message=message)
         paper_note = None
         try:  # the baseline is for the record: whatever it does, it cannot fail the run
             paper = await asyncio.to_thread(solve_dataset, dataset, "paper")
@@ -623,7 +696,8 @@ class Solve(Step):
             paper_note = f"method=paper did not give a result: {type(exc).__name__}: {exc}"
             ctx.emit("warning", message=paper_note)
         return {"result": "result.json", "rms_px": result.residuals.rms_px, "paper": paper_note or "result-paper.json",
-                "rejected_frames": result.rejected_frames, "warnings": result.warnings}
+                "rejected_frames": result.rejected_frames, "warnings": result.warnings,
+                "export_warnings": {k: v for k, v in export_warnings.items() if v}}
 
 
 class Verify(Step):
@@ -638,8 +712,12 @@ class Verify(Step):
         observations, readings = [], {}
         for cid in station.cameras:
             mine = sorted(p for p in planned if p[1] == cid)  # plan order: the main sweep comes first
+            # Neighbours whose midpoint keeps the whole board in view (of one sweep, in today's plan).
+            pairs = [(a, b) for a, b in zip(mine, mine[1:])
+                     if board_view(station.geometry(), cid, (a[2] + b[2]) / 2, (a[3] + b[3]) / 2,
+                                   station.tolerances.capture_margin_px).visible] or list(zip(mine, mine[1:]))
             for k in range(VERIFY_PER_CAMERA):
-                a, b = mine[k], mine[k + 1]  # neighbours of one sweep: their midpoint keeps the board in view
+                a, b = pairs[k]
                 fid = f"{cid}-verify-{k + 1:02d}"
                 if fid not in done:  # recorded only once the board is found in it, so a redo takes it again
                     await ctx.checkpoint()
@@ -668,13 +746,27 @@ class Report(Step):
         summary = {cid: {"euler_213_deg": c["euler_213_deg"], "position_in_body_mm": c["position_in_body_mm"],
                          "sigma": {k: c["sigma"][k] for k in ("euler_213_deg", "rotation_body_deg", "position_in_body_mm")}}
                    for cid, c in result["cameras"].items()}
+        lev, laser = ctx.outputs.get("levelling", {}), ctx.outputs.get("laser_alignment", {})
+        solve = ctx.outputs.get("solve", {})
+        preconditions = {  # where each precondition was measured, as read back (deg), and how it ended
+            "levelling": {k: lev.get(k) for k in ("pose_deg", "surface_pose_deg", "tilt_arcsec", "within_tolerance",
+                                                   "override", "placement_override")} if lev else None,
+            "laser_alignment": {k: laser.get(k) for k in ("sweep_pose_deg", "within_tolerance", "override")}
+            if laser else None,
+        }
+        write_atomic(ctx.folder / "report.html", certificate_from_folder(  # the printable certificate (docs/FORMATS.md)
+            ctx.folder, run_id=ctx.run_id, station=station_of(ctx).model_dump(mode="json"),
+            operator=ctx.store.get_run(ctx.run_id).requested_by, outputs=ctx.outputs).encode())
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
-                "verify": ctx.outputs.get("verify", {})}
+                "verify": ctx.outputs.get("verify", {}), "preconditions": preconditions,
+                "export_warnings": solve.get("export_warnings", {}),
+                "predicted": ctx.outputs.get("turntable_capture", {}).get("predicted")}
 
 
 def cpc_sequence(config: dict) -> list[Step]:
     """The full CPC sequence; ``config["skip"]`` may name steps to leave out (e.g. for a re-capture).
-    With ``config["navigation"]`` the paper's Section 5 check follows the report
+    With ``config["free_frames"] = False`` there are no hand-held frames and the turntable capture
+    takes the information planner's poses (solver/info_planner.py). With ``config["navigation"]`` the paper's Section 5 check follows the report
     (procedures/navigation_step.py: navigating from the LED beacons over a full turn)."""
     from procedures.navigation_step import NavigationTurn  # it uses this module's device helpers
 
@@ -682,7 +774,9 @@ def cpc_sequence(config: dict) -> list[Step]:
     if config.get("navigation") is not None:
         steps.append(NavigationTurn())
     skip = set(config.get("skip", []))
+    if config.get("free_frames", True) is False:  # hands-free: the turntable poses come from the information planner
+        skip.add("free_frames")
     return [s for s in steps if s.name not in skip]
 
 
-__all__ = ["cpc_sequence", "planned_turntable_frames", "reference_camera"]
+__all__ = ["cpc_sequence", "planned_turntable_frames", "reference_camera", "info_plan", "planner_station"]

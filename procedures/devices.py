@@ -130,9 +130,11 @@ def check_pose(devices: "StationDevices", reading: tuple[float, float], target: 
 
 
 async def go_to_pose(devices: "StationDevices", main_deg: float, aux_deg: float, what: str) -> tuple[float, float]:
-    """Command (main, aux) degrees, wait until in position and read the pose back; returns the
-    reading (deg). PoseNotReached if it is outside ``pose_tolerance_deg``; the driver's errors pass."""
-    await devices.turntable.wait_idle()  # a table left moving (a jog, a crash mid-move) ends its motion first
+    """Command (main, aux) degrees (homing first if the controller has lost its reference), wait
+    until in position and read the pose back; returns the reading (deg). PoseNotReached if it is outside ``pose_tolerance_deg``; the driver's errors pass."""
+    status = await devices.turntable.wait_idle()  # a table left moving (a jog, a crash mid-move) ends its motion first
+    if not status.homed:  # a controller without its reference refuses moves: home it first
+        await go_home(devices)
     await devices.turntable.move_to(main_deg, aux_deg)
     reading = await devices.turntable.read_position()
     return check_pose(devices, reading, (main_deg, aux_deg), what)
@@ -164,7 +166,7 @@ def turntable_limits(station: StationFile) -> TurntableLimits:
 @asynccontextmanager
 async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
     """Open and identify every device of the station; close them all on the way out, whatever happened."""
-    turntable = Turntable.from_url(station.turntable.url, turntable_limits(station),
+    turntable = Turntable.from_url(station.turntable.url, turntable_limits(station), profile=station.turntable.profile,
                                    expected_models=tuple(station.turntable.expected_models))
     cameras: dict[str, Camera] = {}
     accelerometer = None
@@ -182,7 +184,7 @@ async def open_devices(station: StationFile) -> AsyncIterator[StationDevices]:
             skipped = await asyncio.to_thread(cam.configure, cfg.exposure_us, cfg.gain_db, None, strict=False)
             identities[f"camera {cid}"] = {"serial": info.serial, "model": info.model, "skipped_settings": skipped}
         if station.accelerometer is not None:
-            accelerometer = Accelerometer.from_url(station.accelerometer.url)
+            accelerometer = Accelerometer.from_url(station.accelerometer.url, dialect=station.accelerometer.dialect)
             await asyncio.to_thread(accelerometer.open)
             acc = await asyncio.to_thread(accelerometer.identify)
             await asyncio.to_thread(accelerometer.set_averaging, station.accelerometer.averaging)

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import datetime, timezone
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from procedures.cpc import MAX_FRAMES_PER_CAMERA, MIN_FRAMES_PER_CAMERA, TURNTABLE_FRAMES, cpc_sequence
 from procedures.store import EventRecord, FrameRecord, RunRecord, RunState, StepRecord
@@ -53,7 +53,19 @@ class RunConfig(_Request):
         default=None, ge=MIN_FRAMES_PER_CAMERA, le=MAX_FRAMES_PER_CAMERA,
         description=f"turntable frames per camera (default {TURNTABLE_FRAMES})")
     note: str | None = Field(default=None, max_length=2000, description="free text kept with the run")
+    free_frames: bool = Field(default=True, strict=True, description="false: hands-free, no hand-held frames; the turntable "
+                              "poses come from the information planner (solver/info_planner.py)")
     navigation: NavigationConfig | None = None
+
+    @model_validator(mode="after")
+    def _has_a_result(self) -> "RunConfig":
+        """A run must end with something: the solve (a calibration), or a navigation with a
+        finished run's calibration. Otherwise it would end done with no result."""
+        if "solve" in self.skip and (self.navigation is None or self.navigation.result_of_run is None):
+            left = [n for n in STEP_NAMES if n not in self.skip and (n != "navigation" or self.navigation)]
+            raise ValueError(f"leaving out 'solve' leaves the run without a result (it would do only {left or 'nothing'}); "
+                             "keep 'solve', or navigate with navigation.result_of_run")
+        return self
 
 
 class RunCreate(_Request):
@@ -62,6 +74,16 @@ class RunCreate(_Request):
     config: RunConfig = Field(default_factory=RunConfig)
     scheduled_for: datetime | None = Field(default=None, description="not before this time (UTC if no zone given); "
                                            "needs the scheduler role")
+
+    @field_validator("scheduled_for")
+    @classmethod
+    def _expressible_in_utc(cls, value: datetime | None) -> datetime | None:
+        if value is not None and value.tzinfo is not None:
+            try:
+                value.astimezone(timezone.utc)
+            except OverflowError:
+                raise ValueError("the time is outside years 1..9999 once converted to UTC") from None
+        return value
 
 
 class ConfirmRequest(_Request):
@@ -128,6 +150,9 @@ class RunDetail(RunOut):
                                         "data: {step, message, redoable}; POST /api/runs/{id}/redo redoes it")
     last_progress: dict[str, Any] | None = None
     files: list[str] = Field(default_factory=list, description="result files ready to download")
+    export_warnings: dict[str, list[str]] = Field(
+        default_factory=dict, description="per export file, what it cannot hold of the result (e.g. camchain.yaml: "
+        "Kalibr's radtan model has no k3); empty when an export holds everything")
 
 
 class StationOut(BaseModel):
