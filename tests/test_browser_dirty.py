@@ -273,8 +273,7 @@ def test_a_step_that_failed_for_want_of_data_is_redone_from_the_ui(page, service
     if page.locator("#token").count():  # run alone: log in (after the test above the tab is logged in)
         log_in(page, TOKENS["technician"])
     page.click('#nav a[data-nav="new"]')
-    for skipped in ("levelling", "free_frames", "turntable_capture", "solve", "verify", "report"):
-        page.check(f"#skip-{skipped}")
+    page.check("#skip-levelling")  # the run is aborted after the laser step (skipping the solve is refused)
     page.fill("#note", "browser test: a failed laser step redone")
     page.click("#start-run")
     expect(page).to_have_url(re.compile(r"#/run/"))
@@ -304,7 +303,7 @@ def test_a_step_that_failed_for_want_of_data_is_redone_from_the_ui(page, service
         page.click("#sim-turn-board")
         expect(page.locator("#sim-done")).to_contain_text("Done")
         page.click("#confirm")
-    expect(laser).to_have_attribute("data-state", re.compile("done|waiting|running"))
+    expect(laser).to_have_attribute("data-state", "done")
     page.click("#abort")
     page.click("#abort-confirm")
     expect(page.locator("#run-state .badge")).to_have_text(re.compile("aborted|done"))

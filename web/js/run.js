@@ -755,6 +755,10 @@ export async function runPage(el, runId) {
         if (p.state !== "waiting_for_operator") st.prompt = null;
         if (p.state !== "paused") st.redo = null;  // the offer stands only while the run is paused for it
         break;
+      case "sweep_started":  // the laser step announces each sweep: the last one's trace no longer holds
+        st.sweepEvents = true;
+        st.laserSweep = Number.isFinite(p.sweep) ? p.sweep : st.laserSweep + 1;
+        break;
       case "redo_offered":  // a step failed for want of data: the run pauses and offers to redo it
         st.redo = { step: p.step, message: p.message, redoable: p.redoable || [p.step] };
         break;
@@ -790,7 +794,7 @@ export async function runPage(el, runId) {
         break;
       case "guidance": {
         st.guidance[p.step] = p;
-        if (p.step === "laser_alignment") st.laserGuidanceSweep = st.laserSweep;
+        if (p.step === "laser_alignment") st.laserGuidanceSweep = Number.isFinite(p.sweep) ? p.sweep : st.laserSweep;
         if (p.step === "free_frames" && p.camera) {
           const f = st.free[p.camera] = st.free[p.camera] || { frames: [] };
           const last = f.frames[f.frames.length - 1];
@@ -804,7 +808,7 @@ export async function runPage(el, runId) {
       }
       case "progress": {
         const active = st.clock.at(at);
-        if ((p.step || st.live) === "laser_alignment" && p.done === 1) st.laserSweep += 1;  // a new sweep began
+        if ((p.step || st.live) === "laser_alignment" && p.done === 1 && !st.sweepEvents) st.laserSweep += 1;  // a new sweep began (older services)
         if (!st.progressStart || p.done < st.progressStart.done || (st.progress && p.done <= st.progress.done && p.done === 1)) st.progressStart = { done: p.done, active };
         st.progress = { ...p, at, active };
         break;
