@@ -28,6 +28,7 @@ import numpy as np
 from drivers.accelerometer import SpecificForce, tilt
 from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, LimitError, ProtocolError
 from drivers.station_file import StationFile
+from procedures.commissioning import commissioning_warnings
 from procedures.devices import HOME_POSE_DEG, StationDevices, check_pose, go_home, go_to_pose
 from procedures.engine import PauseRequested, RedoOffered, Step, StepContext, StepFailed
 from procedures.guidance import (
@@ -194,9 +195,10 @@ class Preparation(Step):
             "hand-held board out of the cameras' views and put the accelerometer on the turntable's mounting "
             f"surface; check that the station file '{station.name}' names these devices. Confirm when ready.",
             kind="prepare_station")
+        checks = await commissioning_warnings(ctx)  # the doctor's fast subset (procedures/commissioning.py)
         status = await guarded("turntable", go_home(ctx.devices))
         return {"identities": ctx.devices.identities, "homed": bool(status.homed),
-                "pose_deg": [status.main_deg, status.aux_deg], "lab_reset": found}
+                "pose_deg": [status.main_deg, status.aux_deg], "lab_reset": found, "checks": checks}
 
 
 PLACEMENT_NOISE_SIGMAS = 5.0
@@ -340,6 +342,8 @@ class LaserAlignment(Step):
         try:
             for iteration in range(1, MAX_ADJUSTMENTS + 1):
                 points, used, poses = [], [], []
+                # a new sweep: what the last one showed no longer holds (the board was turned since)
+                ctx.emit("sweep_started", sweep=iteration, aux_deg=list(sweep), main_deg=plan.facing_deg[0], camera=ref)
                 for n, aux in enumerate(sweep):
                     await ctx.checkpoint()
                     pose = await guarded("turntable", go_to_pose(dev, plan.facing_deg[0], aux, f"laser sweep {n + 1}"))
@@ -596,7 +600,15 @@ class TurntableCapture(Step):
             if bound is not None:  # the information planner's bound once this frame is in: worst σ / target
                 ctx.emit("predicted_sigma", frame_id=fid, worst_ratio=bound[n - 1][0], worst=bound[n - 1][1],
                          target_met=bound[n - 1][0] <= 1.0)
-        return {"frames": len(planned), "retaken": retaken}
+        out = {"frames": len(planned), "retaken": retaken}
+        if bound is not None:  # hands-free: the planner's bound for the captured plan, for the report
+            plan = info_plan(station)
+            finite = lambda d: {k: (v if np.isfinite(v) else None) for k, v in d.items()}  # noqa: E731
+            out["predicted"] = {"sigma": finite(plan.prediction.extrinsics()),
+                                "projection_px": finite(plan.prediction.projection_px),
+                                "worst_ratio": bound[-1][0] if bound else None, "met": plan.met,
+                                "shortfall": plan.shortfall}
+        return out
 
 
 def write_manifest(ctx: StepContext, truth: dict | None) -> Path:
@@ -734,7 +746,8 @@ class Report(Step):
             operator=ctx.store.get_run(ctx.run_id).requested_by, outputs=ctx.outputs).encode())
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
                 "verify": ctx.outputs.get("verify", {}), "preconditions": preconditions,
-                "export_warnings": solve.get("export_warnings", {})}
+                "export_warnings": solve.get("export_warnings", {}),
+                "predicted": ctx.outputs.get("turntable_capture", {}).get("predicted")}
 
 
 def cpc_sequence(config: dict) -> list[Step]:
