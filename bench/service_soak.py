@@ -89,7 +89,8 @@ def main() -> None:
                                    f"  fds over the baseline: {row['extra_fds'] or 'none'}",
                                    flush=True))
                 elapsed = time.monotonic() - t0
-                state = c.get(f"/api/runs/{run_id}").json()["state"]
+                run = c.get(f"/api/runs/{run_id}").json()
+                state = run["state"] + (f" ({run['message']})" if run["state"] == "failed" else "")
                 still = capturing(c, run_id)
                 if state not in ("done", "failed", "aborted"):
                     c.post(f"/api/runs/{run_id}/abort")
@@ -102,7 +103,7 @@ def main() -> None:
         log_text = (work / "service.log").read_text(errors="replace")
         log_lines = log_text.count("\n")
         if args.show_log:
-            print(log_text[:3000])
+            print(log_text[-3000:])
     print(f"baseline: fds {figures.baseline_fds}, RSS {figures.baseline_rss_kb / 1024:.1f} MB, "
           f"threads {figures.baseline_threads} (ulimit -n {args.nofile})")
     print(f"{args.bursts} bursts x ({args.requests} GETs + {args.streams} SSE) in {elapsed:.0f} s; "

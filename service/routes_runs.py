@@ -203,15 +203,19 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
                                  headers={"Cache-Control": "no-store"})
 
     async def stream() -> AsyncIterator[bytes]:
-        last, quiet_s = start, 0.0
+        loop = asyncio.get_running_loop()
+        last, quiet_s, looked = start, 0.0, loop.time()
         try:
             yield b"retry: 2000\n\n"
             while True:
+                # the server drops what is sent to a client gone, without an error: look, busy or not
+                if loop.time() - looked >= SSE_POLL_S:
+                    looked = loop.time()
+                    if await request.is_disconnected():
+                        return
                 try:
                     event = await asyncio.wait_for(subscription.__anext__(), SSE_POLL_S)
                 except TimeoutError:  # the subscription keeps what arrives meanwhile: nothing is lost
-                    if await request.is_disconnected():
-                        return
                     quiet_s += SSE_POLL_S
                     if quiet_s >= SSE_KEEPALIVE_S:
                         quiet_s = 0.0
