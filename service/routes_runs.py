@@ -36,6 +36,8 @@ RESULT_FILES = ("result.json", "result-paper.json", "camchain.yaml", "run.log")
 SSE_KEEPALIVE_S = 15.0
 #: how often a quiet stream looks whether its client is still there (and its subscription still needed)
 SSE_POLL_S = 1.0
+#: stored events replayed per read when a stream starts or catches up
+SSE_REPLAY_PAGE = 200
 MAX_SEQ = 2**53  # event sequence numbers are SQLite integers; larger ones cannot name an event
 
 
@@ -193,7 +195,9 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
     worker = hub.workers.get(record.station)
     subscription = None
     if worker is not None and record.state not in TERMINAL:
-        subscription = await asyncio.to_thread(worker.engine.subscribe, run_id, after=start)
+        # live events only: the stored ones are replayed page by page below, so a client that leaves
+        # at once (or a hundred of them) never costs the run's whole history in memory
+        subscription = await asyncio.to_thread(worker.engine.subscribe, run_id)
         # it may have ended between the two reads, its last event at or before ``start``: nothing would come
         if (await asyncio.to_thread(hub.store.get_run, run_id)).state in TERMINAL:
             subscription.close()
@@ -205,8 +209,18 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
     async def stream() -> AsyncIterator[bytes]:
         loop = asyncio.get_running_loop()
         last, quiet_s, looked = start, 0.0, loop.time()
+        terminal = {s.value for s in TERMINAL}
         try:
             yield b"retry: 2000\n\n"
+            # first what the store holds after ``start`` (the subscription keeps what comes meanwhile)
+            while batch := await asyncio.to_thread(hub.store.events, run_id, last, SSE_REPLAY_PAGE):
+                for e in batch:
+                    last = e.seq
+                    yield _sse(e)
+                    if e.type == "state" and e.payload.get("state") in terminal:
+                        return
+                if await request.is_disconnected():
+                    return
             while True:
                 # the server drops what is sent to a client gone, without an error: look, busy or not
                 if loop.time() - looked >= SSE_POLL_S:
