@@ -1,5 +1,5 @@
 """Runs: create (queue or schedule), list, detail, steps, frames, events (JSON and SSE), the
-result and its exports, the run folder as a zip, and the actions pause, resume, abort, confirm."""
+result and its exports, the run folder as a zip, and the actions pause, resume, abort, redo, confirm."""
 
 from __future__ import annotations
 
@@ -14,14 +14,16 @@ from typing import TYPE_CHECKING, Any, AsyncIterator
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
 
-from solver.dataset import DatasetError
+from solver.dataset import DatasetError, load_result
+from solver.exports import kalibr_losses
 from procedures.store import ACTIVE, TERMINAL, EventRecord, FrameRecord, RunNotFound, RunRecord, RunState, StepRecord
 from service import auth
 from service.auth import Caller
 from service.errors import ERROR_RESPONSES, ApiError
 from procedures.navigation_step import DEFAULT_HEADINGS
 from service.residuals import run_residuals
-from service.models import Accepted, ConfirmRequest, RunCreate, RunDetail, RunOut
+from procedures.engine import ConfirmRefused
+from service.models import Accepted, ConfirmRequest, PromptOut, RedoRequest, RunCreate, RunDetail, RunOut
 from service.settings import Role
 
 from service.worker import StationBusy, StationWorker
@@ -86,6 +88,24 @@ def _plain_file(path: Path) -> bool:
     return path.is_file() and not path.is_symlink()
 
 
+def export_warnings(hub: "Hub", record: RunRecord) -> dict[str, list[str]]:
+    """What each export of the run cannot hold (solver.exports.kalibr_losses), from its result."""
+    path = run_folder(hub, record) / "result.json"
+    if not path.is_file():
+        return {}
+    try:
+        result = load_result(path)
+        sizes = {cid: (c.width, c.height) for cid, c in hub.workers[record.station].station.cameras.items()} \
+            if record.station in hub.workers else None
+        if sizes is None or set(sizes) != set(result.cameras):
+            manifest = json.loads((run_folder(hub, record) / "dataset" / "manifest.json").read_text(encoding="utf-8"))
+            sizes = {c["id"]: (c["width"], c["height"]) for c in manifest["cameras"]}
+        losses = kalibr_losses(result, sizes)
+    except (OSError, ValueError, KeyError, DatasetError):
+        return {}
+    return {"camchain.yaml": losses} if losses else {}
+
+
 @router.post("/runs", status_code=201, response_model=RunOut, summary="Queue a run (or schedule it for a time)")
 def create_run(body: RunCreate, request: Request, caller: Caller = Depends(auth.technician)) -> RunOut:
     hub = hub_of(request)
@@ -133,9 +153,14 @@ def run_detail(run_id: str, request: Request, _: Caller = Depends(auth.viewer)) 
     record = get_run(hub, run_id)
     worker = hub.workers.get(record.station)  # None: a run of a station this service does not drive
     prompt = worker.prompts.get(run_id) if worker and record.state is RunState.waiting_for_operator else None
-    return RunDetail(**RunOut.of(record).model_dump(), steps=hub.store.steps(run_id), prompt=prompt,
+    if prompt is not None:
+        status = worker.engine.prompt_status(run_id, prompt["step"]) or {}
+        prompt = PromptOut(**prompt, confirm_allowed=status.pop("confirm_allowed", True),
+                           confirm_refusal=status.pop("confirm_refusal", None), requirements=status or None)
+    redo = worker.engine.redo_offer(run_id) if worker and record.state is RunState.paused else None
+    return RunDetail(**RunOut.of(record).model_dump(), steps=hub.store.steps(run_id), prompt=prompt, redo=redo,
                      last_progress=worker.progress.get(run_id) if worker else None,
-                     files=result_files(hub, record))
+                     files=result_files(hub, record), export_warnings=export_warnings(hub, record))
 
 
 @router.get("/runs/{run_id}/steps", response_model=list[StepRecord])
@@ -273,7 +298,7 @@ def _act_on_orphan(hub: "Hub", record: RunRecord, action: str) -> Accepted:
     return Accepted(run_id=record.id, action=action, state=state)
 
 
-def _act(hub: "Hub", run_id: str, action: str) -> Accepted:
+def _act(hub: "Hub", run_id: str, action: str, step: str | None = None) -> Accepted:
     record = get_run(hub, run_id)
     if record.station not in hub.workers:
         return _act_on_orphan(hub, record, action)
@@ -291,6 +316,11 @@ def _act(hub: "Hub", run_id: str, action: str) -> Accepted:
             if record.state in TERMINAL:
                 raise ApiError(409, "conflict", f"run {run_id} is {record.state.value} already")
             worker.engine.abort(run_id)
+        elif action == "redo":
+            if not executing:
+                raise ApiError(409, "conflict", f"run {run_id} is {record.state.value}: only a paused run whose step "
+                               "failed for want of data can redo it")
+            worker.engine.redo(run_id, step)
     except (ValueError, StationBusy) as exc:
         raise ApiError(409, "conflict", str(exc)) from None
     except TimeoutError:
@@ -315,6 +345,14 @@ def abort_run(run_id: str, request: Request, _: Caller = Depends(auth.technician
     return _act(hub_of(request), run_id, "abort")
 
 
+@router.post("/runs/{run_id}/redo", response_model=Accepted,
+             summary="Redo the step that failed for want of data (or, with a body naming it, an earlier step of the "
+                     "run); nothing taken before is lost")
+def redo_run(run_id: str, request: Request, body: RedoRequest | None = None,
+             _: Caller = Depends(auth.technician)) -> Accepted:
+    return _act(hub_of(request), run_id, "redo", body.step if body is not None else None)
+
+
 @router.post("/runs/{run_id}/confirm", response_model=Accepted, summary="Answer the operator step waiting")
 def confirm_step(run_id: str, body: ConfirmRequest, request: Request,
                  _: Caller = Depends(auth.technician)) -> Accepted:
@@ -323,6 +361,8 @@ def confirm_step(run_id: str, body: ConfirmRequest, request: Request,
     worker = worker_of(hub, record.station)
     try:
         worker.engine.confirm(run_id, body.step, body.inputs)
+    except ConfirmRefused as exc:  # the step would refuse it: the prompt keeps waiting
+        raise ApiError(422, "refused", str(exc)) from None
     except ValueError as exc:
         raise ApiError(409, "conflict", str(exc)) from None
     return Accepted(run_id=run_id, action="confirm", state=hub.store.get_run(run_id).state)

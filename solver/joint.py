@@ -2,8 +2,8 @@
 
 Intrinsics of all cameras, C_k^b and r_bk^b, C_t^w and r_wt^w, a reading correction per
 turntable frame under the turntable's accuracy prior, and a free pose per free frame
-(solver/model.py). Sparse Jacobian by grouped finite differences (forward for the steps, central for the
-covariance), Levenberg-Marquardt on the normal
+(solver/model.py). Exact sparse Jacobian by the chain rule (``ParameterLayout.jacobian``; the
+grouped finite differences here remain for checking it), Levenberg-Marquardt on the normal
 equations with a Huber loss (as iteratively reweighted least squares), outlier corners reported, σ of the corners estimated from the residuals, 1σ of every parameter
 from the covariance at the optimum, and an observability check at the start point that
 names what the frames leave undetermined.
@@ -12,13 +12,15 @@ names what the frames leave undetermined.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
-from scipy.sparse import csr_matrix
 
 from solver.initial import ObservabilityError
 from solver.model import ARCSEC, CAMERA_BLOCK, Array, ParameterLayout
+
+if TYPE_CHECKING:  # loaded only by the finite differences (checks and the bound), not by a solve
+    from scipy.sparse import csr_matrix
 
 OUTLIER_SIGMA = 5.0
 """A corner whose misfit exceeds this many σ is reported as an outlier and left out of the covariance."""
@@ -61,6 +63,8 @@ class SparseJacobian:
         self.central = central
 
     def __call__(self, x: Array, *_: object) -> csr_matrix:
+        from scipy.sparse import csr_matrix
+
         h = self.steps(x)
         diffs = np.empty((self.n_groups, self.shape[0]))
         f0 = None if self.central else self.fun(x)
@@ -72,6 +76,63 @@ class SparseJacobian:
                 diffs[g] = self.fun(x + dx) - f0
         values = diffs[self.groups[self.cols], self.rows] / h[self.cols]
         return csr_matrix((values, (self.rows, self.cols)), shape=self.shape)
+
+
+FIRST_DAMPING = 1e-5
+"""Starting λ of the first pass, from the closed-form start (close: Gauss-Newton steps mostly succeed)."""
+WARM_DAMPING = 1e-6
+"""Starting λ of the second pass, which starts at the first's optimum. Measured on the rendered paper
+capture, paper-misaligned and a random station: 11 model evaluations in all instead of 21 with 1e-3
+for both passes, solutions within 5e-6 σ of each other."""
+class StructuredSolver:
+    """Solves with the normal matrix by the Schur complement of its block-diagonal per-frame part.
+
+    The shared parameters (the first ``n_shared``) couple with everything; each per-frame block
+    (``blocks``: index arrays (n, k), see ``ParameterLayout.nuisance_blocks``) only with itself and
+    the shared ones. Eliminating the blocks (n small k x k inverses) leaves an n_shared x
+    n_shared system, so a step costs time linear in the frames instead of cubic in the parameters
+    (the bundle adjusters' trick): on 201 frames, 849 parameters, 51 of them shared.
+    """
+
+    def __init__(self, A: Array, n_shared: int, blocks: list[Array]) -> None:
+        s = n_shared
+        self.s, self.blocks, self.size = s, blocks, len(A)
+        self.A_sf = A[:s, s:]
+        self.inv_blocks = [np.linalg.inv(A[idx[:, :, None], idx[:, None, :]]) for idx in blocks]
+        # W = A_sf M^-1, block by block
+        self.W = np.zeros_like(self.A_sf)
+        for idx, inv in zip(blocks, self.inv_blocks):
+            cols = idx - s
+            self.W[:, cols] = np.einsum("snk,nkj->snj", self.A_sf[:, cols], inv)
+        self.S = A[:s, :s] - self.W @ self.A_sf.T
+
+    def _m_inv(self, v: Array) -> Array:
+        out = np.zeros_like(v)
+        for idx, inv in zip(self.blocks, self.inv_blocks):
+            cols = idx - self.s
+            out[cols] = np.einsum("nkj,nj...->nk...", inv, v[cols])
+        return out
+
+    def solve(self, b: Array) -> Array:
+        """x with A x = b."""
+        s = self.s
+        x_s = np.linalg.solve(self.S, b[:s] - self.W @ b[s:])
+        return np.concatenate([x_s, self._m_inv(b[s:] - self.A_sf.T @ x_s)])
+
+    def inverse(self) -> Array:
+        """A^-1, dense: [[S^-1, -S^-1 W], [-W^T S^-1, M^-1 + W^T S^-1 W]]."""
+        s = self.s
+        S_inv = np.linalg.inv(self.S)
+        SW = S_inv @ self.W
+        out = np.empty((self.size, self.size))
+        out[:s, :s] = S_inv
+        out[:s, s:] = -SW
+        out[s:, :s] = -SW.T
+        out[s:, s:] = self.W.T @ SW
+        for idx, inv in zip(self.blocks, self.inv_blocks):
+            cols = idx - s
+            out[s + cols[:, :, None], s + cols[:, None, :]] += inv
+        return out
 
 
 HUBER_K = 3.0
@@ -98,10 +159,15 @@ def huber_cost(r: Array, k: float = HUBER_K) -> float:
     return float(np.sum(np.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k)))
 
 
-def levenberg_marquardt(fun: Callable[[Array], Array], jac: Callable[[Array], csr_matrix], x0: Array,
-                        max_iterations: int = 50, rtol: float = 1e-10) -> Fit:
+def levenberg_marquardt(fun: Callable[[Array], Array],
+                        normal: Callable[[Array, Array, Array], tuple[Array, Array]], x0: Array,
+                        max_iterations: int = 50, rtol: float = 1e-10, damping: float = 1e-3,
+                        solve: Callable[[Array, Array], Array] | None = None) -> Fit:
     """Robust Levenberg-Marquardt on the normal equations (J^T W J + λ diag) δ = -J^T W r.
 
+    ``normal(x, w, r)`` returns (J^T W² J, J^T W² r) for residual weights ``w`` (the Huber loss's
+    IRLS weights) and residuals ``r`` at ``x``. ``damping``: the starting λ (relative to diag(A)).
+    ``solve(M, b)``: M^-1 b for the damped normal matrix (default: a dense solve).
     Why not scipy.optimize.least_squares: on the paper capture (297 parameters, 11,088
     corner residuals) its trf/lsmr did not converge in 100 evaluations and trf/exact spent
     a dense SVD per step (91 s measured); with J sparse and only a few hundred parameters
@@ -110,16 +176,12 @@ def levenberg_marquardt(fun: Callable[[Array], Array], jac: Callable[[Array], cs
     x = np.asarray(x0, dtype=float).copy()
     r = fun(x)
     cost = huber_cost(r)
-    lam, evaluations = 1e-3, 1
+    lam, evaluations = damping, 1
     for it in range(1, max_iterations + 1):
-        J = jac(x)
-        w = huber_weights(r)
-        Jw = J.multiply(w[:, None]).tocsr()
-        A = (Jw.T @ Jw).toarray()
-        g = Jw.T @ (w * r)
+        A, g = normal(x, huber_weights(r), r)
         diag = np.maximum(np.diag(A), 1e-12)
         while True:
-            step = np.linalg.solve(A + lam * np.diag(diag), -g)
+            step = (solve or np.linalg.solve)(A + lam * np.diag(diag), -g)
             x_new = x + step
             r_new = fun(x_new)
             evaluations += 1
@@ -157,6 +219,11 @@ class JointSolution:
 
 
 def check_observability(layout: ParameterLayout, J: csr_matrix, threshold: float = 1e-7) -> float:
+    """``check_observability_of_normal`` with the normal matrix J^T J of the Jacobian ``J``."""
+    return check_observability_of_normal(layout, (J.T @ J).toarray(), threshold)
+
+
+def check_observability_of_normal(layout: ParameterLayout, A: Array, threshold: float = 1e-7) -> float:
     """Refuse when the Jacobian at the start point is rank deficient; returns its condition number.
 
     Columns are scaled to unit norm first, so the test is on geometry, not on units; the
@@ -164,7 +231,6 @@ def check_observability(layout: ParameterLayout, J: csr_matrix, threshold: float
     ``threshold`` is taken as rank deficient). The parameters that dominate the null
     direction are named.
     """
-    A = (J.T @ J).toarray()
     norms = np.sqrt(np.diag(A))
     names = layout.names()
     dead = [names[i] for i in np.nonzero(norms == 0)[0]]
@@ -189,6 +255,22 @@ def _per_frame_rms(layout: ParameterLayout, misfit_px: Array) -> dict[str, float
     return {f.frame_id: float(np.sqrt(sq[i] / max(n[i], 1) / 2.0)) for i, f in enumerate(layout.frames)}
 
 
+def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float, inlier: Array) -> Array:
+    """(J^T J)^-1 at ``x`` from the inlier corners and the reading priors, corners weighed at ``sigma_px``.
+
+    Built from the exact Jacobian frame by frame (``ParameterLayout.normal_equations``): only the
+    small normal matrix (parameters x parameters) is dense, so memory grows with the parameters,
+    not with the corners. Columns are scaled to unit
+    norm before the inverse, so the units (px, rad, mm, arcsec) do not spoil its conditioning.
+    """
+    keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
+    A, _ = layout.normal_equations(x, sigma_px, keep.astype(float))
+    norms = np.sqrt(np.diag(A))
+    norms[norms == 0] = 1.0
+    scaled = A / np.outer(norms, norms)
+    return StructuredSolver(scaled, layout.o_readings, layout.nuisance_blocks()).inverse() / np.outer(norms, norms)
+
+
 def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
                 progress: Callable[[str], None] | None = None) -> JointSolution:
     """Fit every parameter at once from the start ``x0`` (from solver/initial.py and Zhang).
@@ -197,20 +279,20 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     first's residuals, so the reading priors are weighed against the corners correctly.
     """
     say = progress or (lambda _msg: None)
-    S, groups = layout.sparsity(), column_groups(layout)
-    steps = lambda x: finite_difference_steps(layout, x)  # noqa: E731
-
-    jac0 = SparseJacobian(lambda x: layout.residuals(x, sigma_px0), S, groups, steps, central=False)
-    condition = check_observability(layout, jac0(x0))
+    condition = check_observability_of_normal(layout, layout.normal_equations(x0, sigma_px0)[0])
     warnings = []
     if condition > 1e7:
         warnings.append(f"poorly conditioned: the scaled Jacobian's condition number is {condition:.2g}")
 
     x, sigma_px, nfev, message = x0.copy(), sigma_px0, 0, ""
+    blocks = layout.nuisance_blocks()
+    structured = lambda M, b: StructuredSolver(M, layout.o_readings, blocks).solve(b)  # noqa: E731
     for pass_no in (1, 2):
         fun = lambda p, s=sigma_px: layout.residuals(p, s)  # noqa: E731
+        normal = lambda p, w, r, s=sigma_px: layout.normal_equations(p, s, w, r)  # noqa: E731
         say(f"joint solve, pass {pass_no}: {layout.size} parameters, {2 * layout.n_corners} corner residuals")
-        fit = levenberg_marquardt(fun, SparseJacobian(fun, S, groups, steps, central=False), x)
+        fit = levenberg_marquardt(fun, normal, x, damping=FIRST_DAMPING if pass_no == 1 else WARM_DAMPING,
+                                  solve=structured)
         x, nfev, message = fit.x, nfev + fit.evaluations, fit.message
         if not fit.converged:
             warnings.append(f"joint solve pass {pass_no}: {fit.message}")
@@ -220,15 +302,7 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         dof = max(2 * int(inlier.sum()) - layout.size + 2 * len(layout.tt_frames), 1)
         sigma_px = float(np.sqrt(np.sum(misfit[inlier] ** 2) / dof))
 
-    # Covariance at the optimum from the inlier corners and the priors, at the final σ.
-    fun = lambda p: layout.residuals(p, sigma_px)  # noqa: E731
-    J = SparseJacobian(fun, S, groups, steps)(x).toarray()
-    keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
-    Jk = J[keep]
-    norms = np.linalg.norm(Jk, axis=0)
-    norms[norms == 0] = 1.0
-    covariance = np.linalg.inv((Jk / norms).T @ (Jk / norms)) / np.outer(norms, norms)
-
+    covariance = inlier_covariance(layout, x, sigma_px, inlier)
     outliers: dict[str, int] = {}
     for c in np.nonzero(~inlier)[0]:
         fid = layout.frames[layout.corner_frame[c]].frame_id
@@ -247,4 +321,5 @@ def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float
     return {lay.frames[i].frame_id: (float(d[n, 0]), float(d[n, 1])) for n, i in enumerate(lay.tt_frames)}
 
 
-__all__ = ["JointSolution", "solve_joint", "check_observability", "reading_corrections_arcsec"]
+__all__ = ["JointSolution", "solve_joint", "check_observability", "check_observability_of_normal",
+           "inlier_covariance", "reading_corrections_arcsec"]
