@@ -239,10 +239,13 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
             yield b"retry: 2000\n\n"
             # first what the store holds after ``start`` (the subscription keeps what comes meanwhile)
             while batch := await asyncio.to_thread(hub.store.events, run_id, last, SSE_REPLAY_PAGE):
-                for e in batch:
+                for n, e in enumerate(batch, start=1):
                     last = e.seq
                     yield _sse(e)
                     if e.type == "state" and e.payload.get("state") in terminal:
+                        return
+                    # a client gone is noticed within ten events: writes to it only fill the log
+                    if n % 10 == 0 and await request.is_disconnected():
                         return
                 if await request.is_disconnected():
                     return
