@@ -7,7 +7,8 @@ bench/service_soak.py is the long version. Before the fix, the fourth such burst
 idle pauses that let the server's worker threads be replaced) answered 277 of 400 with 500.
 
 Not met yet: RSS. While the run captures it still creeps by about 1 MB a burst (+15.6 % after 20
-bursts, measured; +3.6 % with no run capturing), so RSS is held to 25 % here, not the issue's 10 %."""
+bursts in one run, +18.8 % in another; +3.6 % once the run had stopped capturing), so RSS is held
+to 25 % here, not the issue's 10 %."""
 
 from __future__ import annotations
 
