@@ -64,6 +64,19 @@ def _verdict(ok: bool | None, text_ok: str = "pass", text_fail: str = "fail") ->
     return f'<span class="{"pass" if ok else "fail"}">{text_ok if ok else text_fail}</span>'
 
 
+def _pose(p: Any) -> str:
+    """A turntable pose (main, aux) as read back, degrees; "not recorded" when the run has none."""
+    if not p or len(p) != 2:
+        return "not recorded"
+    return f"(main {float(p[0]):.4f}, aux {float(p[1]):.4f}) deg"
+
+
+def _poses(ps: Any) -> str:
+    if not ps:
+        return "not recorded"
+    return "; ".join(f"({float(a):.3f}, {float(b):.3f})" for a, b in ps) + " deg (main, aux) as read back"
+
+
 def _kv_table(rows: list[tuple[str, str]]) -> str:
     return "<table>" + "".join(f"<tr><th>{_e(k)}</th><td>{v}</td></tr>" for k, v in rows) + "</table>"
 
@@ -203,8 +216,9 @@ def _alignment_section(run: dict, tolerances: dict) -> tuple[str, list[tuple[str
         rows.append(("Levelling (Z_t against Z_w)",
                      f"tilt {lev.get('tilt_arcsec', float('nan')):.1f} arcsec (about X {lev.get('about_x_arcsec', float('nan')):.1f}, "
                      f"about Y {lev.get('about_y_arcsec', float('nan')):.1f}); tolerance {tol} arcsec; "
-                     f"measured with the turntable at its zero pose, mounting surface tilt "
-                     f"{', '.join(f'{v:.4f}' for v in lev.get('surface_tilt_deg', []))} deg; "
+                     f"board measured at turntable pose {_pose(lev.get('pose_deg'))}, mounting surface "
+                     f"tilt {', '.join(f'{v:.4f}' for v in lev.get('surface_tilt_deg', []))} deg measured at "
+                     f"{_pose(lev.get('surface_pose_deg'))}; "
                      f"{lev.get('iterations', '?')} adjustment(s) " + _verdict(ok)
                      + (f"; accepted by the operator: {_e(lev['override'])}" if lev.get("override") else "")))
         checks.append(("levelling within tolerance", ok))
@@ -213,7 +227,7 @@ def _alignment_section(run: dict, tolerances: dict) -> tuple[str, list[tuple[str
         tol = las.get("tolerance_deg") or tolerances.get("laser_trace_deg", "?")
         rows.append(("Laser alignment (board heading)",
                      f"trace angle {las.get('trace_angle_deg', float('nan')):.4f} deg; tolerance {tol} deg; measured by camera "
-                     f"{_e(las.get('camera', '?'))} over aux readings {_e(las.get('sweep_aux_deg', []))} deg at main 0; "
+                     f"{_e(las.get('camera', '?'))} over the sweep poses {_poses(las.get('sweep_pose_deg'))}; "
                      f"{las.get('iterations', '?')} adjustment(s) " + _verdict(ok)
                      + (f"; accepted by the operator: {_e(las['override'])}" if las.get("override") else "")))
         checks.append(("laser trace within tolerance", ok))

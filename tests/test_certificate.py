@@ -126,6 +126,8 @@ def test_the_runs_certificate_carries_result_json_and_its_uncertainty(run_folder
         assert re.search(rf"<td>{re.escape(fid)}</td><td class=\"num\" data-value=\"{re.escape(repr(rms))}\"", page)
     lev = outputs["levelling"]
     assert f"tilt {lev['tilt_arcsec']:.1f} arcsec" in page
+    main, aux = lev["pose_deg"]
+    assert f"board measured at turntable pose (main {main:.4f}, aux {aux:.4f}) deg" in page   # as read back
     assert f"trace angle {outputs['laser_alignment']['trace_angle_deg']:.4f} deg" in page
     # pass/fail: this run is within the station's tolerances, held-back poses reproject well
     assert 'id=\'verdict\'>Overall: <span class="pass">pass</span>' in page
