@@ -97,12 +97,15 @@ def image_grid(width: int, height: int, grid: tuple[int, int] = GRID) -> tuple[A
 
 def observed_mask(points_px: Array, hulls: Sequence[Array]) -> NDArray[np.bool_]:
     """Which points (N, 2) px lie inside at least one board outline (each an (M, 2) set of corners)."""
-    inside = np.zeros(len(points_px), dtype=bool)
+    q = np.asarray(points_px, np.float64).reshape(-1, 2)
+    inside = np.zeros(len(q), dtype=bool)
     for pts in hulls:
-        hull = cv2.convexHull(np.asarray(pts, np.float32).reshape(-1, 1, 2))
-        for n, (u, v) in enumerate(points_px):
-            if not inside[n] and cv2.pointPolygonTest(hull, (float(u), float(v)), False) >= 0:
-                inside[n] = True
+        hull = cv2.convexHull(np.asarray(pts, np.float32).reshape(-1, 1, 2)).reshape(-1, 2).astype(np.float64)
+        edge = np.roll(hull, -1, axis=0) - hull                    # (H, 2)
+        rel = q[:, None, :] - hull[None, :, :]                    # (N, H, 2)
+        cross = edge[None, :, 0] * rel[..., 1] - edge[None, :, 1] * rel[..., 0]
+        # inside or on the outline of the convex hull, whichever way it turns (pointPolygonTest >= 0)
+        inside |= np.all(cross >= 0.0, axis=1) | np.all(cross <= 0.0, axis=1)
     return inside
 
 

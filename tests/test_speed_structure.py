@@ -131,3 +131,21 @@ def test_a_joint_solve_loads_no_scipy(tmp_path):
             "assert abs(solution.sigma_px - 0.1) < 0.01, solution.sigma_px")
     loaded = _heavy_modules_after(code)
     assert "solver" in loaded and "scipy" not in loaded
+
+
+def test_observed_mask_agrees_with_opencv_point_in_polygon():
+    """The covariance sidecar's observed area (solver/uncertainty.py), vectorised: the same verdict as
+    cv2.pointPolygonTest on the boards' convex hulls, point for point, including grid points on an
+    outline."""
+    import cv2
+
+    from solver.uncertainty import observed_mask
+
+    rng = np.random.default_rng(0)
+    square = np.array([[100.0, 100.0], [300.0, 100.0], [300.0, 300.0], [100.0, 300.0]])
+    hulls = [rng.uniform(0, 1280, (int(rng.integers(3, 90)), 2)) for _ in range(50)] + [square]
+    points = np.r_[rng.uniform(-100, 1400, (400, 2)), [[100.0, 200.0], [300.0, 300.0], [200.0, 99.0]]]
+    for pts in hulls:
+        hull = cv2.convexHull(pts.astype(np.float32).reshape(-1, 1, 2))
+        want = np.array([cv2.pointPolygonTest(hull, (float(u), float(v)), False) >= 0 for u, v in points])
+        assert np.array_equal(observed_mask(points, [pts]), want)
