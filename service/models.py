@@ -40,6 +40,10 @@ class NavigationConfig(_Request):
     headings_deg: list[float] | None = Field(default=None, min_length=1, max_length=720,
                                              description="main-axis readings (default 0, 10, ..., 350)")
     prior: Literal["turntable", "previous", "none"] = "turntable"
+    prior_sigma_deg: float | None = Field(default=None, gt=0, le=180, description="1-sigma of the prior attitude "
+                                          "about each body axis (default: 5 deg combined with the turntable's accuracy)")
+    prior_sigma_mm: float | None = Field(default=None, gt=0, le=10000,
+                                         description="1-sigma of the prior position per axis (default 50 mm)")
     result_of_run: str | None = Field(default=None, max_length=64,
                                       description="navigate with a finished run's calibration instead of this run's")
 

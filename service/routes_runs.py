@@ -34,7 +34,7 @@ if TYPE_CHECKING:  # pragma: no cover
 router = APIRouter(tags=["runs"], responses=ERROR_RESPONSES)
 
 #: files of a run folder that may be downloaded one by one (anything else: the zip)
-RESULT_FILES = ("result.json", "result-paper.json", "camchain.yaml", "run.log")
+RESULT_FILES = ("result.json", "result-paper.json", "covariance.json", "report.html", "camchain.yaml", "run.log")
 SSE_KEEPALIVE_S = 15.0
 #: how often a quiet stream looks whether its client is still there (and its subscription still needed)
 SSE_POLL_S = 1.0
@@ -385,15 +385,17 @@ def run_result(run_id: str, request: Request, method: str = Query("joint", patte
 
 
 @router.get("/runs/{run_id}/files/{name}", summary="One result file: result.json, result-paper.json, "
-            "camchain.yaml (Kalibr), camera-<id>.yml (OpenCV), run.log", response_class=FileResponse,
-            responses={200: {"content": {"application/json": {}, "text/plain": {}}}})
+            "covariance.json (docs/FORMATS.md), report.html (the certificate), camchain.yaml (Kalibr), "
+            "camera-<id>.yml (OpenCV), run.log", response_class=FileResponse,
+            responses={200: {"content": {"application/json": {}, "text/html": {}, "text/plain": {}}}})
 def run_file(run_id: str, name: str, request: Request, _: Caller = Depends(auth.viewer)) -> FileResponse:
     hub = hub_of(request)
     record = get_run(hub, run_id)
     files = result_files(hub, record)
     if name not in files:  # a fixed list from the folder itself: no path from the request reaches the disk
         raise ApiError(404, "not_found", f"run {run_id} has no file {shown(name)}; it has {files}")
-    media = "application/json" if name.endswith(".json") else "text/plain; charset=utf-8"
+    media = ("application/json" if name.endswith(".json") else "text/html; charset=utf-8" if name.endswith(".html")
+             else "text/plain; charset=utf-8")
     folder = run_folder(hub, record)
     path = folder / name
     if path.is_symlink() or not path.resolve().is_relative_to(folder.resolve()):  # checked again: links never

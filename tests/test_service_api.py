@@ -253,7 +253,12 @@ def test_a_run_end_to_end_with_the_queue_results_exports_and_history(svc, statio
         paper = view.get(f"/api/runs/{first['id']}/result", params={"method": "paper"})
         assert paper.status_code == 200 and paper.json()["method"] == "paper"
         files = view.get(f"/api/runs/{first['id']}").json()["files"]
-        assert {"result.json", "camchain.yaml", "camera-x.yml", "run.log"} <= set(files)
+        assert {"result.json", "covariance.json", "report.html", "camchain.yaml", "camera-x.yml", "run.log"} <= set(files)
+        cov = view.get(f"/api/runs/{first['id']}/files/covariance.json")
+        assert cov.status_code == 200 and cov.json()["format"] == "mfns-covariance/1"
+        report = view.get(f"/api/runs/{first['id']}/files/report.html")
+        assert report.status_code == 200 and report.headers["content-type"].startswith("text/html")
+        assert first["id"] in report.text
         yml = view.get(f"/api/runs/{first['id']}/files/camera-x.yml")
         assert yml.status_code == 200 and "camera_matrix" in yml.text
         for bad in ("../runs.sqlite", "..%2Fruns.sqlite", "dataset", "%2e%2e"):
