@@ -1001,6 +1001,8 @@ function cameraPicker(station, opts) {
 const FILE_NOTES = {
   "result.json": "the full result with 1σ (DATASET.md)",
   "result-paper.json": "method=paper's result, for the record",
+  "covariance.json": "the full covariance, projection uncertainty and uncertainty budget (docs/FORMATS.md)",
+  "report.html": "the printable calibration certificate (open, then print to PDF)",
   "camchain.yaml": "Kalibr camchain (pinhole-radtan: k1, k2, p1, p2)",
   "run.log": "the run's log",
 };
