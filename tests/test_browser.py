@@ -93,6 +93,18 @@ def sim_then_confirm(page, sim_button: str) -> None:
     page.click("#confirm")
 
 
+def settled_box(page, selector: str, tries: int = 50):
+    """The element's bounding box; the live guidance re-renders it every 0.3 s, and a box asked for
+    while it is being replaced is None, so ask again (bounded: ``tries`` x 0.1 s)."""
+    for _ in range(tries):
+        expect(page.locator(selector)).to_be_visible()
+        box = page.locator(selector).bounding_box()
+        if box is not None:
+            return box
+        page.wait_for_timeout(100)
+    return None
+
+
 def free_frames(page, shots) -> None:
     hold = page.locator("#sim-hold")
     camera = re.search(r"camera (\S+)", hold.inner_text()).group(1)
@@ -110,7 +122,7 @@ def free_frames(page, shots) -> None:
             expect(page.locator("#free-target")).to_contain_text("Target")
             page.evaluate("window.scrollTo(0, 0)")
             for what in ("#free-count", "#coverage-view svg"):  # count and coverage above the fold at 1366 x 768
-                box = page.locator(what).bounding_box()
+                box = settled_box(page, what)
                 assert box and box["y"] >= 0 and box["y"] + box["height"] <= VIEWPORT["height"], (what, box)
             shots(page, f"free-frames-{camera}")
             shot_taken = True

@@ -297,9 +297,9 @@ def test_a_step_that_failed_for_want_of_data_is_redone_from_the_ui(page, service
     laser = page.locator('.step[data-step="laser_alignment"]')
     expect(laser).to_have_attribute("data-state", re.compile("waiting|done"))
     expect(page.locator('.step[data-step="preparation"]')).to_have_attribute("data-state", "done")  # nothing lost
-    expect(page.locator("svg.laser .mark.spot").first).to_be_visible()
-    shots(page, "laser-redone")
-    if laser.get_attribute("data-state") == "waiting":
+    if laser.get_attribute("data-state") == "waiting":  # (done: the screen has moved on to the next step)
+        expect(page.locator("svg.laser .mark.spot").first).to_be_visible()
+        shots(page, "laser-redone")
         page.click("#sim-turn-board")
         expect(page.locator("#sim-done")).to_contain_text("Done")
         page.click("#confirm")
