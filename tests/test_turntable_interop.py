@@ -137,14 +137,9 @@ def test_mbpoll_drives_the_simulator_per_the_register_map(transport):
 
 
 @contextlib.asynccontextmanager
-async def recorded_controller(transport: str, inputs: list[int], holding: list[int], coils: list[bool]):
-    """A plain pymodbus 3.16 server (no simulator) serving a fixed register image; yields its URL."""
-    device = SimDevice(id=1, simdata=(
-        [SimData(0, values=coils + [False] * (16 - len(coils)), datatype=DataType.BITS)],
-        [SimData(0, values=[False] * 16, datatype=DataType.BITS)],
-        [SimData(0, values=holding, datatype=DataType.REGISTERS)],
-        [SimData(0, values=inputs, datatype=DataType.REGISTERS)],
-    ))
+async def plain_server(transport: str, device: SimDevice):
+    """A plain pymodbus 3.16 server (no simulator) for ``device``, over TCP on 127.0.0.1 or RTU on a
+    socat pty pair; yields the driver's URL for it."""
     if transport == "tcp":
         server = ModbusTcpServer(device, address=("127.0.0.1", 0))
         await server.serve_forever(background=True)
@@ -171,6 +166,19 @@ async def recorded_controller(transport: str, inputs: list[int], holding: list[i
         finally:
             socat.terminate()
             socat.wait(timeout=5)
+
+
+@contextlib.asynccontextmanager
+async def recorded_controller(transport: str, inputs: list[int], holding: list[int], coils: list[bool]):
+    """A plain pymodbus 3.16 server (no simulator) serving a fixed register image; yields its URL."""
+    device = SimDevice(id=1, simdata=(
+        [SimData(0, values=coils + [False] * (16 - len(coils)), datatype=DataType.BITS)],
+        [SimData(0, values=[False] * 16, datatype=DataType.BITS)],
+        [SimData(0, values=holding, datatype=DataType.REGISTERS)],
+        [SimData(0, values=inputs, datatype=DataType.REGISTERS)],
+    ))
+    async with plain_server(transport, device) as url:
+        yield url
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
@@ -325,32 +333,8 @@ async def recorded_image(transport: str, tables: dict[str, dict[int, int]]):
         return [SimData(0, values=[image.get(a, 0) for a in range(size)], datatype=DataType.REGISTERS)]
 
     device = SimDevice(id=1, simdata=(block("coil"), block("discrete"), block("holding"), block("input")))
-    if transport == "tcp":
-        server = ModbusTcpServer(device, address=("127.0.0.1", 0))
-        await server.serve_forever(background=True)
-        try:
-            yield f"modbus-tcp://127.0.0.1:{server.transport.sockets[0].getsockname()[1]}?unit=1"
-        finally:
-            await server.shutdown()
-        return
-    with tempfile.TemporaryDirectory(prefix="recorded-pty-") as tmp:
-        a, b = Path(tmp, "controller"), Path(tmp, "client")
-        socat = subprocess.Popen([_need("socat"), f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
-                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        try:
-            deadline = time.monotonic() + 5.0
-            while not (a.exists() and b.exists()):
-                assert socat.poll() is None and time.monotonic() < deadline, "socat made no pty pair"
-                await asyncio.sleep(0.01)
-            server = ModbusSerialServer(device, port=str(a), baudrate=115200)
-            await server.serve_forever(background=True)
-            try:
-                yield f"modbus-rtu://{b}?baud=115200&unit=1"
-            finally:
-                await server.shutdown()
-        finally:
-            socat.terminate()
-            socat.wait(timeout=5)
+    async with plain_server(transport, device) as url:
+        yield url
 
 
 def _float_low_word_first(value: float) -> list[int]:
