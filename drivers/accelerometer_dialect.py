@@ -21,6 +21,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from drivers.errors import validation_message
+
 DIALECT_DIR = Path(__file__).resolve().parent / "profiles" / "accelerometer"
 DEFAULT_DIALECT = "mfns"
 G0 = 9.80665  # standard gravity, m/s^2 (the driver's too)
@@ -163,9 +165,7 @@ def parse_dialect(data: dict, source: str = "dialect") -> AccelerometerDialect:
     try:
         return AccelerometerDialect.model_validate(data)
     except ValidationError as exc:
-        lines = [f"{source}: {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}"
-                 for e in exc.errors()]
-        raise DialectError("\n".join(lines)) from None
+        raise DialectError(validation_message(exc, source)) from None
 
 
 def load_dialect(name_or_path: str | Path | AccelerometerDialect | None = None) -> AccelerometerDialect:

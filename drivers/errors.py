@@ -37,3 +37,10 @@ class DeviceFault(DeviceError):
 
 class FeatureUnavailable(DeviceError):
     """The device lacks a feature (e.g. ExposureTime on a GenTL producer that has none)."""
+
+
+def validation_message(exc: object, source: str) -> str:
+    """A pydantic ValidationError as one line per error, each naming ``source`` and the key:
+    ``station.toml: turntable.profile: ...`` (the station file, profiles and dialects all say it so)."""
+    return "\n".join(f"{source}: {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}"
+                     for e in exc.errors())  # type: ignore[attr-defined]

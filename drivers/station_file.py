@@ -15,6 +15,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from drivers.errors import validation_message
 from drivers.accelerometer_dialect import DEFAULT_DIALECT, DialectError, load_dialect
 from drivers.turntable_profile import DEFAULT_PROFILE, ProfileError, load_profile
 from drivers.urls import parse_device_url
@@ -188,8 +189,7 @@ def parse_station(data: dict, source: str = "station file") -> StationFile:
     try:
         return StationFile.model_validate(data)
     except ValidationError as exc:
-        lines = [f"{source}: {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}" for e in exc.errors()]
-        raise StationFileError("\n".join(lines)) from None
+        raise StationFileError(validation_message(exc, source)) from None
 
 
 def load_station(path: str | Path) -> StationFile:

@@ -31,8 +31,10 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
 from pymodbus.client.mixin import ModbusClientMixin
 
+from drivers.errors import validation_message
 from drivers.turntable_protocol import FaultCode, StatusBit
 
 PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
@@ -506,9 +508,7 @@ def parse_profile(data: dict, source: str = "profile") -> TurntableProfile:
     try:
         return TurntableProfile.model_validate(data)
     except ValidationError as exc:
-        lines = [f"{source}: {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}"
-                 for e in exc.errors()]
-        raise ProfileError("\n".join(lines)) from None
+        raise ProfileError(validation_message(exc, source)) from None
 
 
 _CACHE: dict[tuple[Path, float], TurntableProfile] = {}
