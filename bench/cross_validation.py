@@ -73,8 +73,7 @@ def split(views: dict, how: str, rng: np.random.Generator) -> tuple[dict, dict]:
 def calibrate(views: dict, size: tuple[int, int], how_sigma: str):
     """A half's intrinsics, the 9x9 covariance of its intrinsics, and its projection uncertainty at
     the boards' median depth (mean-frames reference)."""
-    kwargs = {"systematic_check": True} if how_sigma == "inflated" else {}
-    r = calibrate_intrinsics(views, size, **kwargs)
+    r = calibrate_intrinsics(views, size, **kwargs_of(how_sigma))
     cov, names = intrinsics_covariance(r, views)
     d = float(np.median([r.tvecs[n][2] for n in names]))
     pu = mean_frames_projection_uncertainty(np.r_[r.fx, r.fy, r.cx, r.cy, r.dist], [r.rvecs[n] for n in names],
@@ -123,11 +122,23 @@ def projection_ratio(ra, ca, pa, rb, cb, pb) -> tuple[float, float, float]:  # n
             float(np.sqrt(np.mean(m2) / 2.0)))
 
 
-def run(name: str, splits: int, how_sigma: str) -> None:
-    views, size, how = {"opencv-left": opencv_left, "zhang1998": zhang1998}[name]()
+TARGET = (0.8, 1.3)
+
+
+def _verdict(values: list[float]) -> str:
+    ok = all(TARGET[0] <= v <= TARGET[1] for v in values)
+    return f"target {TARGET[0]}-{TARGET[1]}: {'met' if ok else 'NOT met'}"
+
+
+def kwargs_of(how_sigma: str) -> dict:
+    return {"systematic_check": "inflated" in how_sigma, "board_sag": "sag" in how_sigma,
+            "per_view_noise": "weights" in how_sigma}
+
+
+def split_halves(name: str, views: dict, size: tuple[int, int], how: str, seeds: range, how_sigma: str) -> None:
     z = {k: [] for k in KEYS}
     proj = []
-    for seed in range(splits):
+    for seed in seeds:
         a, b = split(views, how, np.random.default_rng(seed))
         (ra, ca, pa), (rb, cb, pb) = calibrate(a, size, how_sigma), calibrate(b, size, how_sigma)
         for k in KEYS:
@@ -137,21 +148,48 @@ def run(name: str, splits: int, how_sigma: str) -> None:
     rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in z.items()}
     pooled = float(np.sqrt(np.mean(np.square([v for vs in z.values() for v in vs]))))
     p = np.array(proj)
-    print(f"{name:12} ({how} split, {splits} seeds, σ {how_sigma}): RMS Δ/√(σa²+σb²) "
-          + "  ".join(f"{k} {v:.2f}" for k, v in rms.items()) + f"  pooled {pooled:.2f}")
+    ratio = float(np.sqrt(np.mean(p[:, 2] ** 2)))
+    print(f"{name:12} {how} split halves, seeds {seeds.start}-{seeds.stop - 1}, σ {how_sigma}: RMS Δ/√(σa²+σb²) "
+          + "  ".join(f"{k} {v:.2f}" for k, v in rms.items()) + f"  pooled {pooled:.2f}; {_verdict(list(rms.values()))}")
     print(f"{'':12} projection in the observed area: RMS |Δq| {np.sqrt(np.mean(p[:, 0] ** 2)):.4f} px, "
           f"its predicted RMS 1σ {np.sqrt(np.mean(p[:, 1] ** 2)):.4f} px, RMS Mahalanobis ratio "
-          f"{np.sqrt(np.mean(p[:, 2] ** 2)):.2f}")
+          f"{ratio:.2f}; {_verdict([ratio])}")
+
+
+def leave_one_image_out(name: str, views: dict, size: tuple[int, int], how_sigma: str) -> None:
+    """Each image left out in turn: z = (θ_(i) - θ) / √(σ_(i)² - σ²), θ from all images and θ_(i)
+    without image i, each with its own σ model. Nested estimates: σ_(i)² - σ² is the variance of
+    their difference when σ is honest (Hausman), so RMS z over the images is 1; it asks whether
+    what one image moves the intrinsics by matches what σ says that image contributes."""
+    full = calibrate_intrinsics(views, size, **kwargs_of(how_sigma))
+    z = {k: [] for k in KEYS}
+    for left_out in views:
+        sub = calibrate_intrinsics({n: v for n, v in views.items() if n != left_out}, size, **kwargs_of(how_sigma))
+        for k in KEYS:
+            var = sub.sigma[k] ** 2 - full.sigma[k] ** 2
+            z[k].append((getattr(sub, k) - getattr(full, k)) / np.sqrt(var) if var > 0 else np.nan)
+    rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in z.items()}
+    bad = sum(int(np.isnan(v)) for vs in z.values() for v in vs)
+    print(f"{name:12} leave-one-image-out ({len(views)} images), σ {how_sigma}: RMS (θ_(i)-θ)/√(σ_(i)²-σ²) "
+          + "  ".join(f"{k} {v:.2f}" for k, v in rms.items())
+          + (f" ({bad} pairs with σ_(i) <= σ left out)" if bad else "") + f"; {_verdict(list(rms.values()))}")
+
+
+def run(name: str, seeds: range, how_sigma: str) -> None:
+    views, size, how = {"opencv-left": opencv_left, "zhang1998": zhang1998}[name]()
+    split_halves(name, views, size, how, seeds, how_sigma)
+    leave_one_image_out(name, views, size, how_sigma)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--splits", type=int, default=10)
-    ap.add_argument("--sigma", choices=("plain", "inflated"), default="plain")
+    ap.add_argument("--first-seed", type=int, default=10, help="seeds 0-9 chose VIEW_TEST_LEVEL: report others")
+    ap.add_argument("--sigma", default="plain")
     ap.add_argument("--data", default="opencv-left,zhang1998")
     args = ap.parse_args()
     for name in args.data.split(","):
-        run(name, args.splits, args.sigma)
+        run(name, range(args.first_seed, args.first_seed + args.splits), args.sigma)
 
 
 if __name__ == "__main__":

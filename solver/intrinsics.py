@@ -46,6 +46,12 @@ class IntrinsicsResult:
     flags: int = 0                       # the OpenCV flags used
     sigma_scales: dict[str, float] | None = None  # per parameter, factor applied to ``sigma`` by the systematic check
     jackknife_ratios: dict[str, float] | None = None  # leave-one-view-out spread / formal σ of fx, fy, cx, cy, if checked
+    view_test_z: dict[str, float] | None = None  # view-level RMS z of fx, fy, cx, cy (leave_one_view_out), if checked
+    board_sag_mm: tuple[float, float] | None = None        # s_x, s_y (solver/board_shape.py) when estimated, mm
+    board_sag_sigma_mm: tuple[float, float] | None = None  # their 1σ, mm
+    view_sigma_px: dict[str, float] | None = None  # per view corner 1σ per coordinate (per_view_noise), px
+    board_extent: tuple[float, float, float, float] | None = None  # x_min, x_max, y_min, y_max (mm) of the sag basis
+    covariance: np.ndarray | None = None  # of (9 intrinsics, per view rvec, tvec) from the refined solve, before any inflation
 
     @property
     def fx(self) -> float:
@@ -115,11 +121,15 @@ def _check_constrained(sigma: dict[str, float | None], K: np.ndarray, width: int
 def calibrate_intrinsics(views: Mapping[str, tuple[np.ndarray, np.ndarray]], image_size: tuple[int, int], *,
                          fix_aspect_ratio: bool = False, fix_skew: bool = True, fix_k3: bool = False,
                          zero_tangent: bool = False, aspect_ratio: float = 1.0,
-                         systematic_check: bool = False) -> IntrinsicsResult:
+                         systematic_check: bool = False, board_sag: bool = False,
+                         per_view_noise: bool = False) -> IntrinsicsResult:
     """Zhang's method (cv2.calibrateCameraExtended) on {view name: (object points (N,3) mm, image points (N,2) px)}.
 
     ``fix_aspect_ratio`` keeps fx/fy at ``aspect_ratio`` (OpenCV's CALIB_FIX_ASPECT_RATIO); ``fix_k3``
-    and ``zero_tangent`` fix k3 = 0 and p1 = p2 = 0. ``systematic_check``: see :func:`jackknife_scale`.
+    and ``zero_tangent`` fix k3 = 0 and p1 = p2 = 0. ``board_sag`` / ``per_view_noise``: Zhang's
+    solution is re-solved with the board's two-parameter sag and/or per-view corner σ
+    (solver/board_shape.py); σ and the covariance then come from that solve. ``systematic_check``:
+    see :func:`leave_one_view_out` and :func:`view_test_scales`.
     Raises CalibrationError on bad input or a failed solve.
     """
     if not fix_skew:
@@ -179,13 +189,17 @@ def calibrate_intrinsics(views: Mapping[str, tuple[np.ndarray, np.ndarray]], ima
         rvecs={n: np.asarray(r, dtype=np.float64).ravel() for n, r in zip(names, rvecs)},
         tvecs={n: np.asarray(t, dtype=np.float64).ravel() for n, t in zip(names, tvecs)},
         image_size=(width, height), sigma=sigma, flags=flags)
+    if (board_sag or per_view_noise) and sigma is not None:
+        _refine(result, views, board_sag=board_sag, per_view_noise=per_view_noise)
+        sigma = result.sigma
     if systematic_check and sigma is not None and len(views) > MIN_VIEWS:
         options = dict(fix_aspect_ratio=fix_aspect_ratio, fix_skew=fix_skew, fix_k3=fix_k3,
-                       zero_tangent=zero_tangent, aspect_ratio=aspect_ratio)
-        ratios = jackknife_ratios(result, views, options)
-        if ratios is not None:
-            result.jackknife_ratios = ratios
-            result.sigma_scales = {k: (r if r > JACKKNIFE_THRESHOLD else 1.0) for k, r in ratios.items()}
+                       zero_tangent=zero_tangent, aspect_ratio=aspect_ratio, board_sag=board_sag,
+                       per_view_noise=per_view_noise)
+        check = leave_one_view_out(result, views, options)
+        if check is not None:
+            result.jackknife_ratios, result.view_test_z = check
+            result.sigma_scales = view_test_scales(result.view_test_z, len(views))
             if any(f > 1.0 for f in result.sigma_scales.values()):
                 cov, _ = intrinsics_covariance(result, views)
                 scaled = np.sqrt(np.diag(cov)[:9])
@@ -193,45 +207,111 @@ def calibrate_intrinsics(views: Mapping[str, tuple[np.ndarray, np.ndarray]], ima
     return result
 
 
+def _refine(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
+            board_sag: bool, per_view_noise: bool) -> None:
+    """Zhang's solution re-solved in place with the board's sag and/or per-view corner σ."""
+    from solver.board_shape import refine_intrinsics
+
+    names = list(result.rvecs)
+    refined = refine_intrinsics({n: _check_view(n, *views[n]) for n in names}, result.K, result.dist,
+                                result.rvecs, result.tvecs, flags=result.flags, board_sag=board_sag,
+                                per_view_noise=per_view_noise)
+    i = refined.intrinsics
+    result.K = np.array([[i[0], 0.0, i[2]], [0.0, i[1], i[3]], [0.0, 0.0, 1.0]])
+    result.dist = i[4:9].copy()
+    result.rvecs, result.tvecs = refined.rvecs, refined.tvecs
+    result.covariance = refined.intrinsics_and_poses_covariance()
+    std = np.sqrt(np.diag(result.covariance)[:9])
+    result.sigma = {k: (None if result.sigma[k] is None else float(std[n])) for n, k in enumerate(SIGMA_NAMES)}
+    if refined.sag_mm is not None:
+        e = refined.extent
+        result.board_extent = (e.x_min, e.x_max, e.y_min, e.y_max)
+        result.board_sag_mm = (float(refined.sag_mm[0]), float(refined.sag_mm[1]))
+        result.board_sag_sigma_mm = tuple(float(v) for v in refined.sag_sigma_mm)
+    if per_view_noise:
+        result.view_sigma_px = refined.view_sigma_px
+    res = reprojection_errors(result, views)
+    result.per_view_rms_px = {n: float(np.sqrt(np.mean(np.sum(res[n] ** 2, axis=1)))) for n in names}
+    result.rms_px = float(np.sqrt(np.mean(np.concatenate([np.sum(res[n] ** 2, axis=1) for n in names]))))
+
+
 JACKKNIFE_KEYS = ("fx", "fy", "cx", "cy")
-JACKKNIFE_THRESHOLD = 2.0
-"""A jackknife ratio at most this is taken as chance (a handful of views gives a wide spread) and σ
-is kept; chosen by measurement (bench/cross_validation.py on opencv-left: 1.25 and 1.5 left fx at
-0.65, 2.0 brought every intrinsic within 0.84-1.22)."""
+VIEW_TEST_LEVEL = 0.01
+"""The view-level test's false-alarm rate: σ of a parameter is inflated only when the views'
+disagreement on it has a chance below this under the formal σ (χ² test, :func:`view_test_scales`).
+Chosen on bench/cross_validation.py's opencv-left seeds 0-9 (0.2 and 0.05 left fx at 0.70 and 0.71,
+0.01 brought fx, fy, cx, cy to 0.81-1.18); reported on seeds 10-29 and on zhang1998's
+leave-one-image-out, which it was not chosen on."""
 
 
-def jackknife_ratios(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]],
-                     options: dict) -> dict[str, float] | None:
-    """Leave-one-view-out check of the formal σ: the jackknife variance (n-1)/n Σ (θ_(i) - θ̄)² of fx,
-    fy, cx, cy, treating views (not corners) as the independent units, so errors correlated within
-    a view (a board's non-flatness, lighting, the detector's bias at that pose) count; returns per
-    parameter σ_jack / σ_formal (None if a leave-one-out calibration fails). A ratio above 1 says the
-    corners' scatter understates what the views disagree on: the systematic check scales that σ
-    (and its rows and columns of the covariance) by it, and reports that it did."""
+def view_test_scales(view_test_z: dict[str, float], n_views: int, level: float = VIEW_TEST_LEVEL) -> dict[str, float]:
+    """Per parameter the factor on σ: the view-level RMS z (:func:`leave_one_view_out`) when n_views·z²,
+    χ² with n_views degrees of freedom if σ is honest, exceeds its 1 - ``level`` quantile, else 1.
+    So σ is inflated by what the views say only where they say it beyond chance, and then by the
+    estimated factor itself (no tuned multiplier)."""
+    from scipy.stats import chi2
+
+    limit = float(chi2.ppf(1.0 - level, n_views)) / n_views
+    return {k: (float(z) if z * z > limit else 1.0) for k, z in view_test_z.items()}
+
+
+def leave_one_view_out(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                       options: dict) -> tuple[dict[str, float], dict[str, float]] | None:
+    """Leave-one-view-out check of the formal σ of fx, fy, cx, cy, treating views (not corners) as
+    the independent units, so errors correlated within a view (a board's non-flatness, lighting,
+    the detector's bias at that pose) count. Returns (jackknife ratios, view-level RMS z), or None
+    if a leave-one-out calibration fails:
+
+    * jackknife ratio: √((n-1)/n Σ (θ_(i) - θ̄)²) / σ_formal (kept for comparison);
+    * view-level z (Hausman's test of nested estimators): z_i = (θ_(i) - θ) / √(σ_(i)² - σ²), both
+      variances at the full solve's corner σ, so σ_(i)² - σ² is the information view i added;
+      RMS over the views; 1 if σ is honest at the level of views, whatever their leverage."""
     names = list(views)
     n = len(names)
-    estimates = []
+    r_all = np.concatenate([e.ravel() for e in reprojection_errors(result, views).values()])
+    n_free = sum(v is not None for v in result.sigma.values()) + 6 * n
+    s_full = float(np.sqrt(r_all @ r_all / max(len(r_all) - n_free, 1)))
+    saved, result.sigma_scales = result.sigma_scales, None
+    var_full = np.diag(intrinsics_covariance(result, views, sigma_px=s_full)[0])[:4]
+    result.sigma_scales = saved
+    full = np.array([getattr(result, k) for k in JACKKNIFE_KEYS])
+    estimates, zs = [], []
     for left_out in names:
+        subset = {k: v for k, v in views.items() if k != left_out}
         try:
-            r = calibrate_intrinsics({k: v for k, v in views.items() if k != left_out}, result.image_size,
-                                     **options)
+            r = calibrate_intrinsics(subset, result.image_size, **options)
         except CalibrationError:
             return None
         estimates.append([getattr(r, k) for k in JACKKNIFE_KEYS])
+        var_sub = np.diag(intrinsics_covariance(r, subset, sigma_px=s_full)[0])[:4]
+        zs.append((estimates[-1] - full) / np.sqrt(np.maximum(var_sub - var_full, 1e-12 * var_full)))
     E = np.asarray(estimates)
     var_jack = (n - 1) / n * np.sum((E - E.mean(axis=0)) ** 2, axis=0)
     formal = np.array([result.sigma[k] for k in JACKKNIFE_KEYS], dtype=float)
-    return {k: float(v) for k, v in zip(JACKKNIFE_KEYS, np.sqrt(var_jack) / formal)}
+    z_rms = np.sqrt(np.mean(np.square(zs), axis=0))
+    return ({k: float(v) for k, v in zip(JACKKNIFE_KEYS, np.sqrt(var_jack) / formal)},
+            {k: float(v) for k, v in zip(JACKKNIFE_KEYS, z_rms)})
 
 
 def reprojection_errors(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
     """Per view (N, 2) residuals image - projection, px, for the views the result was solved on."""
     out = {}
     for name, (obj, img) in views.items():
-        proj, _ = cv2.projectPoints(np.asarray(obj, np.float64).reshape(-1, 3), result.rvecs[name],
+        obj = _board_points(result, obj)
+        proj, _ = cv2.projectPoints(obj, result.rvecs[name],
                                     result.tvecs[name], result.K, result.dist)
         out[name] = np.asarray(img, np.float64).reshape(-1, 2) - proj.reshape(-1, 2)
     return out
+
+
+def _board_points(result: IntrinsicsResult, obj: np.ndarray) -> np.ndarray:
+    """Object points (N, 3) mm as the result models the board: flat, or with its estimated sag."""
+    obj = np.asarray(obj, np.float64).reshape(-1, 3)
+    if result.board_sag_mm is None:
+        return obj
+    from solver.board_shape import BoardExtent, warp
+
+    return warp(obj, np.asarray(result.board_sag_mm), BoardExtent(*result.board_extent))
 
 
 def intrinsics_covariance(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]],
@@ -245,10 +325,12 @@ def intrinsics_covariance(result: IntrinsicsResult, views: Mapping[str, tuple[np
     aspect ratio fx and fy move together. Returns the matrix and the view names in order.
     """
     names = [n for n in result.rvecs if n in views]
+    if result.covariance is not None and sigma_px is None and len(names) == len(result.rvecs):
+        return _inflated(result, result.covariance.copy()), names
     V = len(names)
     blocks, residuals = [], []
     for v, name in enumerate(names):
-        obj = np.asarray(views[name][0], np.float64).reshape(-1, 3)
+        obj = _board_points(result, views[name][0])
         img = np.asarray(views[name][1], np.float64).reshape(-1, 2)
         proj, jac = cv2.projectPoints(obj, result.rvecs[name], result.tvecs[name], result.K, result.dist)
         residuals.append((img - proj.reshape(-1, 2)).ravel())
@@ -277,11 +359,14 @@ def intrinsics_covariance(result: IntrinsicsResult, views: Mapping[str, tuple[np
     norms[norms == 0] = 1.0
     A = (Jf / norms).T @ (Jf / norms)
     cov_free = np.linalg.inv(A) / np.outer(norms, norms) * sigma_px ** 2
-    cov = Tf @ cov_free @ Tf.T
+    return _inflated(result, Tf @ cov_free @ Tf.T), names
+
+
+def _inflated(result: IntrinsicsResult, cov: np.ndarray) -> np.ndarray:
     if result.sigma_scales and any(f > 1.0 for f in result.sigma_scales.values()):
         cov = inflate_along(cov, [SIGMA_NAMES.index(k) for k in result.sigma_scales],
                             np.array(list(result.sigma_scales.values())))
-    return cov, names
+    return cov
 
 
 def inflate_along(cov: np.ndarray, index: list[int], factors: np.ndarray) -> np.ndarray:

@@ -231,3 +231,59 @@ def test_cli_refuses_mixed_image_sizes(tmp_path):
     result = CliRunner().invoke(_app(), ["intrinsics", str(tmp_path / "left01.jpg"), str(small),
                                          "--board", "9x6", "--square", "25"])
     assert result.exit_code == 2 and "differ in size" in result.stderr
+
+
+# --- board shape and per-view noise (solver/board_shape.py) ---------------------------
+
+def _warped_views(sag_mm, noise, seed, noisy_view_factor=1.0):
+    """Synthetic views of a board bent by mrcal's two-parameter sag (s_x, s_y mm at the centre)."""
+    from solver.board_shape import BoardExtent, warp
+
+    K = np.array([[1250.0, 0, 652.0], [0, 1248.0, 507.0], [0, 0, 1]])
+    dist = np.array([-0.21, 0.13, 0.0008, -0.0005, -0.02])
+    flat = _synthetic_views(K, dist, n_views=10, noise=0.0, seed=seed)
+    obj = next(iter(flat.values()))[0]
+    bent = warp(obj, np.asarray(sag_mm), BoardExtent.of([obj]))
+    rng = np.random.default_rng(seed + 100)
+    views = {}
+    for k, name in enumerate(flat):
+        img0 = flat[name][1]
+        # the same pose re-projected with the bent board: recover it from the flat projection
+        ok, rvec, tvec = cv2.solvePnP(obj, img0, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+        img, _ = cv2.projectPoints(bent, rvec, tvec, K, dist)
+        s = noise * (noisy_view_factor if k == 0 else 1.0)
+        views[name] = (obj, img.reshape(-1, 2) + rng.normal(0, s, (len(obj), 2)))
+    return views, K
+
+
+def test_board_sag_is_recovered_within_its_sigma_and_a_flat_board_gives_none():
+    views, K = _warped_views((0.4, -0.25), 0.05, seed=3)
+    r = calibrate_intrinsics(views, (1280, 1024), board_sag=True)
+    sag, s = np.array(r.board_sag_mm), np.array(r.board_sag_sigma_mm)
+    assert np.all(np.abs(sag - [0.4, -0.25]) < 3 * s), (sag, s)      # reached: 0.405 ± 0.008, -0.256 ± 0.007
+    assert np.all(s < 0.05)                                           # identified: 1σ 0.008 mm
+    assert abs(r.fx - 1250.0) < 3 * r.sigma["fx"] and r.rms_px < 0.05 * np.sqrt(2) * 1.2
+    flat_fit = calibrate_intrinsics(views, (1280, 1024))                # the same corners, board taken flat
+    assert flat_fit.rms_px > 1.5 * r.rms_px                           # the bend shows in the residuals
+    flat, _ = _warped_views((0.0, 0.0), 0.05, seed=4)
+    f = calibrate_intrinsics(flat, (1280, 1024), board_sag=True)
+    # reached: s_x 0.0006 ± 0.0070, s_y -0.0122 ± 0.0060 mm (0.1σ and 2.0σ from 0)
+    assert np.all(np.abs(f.board_sag_mm) < 3 * np.array(f.board_sag_sigma_mm)), (f.board_sag_mm, f.board_sag_sigma_mm)
+    res = reprojection_errors(f, flat)                                # residuals against the bent model
+    assert np.sqrt(np.mean(np.concatenate([np.sum(e ** 2, axis=1) for e in res.values()]))) == pytest.approx(f.rms_px)
+
+
+def test_per_view_noise_finds_the_noisy_view():
+    views, _ = _warped_views((0.0, 0.0), 0.05, seed=5, noisy_view_factor=4.0)
+    r = calibrate_intrinsics(views, (1280, 1024), per_view_noise=True)
+    s = r.view_sigma_px
+    assert s["v0"] == pytest.approx(0.2, rel=0.2)                      # the noisy view: 4 x 0.05 px
+    assert all(v == pytest.approx(0.05, rel=0.2) for n, v in s.items() if n != "v0")
+    assert r.board_sag_mm is None and abs(r.fx - 1250.0) < 3 * r.sigma["fx"]
+
+
+def test_view_level_test_inflates_only_beyond_chance():
+    from solver.intrinsics import view_test_scales
+
+    assert view_test_scales({"fx": 1.3, "cx": 2.6}, 13) == {"fx": 1.0, "cx": 2.6}   # 1 % limit: z > 1.38
+    assert view_test_scales({"fx": 1.3}, 13, level=0.2)["fx"] == 1.3               # 20 % limit: z > 1.15
