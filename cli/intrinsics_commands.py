@@ -90,6 +90,8 @@ def intrinsics(
                                           help="valid-intrinsics region: projection 1σ at most this, px"),
     systematic_check: bool = typer.Option(True, "--systematic-check/--no-systematic-check",
                                           help="leave-one-view-out check that inflates a σ the views disagree beyond"),
+    board_sag: bool = typer.Option(False, "--board-sag", help="estimate the board's sag (two-parameter paraboloid, mm)"),
+    per_view_noise: bool = typer.Option(False, "--per-view-noise", help="weight each view by its own corner σ"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
 ) -> None:
     """Calibrate a plain camera's intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3) from board images."""
@@ -138,7 +140,8 @@ def intrinsics(
     views = {n: (d.object_points, d.image_points) for n, d in detections.items() if d.ok}
     try:
         result = calibrate_intrinsics(views, (width, height), fix_aspect_ratio=fix_aspect_ratio,
-                                      systematic_check=systematic_check)
+                                      systematic_check=systematic_check, board_sag=board_sag,
+                                      per_view_noise=per_view_noise)
     except CalibrationError as exc:
         message = f"{exc} ({len(views)} of {len(images)} images usable)"
         if as_json:
@@ -160,14 +163,20 @@ def intrinsics(
             "per_view_rms_px": result.per_view_rms_px, "rejected": rejected,
             "image_size": [width, height], "sigma": result.sigma,
             "covariance": covariance, "projection_uncertainty": projection.to_json() if projection else None,
-            "systematic_check": {"jackknife_ratios": result.jackknife_ratios, "sigma_scales": result.sigma_scales},
+            "systematic_check": {"jackknife_ratios": result.jackknife_ratios, "view_test_z": result.view_test_z,
+                                 "sigma_scales": result.sigma_scales},
+            "board_sag_mm": _sag_json(result), "view_sigma_px": result.view_sigma_px,
         }, allow_nan=False))
         return
     typer.echo(_summary(result, spec, method.value, len(images), rejected))
     inflated = {k: f for k, f in (result.sigma_scales or {}).items() if f > 1.0}
     if inflated:
-        typer.echo("σ inflated by the leave-one-view-out check (the views disagree beyond the corners' scatter): "
-                   + ", ".join(f"{k} x{f:.2f}" for k, f in inflated.items()))
+        typer.echo("σ inflated by the leave-one-view-out check (the views disagree beyond the corners' scatter, "
+                   "χ² test at 1 %): " + ", ".join(f"{k} x{f:.2f}" for k, f in inflated.items()))
+    if result.board_sag_mm is not None:
+        (sx, sy), (ux, uy) = result.board_sag_mm, result.board_sag_sigma_mm
+        typer.echo(f"board sag at the centre (mm, along the board's +Z): s_x {sx:+.3f} ± {ux:.3f}, "
+                   f"s_y {sy:+.3f} ± {uy:.3f}")
     p = projection.summary() if projection else None
     if p is not None and p["median_observed_px"] is not None:
         typer.echo(f"projection 1σ at {p['distance_mm']:.0f} mm depth: median {p['median_observed_px']:.3f} px, "
@@ -189,6 +198,15 @@ def projection_uncertainty(result, views, distance_mm: float, threshold_px: floa
     free = [i for i in range(9) if cov[i, i] > 0]
     return {"parameters": [SIGMA_NAMES[i] for i in free], "units": ["px" if i < 4 else "1" for i in free],
             "matrix": cov[np.ix_(free, free)].tolist()}, projection
+
+
+def _sag_json(result) -> dict | None:  # noqa: ANN001
+    """The board's estimated sag (solver/board_shape.py) for --json; None when not estimated."""
+    if result.board_sag_mm is None:
+        return None
+    return {"s_x": result.board_sag_mm[0], "s_y": result.board_sag_mm[1],
+            "sigma_s_x": result.board_sag_sigma_mm[0], "sigma_s_y": result.board_sag_sigma_mm[1],
+            "extent_mm": list(result.board_extent)}
 
 
 def _summary(result, spec: CheckerboardSpec, method: str, n_images: int, rejected: dict[str, str]) -> str:

@@ -287,3 +287,18 @@ def test_view_level_test_inflates_only_beyond_chance():
 
     assert view_test_scales({"fx": 1.3, "cx": 2.6}, 13) == {"fx": 1.0, "cx": 2.6}   # 1 % limit: z > 1.38
     assert view_test_scales({"fx": 1.3}, 13, level=0.2)["fx"] == 1.3               # 20 % limit: z > 1.15
+
+
+def test_cli_board_sag_on_opencv_left():
+    """OpenCV's sample board is not flat: a saddle of about ±0.16 mm, 6-8σ from 0 (mrcal finds ~0.2 mm)."""
+    args = ["intrinsics", *map(str, OPENCV_LEFT), "--board", "9x6", "--square", "25", "--board-sag",
+            "--no-systematic-check", "--json"]
+    result = CliRunner().invoke(_app(), args)
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout)
+    sag = out["board_sag_mm"]
+    assert sag["s_x"] == pytest.approx(0.165, abs=0.03) and sag["s_y"] == pytest.approx(-0.165, abs=0.03)
+    assert abs(sag["s_x"]) > 4 * sag["sigma_s_x"] and abs(sag["s_y"]) > 4 * sag["sigma_s_y"]
+    assert sag["extent_mm"] == [0.0, 200.0, 0.0, 125.0]
+    assert out["view_sigma_px"] is None and out["rms_px"] < 0.24      # flat board: 0.2416 px
+    assert out["sigma"]["fx"] == pytest.approx(np.sqrt(out["covariance"]["matrix"][0][0]))

@@ -250,6 +250,6 @@ def test_cli_intrinsics_says_what_the_systematic_check_did():
     assert "projection 1σ at" in checked.stdout and "valid-intrinsics region" in checked.stdout
     plain = CliRunner().invoke(app, [*base, "--no-systematic-check", "--json"])
     out = json.loads(plain.stdout)
-    assert out["systematic_check"] == {"jackknife_ratios": None, "sigma_scales": None}
+    assert out["systematic_check"] == {"jackknife_ratios": None, "view_test_z": None, "sigma_scales": None}
     checked_json = json.loads(CliRunner().invoke(app, [*base, "--json"]).stdout)
     assert checked_json["sigma"]["cx"] > 2 * out["sigma"]["cx"] and checked_json["cx"] == out["cx"]
