@@ -1,10 +1,11 @@
-"""Is σ honest on real images? Seeded split-half cross-validation of Zhang's method.
+"""Is σ honest on real images? Seeded split-half and leave-one-image-out cross-validation of Zhang's method.
 
 Data (../shared/data, see its README): OpenCV's left camera set (13 images, 9x6 corners) split
 into halves of 6 and 7 images, each calibrated as ``mfns intrinsics`` does (default detector and
 flags); Zhang's own 1998 data (5 images, measured corners), whose 5 views cannot be split into
 calibratable halves, split instead by squares (each of the 64 squares' four corners go to one
-half, every view keeps about half its squares). Each half is calibrated, and per split:
+half, every view keeps about half its squares: errors shared within a view cancel, so this split
+checks the corner noise, not view-level errors). Per split:
 
 * per intrinsic fx, fy, cx, cy: z = Δ / √(σa² + σb²), Δ the difference of the halves' estimates;
   printed is RMS(z) over the splits (1 if σ is honest; target 0.8-1.3);
@@ -13,11 +14,17 @@ half, every view keeps about half its squares). Each half is calibrated, and per
   coincide), against √(σa² + σb²) of their projection uncertainties (solver/uncertainty.py,
   mean-frames reference), RMS over the grid cells inside both halves' observed area.
 
-``--sigma`` chooses how each half's σ is made: ``plain`` (today: the residuals' σ), ``inflated``
-(solver.intrinsics.calibrate_intrinsics with ``systematic_check=True``: σ scaled by the
-disagreement of its own internal split halves when beyond their σ).
+Then leave-one-image-out on all images (the check of view-level errors zhang1998 allows): z =
+(θ_(i) - θ)/√(σ_(i)² - σ²), see :func:`leave_one_image_out`. With ``--sigma inflated`` this shares
+its data with the systematic check inside the solve (which runs the same kind of test), so it is
+a consistency check, not an independent one; the split halves at seeds 10 and on are independent
+of the check's one constant (solver.intrinsics.VIEW_TEST_LEVEL, chosen on seeds 0-9).
 
-    .venv/bin/python bench/cross_validation.py [--splits 10] [--sigma plain|inflated] [--data opencv-left,zhang1998]
+``--sigma`` chooses how each calibration's σ is made: ``plain`` (the residuals' σ), ``inflated``
+(``systematic_check=True``, the ``mfns intrinsics`` default), ``sag`` (the board's sag estimated),
+``weights`` (per-view corner σ), or a mix such as ``sag+inflated``.
+
+    .venv/bin/python bench/cross_validation.py [--splits 10] [--first-seed 10] [--sigma inflated] [--data opencv-left,zhang1998]
 """
 
 from __future__ import annotations
@@ -185,9 +192,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--splits", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=10, help="seeds 0-9 chose VIEW_TEST_LEVEL: report others")
-    ap.add_argument("--sigma", default="plain")
+    ap.add_argument("--sigma", default="inflated",
+                    help="plain, inflated (the mfns intrinsics default), sag, weights, or a '+' mix, e.g. sag+inflated")
     ap.add_argument("--data", default="opencv-left,zhang1998")
+    ap.add_argument("--view-test-level", type=float, default=None,
+                    help="override solver.intrinsics.VIEW_TEST_LEVEL (0.5: inflate whenever z > ~1)")
     args = ap.parse_args()
+    if args.view_test_level is not None:
+        import solver.intrinsics
+
+        solver.intrinsics.VIEW_TEST_LEVEL = args.view_test_level
     for name in args.data.split(","):
         run(name, range(args.first_seed, args.first_seed + args.splits), args.sigma)
 

@@ -18,7 +18,9 @@ import typer
 
 from solver.dataset import CheckerboardSpec
 from solver.detection import DEFAULT_MIN_SHARPNESS, detect_many, require_orientable
-from solver.intrinsics import SIGMA_NAMES, CalibrationError, calibrate_intrinsics, intrinsics_covariance
+from solver.intrinsics import (
+    SIGMA_NAMES, VIEW_TEST_LEVEL, CalibrationError, calibrate_intrinsics, intrinsics_covariance,
+)
 from solver.uncertainty import DEFAULT_THRESHOLD_PX, ProjectionUncertainty, mean_frames_projection_uncertainty
 
 
@@ -172,7 +174,7 @@ def intrinsics(
     inflated = {k: f for k, f in (result.sigma_scales or {}).items() if f > 1.0}
     if inflated:
         typer.echo("σ inflated by the leave-one-view-out check (the views disagree beyond the corners' scatter, "
-                   "χ² test at 1 %): " + ", ".join(f"{k} x{f:.2f}" for k, f in inflated.items()))
+                   f"χ² test at {100 * VIEW_TEST_LEVEL:g} %): " + ", ".join(f"{k} x{f:.2f}" for k, f in inflated.items()))
     if result.board_sag_mm is not None:
         (sx, sy), (ux, uy) = result.board_sag_mm, result.board_sag_sigma_mm
         typer.echo(f"board sag at the centre (mm, along the board's +Z): s_x {sx:+.3f} ± {ux:.3f}, "

@@ -244,14 +244,14 @@ Chosen on bench/cross_validation.py's opencv-left seeds 0-9 (0.2 and 0.05 left f
 leave-one-image-out, which it was not chosen on."""
 
 
-def view_test_scales(view_test_z: dict[str, float], n_views: int, level: float = VIEW_TEST_LEVEL) -> dict[str, float]:
+def view_test_scales(view_test_z: dict[str, float], n_views: int, level: float | None = None) -> dict[str, float]:
     """Per parameter the factor on σ: the view-level RMS z (:func:`leave_one_view_out`) when n_views·z²,
     χ² with n_views degrees of freedom if σ is honest, exceeds its 1 - ``level`` quantile, else 1.
     So σ is inflated by what the views say only where they say it beyond chance, and then by the
     estimated factor itself (no tuned multiplier)."""
     from scipy.stats import chi2
 
-    limit = float(chi2.ppf(1.0 - level, n_views)) / n_views
+    limit = float(chi2.ppf(1.0 - (VIEW_TEST_LEVEL if level is None else level), n_views)) / n_views
     return {k: (float(z) if z * z > limit else 1.0) for k, z in view_test_z.items()}
 
 
