@@ -25,6 +25,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 SHARED_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "sag_x", "sag_y")
+"""The first 11 rows and columns of ``RefinedIntrinsics.covariance``, then 6 per view."""
 WEIGHT_ITERATIONS = 3
 
 

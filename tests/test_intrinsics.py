@@ -250,6 +250,7 @@ def _warped_views(sag_mm, noise, seed, noisy_view_factor=1.0):
         img0 = flat[name][1]
         # the same pose re-projected with the bent board: recover it from the flat projection
         ok, rvec, tvec = cv2.solvePnP(obj, img0, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+        assert ok
         img, _ = cv2.projectPoints(bent, rvec, tvec, K, dist)
         s = noise * (noisy_view_factor if k == 0 else 1.0)
         views[name] = (obj, img.reshape(-1, 2) + rng.normal(0, s, (len(obj), 2)))
