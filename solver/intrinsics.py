@@ -249,9 +249,9 @@ def view_test_scales(view_test_z: dict[str, float], n_views: int, level: float |
     χ² with n_views degrees of freedom if σ is honest, exceeds its 1 - ``level`` quantile, else 1.
     So σ is inflated by what the views say only where they say it beyond chance, and then by the
     estimated factor itself (no tuned multiplier)."""
-    from scipy.stats import chi2
+    from scipy.special import chdtri    # χ² quantile from its upper tail; scipy.stats takes seconds to import
 
-    limit = float(chi2.ppf(1.0 - (VIEW_TEST_LEVEL if level is None else level), n_views)) / n_views
+    limit = float(chdtri(n_views, VIEW_TEST_LEVEL if level is None else level)) / n_views
     return {k: (float(z) if z * z > limit else 1.0) for k, z in view_test_z.items()}
 
 
@@ -271,9 +271,7 @@ def leave_one_view_out(result: IntrinsicsResult, views: Mapping[str, tuple[np.nd
     r_all = np.concatenate([e.ravel() for e in reprojection_errors(result, views).values()])
     n_free = sum(v is not None for v in result.sigma.values()) + 6 * n
     s_full = float(np.sqrt(r_all @ r_all / max(len(r_all) - n_free, 1)))
-    saved, result.sigma_scales = result.sigma_scales, None
-    var_full = np.diag(intrinsics_covariance(result, views, sigma_px=s_full)[0])[:4]
-    result.sigma_scales = saved
+    var_full = _focal_centre_variances(result, views, s_full)
     full = np.array([getattr(result, k) for k in JACKKNIFE_KEYS])
     estimates, zs = [], []
     for left_out in names:
@@ -283,7 +281,7 @@ def leave_one_view_out(result: IntrinsicsResult, views: Mapping[str, tuple[np.nd
         except CalibrationError:
             return None
         estimates.append([getattr(r, k) for k in JACKKNIFE_KEYS])
-        var_sub = np.diag(intrinsics_covariance(r, subset, sigma_px=s_full)[0])[:4]
+        var_sub = _focal_centre_variances(r, subset, s_full)
         zs.append((estimates[-1] - full) / np.sqrt(np.maximum(var_sub - var_full, 1e-12 * var_full)))
     E = np.asarray(estimates)
     var_jack = (n - 1) / n * np.sum((E - E.mean(axis=0)) ** 2, axis=0)
@@ -291,6 +289,37 @@ def leave_one_view_out(result: IntrinsicsResult, views: Mapping[str, tuple[np.nd
     z_rms = np.sqrt(np.mean(np.square(zs), axis=0))
     return ({k: float(v) for k, v in zip(JACKKNIFE_KEYS, np.sqrt(var_jack) / formal)},
             {k: float(v) for k, v in zip(JACKKNIFE_KEYS, z_rms)})
+
+
+def _focal_centre_variances(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                            sigma_px: float) -> np.ndarray:
+    """Formal variances of fx, fy, cx, cy (px²) at corner σ ``sigma_px``: the diagonal of
+    :func:`intrinsics_covariance`'s, without inflation, by the Schur complement of the views' 6x6
+    pose blocks (the normal matrix is block-arrow shaped), so the check costs little besides its
+    calibrations."""
+    shared = [i for i in range(9) if result.sigma[SIGMA_NAMES[i]] is not None or i < 4]
+    fixed_aspect = bool(result.flags & cv2.CALIB_FIX_ASPECT_RATIO)
+    S = np.zeros((len(shared), len(shared)))
+    for name in result.rvecs:
+        if name not in views:
+            continue
+        obj = _board_points(result, views[name][0])
+        _, jac = cv2.projectPoints(obj, result.rvecs[name], result.tvecs[name], result.K, result.dist)
+        Ji = np.hstack([jac[:, 6:10], jac[:, 10:15]])[:, shared]
+        if fixed_aspect:                                  # fx = a·fy: one focal parameter, fy
+            Ji[:, 1] += Ji[:, 0] * result.fx / result.fy
+            Ji[:, 0] = 0.0
+        Jp = jac[:, 0:6]
+        App = Jp.T @ Jp
+        S += Ji.T @ Ji - Ji.T @ Jp @ np.linalg.solve(App, Jp.T @ Ji)
+    keep = [k for k in range(len(shared)) if not (fixed_aspect and k == 0)]
+    norms = np.sqrt(np.diag(S)[keep])
+    C = np.zeros_like(S)
+    C[np.ix_(keep, keep)] = np.linalg.inv(S[np.ix_(keep, keep)] / np.outer(norms, norms)) / np.outer(norms, norms)
+    var = np.diag(C)[:4].copy() * sigma_px ** 2
+    if fixed_aspect:
+        var[0] = var[1] * (result.fx / result.fy) ** 2
+    return var
 
 
 def reprojection_errors(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
