@@ -163,17 +163,29 @@ def split_halves(name: str, views: dict, size: tuple[int, int], how: str, seeds:
           f"{ratio:.2f}; {_verdict([ratio])}")
 
 
+def corner_sigma(r, views: dict) -> float:  # noqa: ANN001
+    """The corner 1σ per coordinate a calibration's formal σ is scaled by: √(Σ r² / (2N - P)), px."""
+    n = sum(len(np.asarray(views[k][1]).reshape(-1, 2)) for k in r.rvecs)
+    p = sum(v is not None for v in r.sigma.values()) + 6 * len(r.rvecs)
+    return r.rms_px * np.sqrt(n / (2 * n - p))
+
+
 def leave_one_image_out(name: str, views: dict, size: tuple[int, int], how_sigma: str) -> None:
     """Each image left out in turn: z = (θ_(i) - θ) / √(σ_(i)² - σ²), θ from all images and θ_(i)
-    without image i, each with its own σ model. Nested estimates: σ_(i)² - σ² is the variance of
-    their difference when σ is honest (Hausman), so RMS z over the images is 1; it asks whether
-    what one image moves the intrinsics by matches what σ says that image contributes."""
+    without image i, each with its own σ model, σ_(i) rescaled to the full set's corner σ (a
+    left-out noisy image lowers the residuals' σ, which is not information). Nested estimates:
+    σ_(i)² - σ² is the variance of their difference when σ is honest (Hausman), so RMS z over the
+    images is 1; it asks whether what one image moves the intrinsics by matches what σ says that
+    image contributes."""
     full = calibrate_intrinsics(views, size, **kwargs_of(how_sigma))
+    s_full = corner_sigma(full, views)
     z = {k: [] for k in KEYS}
     for left_out in views:
-        sub = calibrate_intrinsics({n: v for n, v in views.items() if n != left_out}, size, **kwargs_of(how_sigma))
+        subset = {n: v for n, v in views.items() if n != left_out}
+        sub = calibrate_intrinsics(subset, size, **kwargs_of(how_sigma))
+        scale = s_full / corner_sigma(sub, subset)
         for k in KEYS:
-            var = sub.sigma[k] ** 2 - full.sigma[k] ** 2
+            var = (scale * sub.sigma[k]) ** 2 - full.sigma[k] ** 2
             z[k].append((getattr(sub, k) - getattr(full, k)) / np.sqrt(var) if var > 0 else np.nan)
     rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in z.items()}
     bad = sum(int(np.isnan(v)) for vs in z.values() for v in vs)
