@@ -7,6 +7,11 @@ per-view RMS, each view's board-to-camera pose (OpenCV rvec, tvec in mm) and the
 intrinsics from OpenCV's ``calibrateCameraExtended`` (residual-scaled covariance).
 
 Skew is fixed at 0: OpenCV's model has none (``fix_skew=False`` is refused).
+
+Options: ``board_sag`` / ``per_view_noise`` re-solve with the board's sag and per-view corner σ
+(solver/board_shape.py); ``systematic_check`` tests the formal σ of fx, fy, cx, cy against the
+views' disagreement (:func:`leave_one_view_out`, :func:`view_test_scales`) and inflates where the
+test rejects it.
 """
 
 from __future__ import annotations
