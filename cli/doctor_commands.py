@@ -25,7 +25,7 @@ def doctor(
     import asyncio
 
     from drivers.station_file import StationFileError, load_station
-    from procedures.commissioning import commission, format_table, setup_cameras_in_file, worst
+    from procedures.commissioning import check_dict, commission, format_table, plain, setup_cameras_in_file, worst
 
     try:
         sf = load_station(station)
@@ -40,11 +40,10 @@ def doctor(
         sf = load_station(station)
     checks = asyncio.run(commission(sf, frames=frames, move=move, move_deg=move_deg))
     if as_json:
-        from dataclasses import asdict
-        doc = {"station": sf.name, "result": worst(checks), "checks": [asdict(c) for c in checks]}
+        doc = {"station": sf.name, "result": worst(checks), "checks": [check_dict(c) for c in checks]}
         if setup is not None:
-            doc["camera_setup"] = setup["proposals"]
-        typer.echo(json.dumps(doc, indent=2, default=str))
+            doc["camera_setup"] = plain(setup["proposals"])
+        typer.echo(json.dumps(doc, indent=2, allow_nan=False))
     else:
         typer.echo(f"station {sf.name} ({station})")
         typer.echo(format_table(checks))

@@ -12,7 +12,10 @@ with what was measured and, when not a pass, what to do:
 * each camera: reachable, identity (serial), pixel format, frames: ``frames`` captures with the station
   file's exposure and gain, counting those dropped or incomplete and measuring the frame rate; and, with
   the board in view, its histogram (no saturated white squares, black-to-white contrast above
-  ``MIN_CONTRAST``, temporal noise) and focus (the corners' edge width).
+  ``MIN_CONTRAST``, temporal noise) and focus (the corners' edge width); its stream channel (packet size
+  GevSCPSPacketSize and inter-packet delay GevSCPD from the node map, :func:`packet_check`: jumbo frames
+  wanted above ``JUMBO_NEEDED_BYTES_PER_S``);
+* the cameras together: their bandwidth on one gigabit link, packet overhead included (:func:`link_check`).
 
 :func:`propose_exposure` brings a camera to a passing histogram (exposure first, gain only when the
 exposure would exceed ``max_exposure_us``) and :func:`camera_setup` writes what it found to the station
@@ -36,7 +39,7 @@ import numpy as np
 from drivers.accelerometer import Accelerometer
 from drivers.accelerometer_dialect import G0
 from drivers.cameras import camera_from_url
-from drivers.cameras.base import Camera, Frame
+from drivers.cameras.base import ETHERNET_FRAMING_BYTES, GIGABIT_WIRE_BYTES_PER_S, Camera, Frame, LinkSettings
 from drivers.errors import (
     ConnectionLost,
     DeviceError,
@@ -80,6 +83,30 @@ class Check:
 
 def worst(checks: list[Check]) -> Status:
     return max((c.status for c in checks), key=ORDER.__getitem__, default="pass")
+
+
+def plain(value: Any) -> Any:
+    """``value`` as strict JSON data: numpy scalars and arrays as numbers and lists, tuples as lists,
+    NaN and infinities as None."""
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return plain(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)
+
+
+def check_dict(check: Check) -> dict[str, Any]:
+    """A check as strict JSON data (``values`` through :func:`plain`)."""
+    return {"device": check.device, "check": check.check, "status": check.status, "detail": check.detail,
+            "advice": check.advice, "values": plain(check.values)}
 
 
 # --- the turntable -------------------------------------------------------------------------------
@@ -484,8 +511,6 @@ def check_camera(station: StationFile, camera_id: str, *, frames: int = 10) -> l
                   f"{dropped} dropped or incomplete and retried, {len(failed)} failed")
         values = {"frames": frames, "good": len(got), "failed": len(failed), "retried": dropped,
                   "frames_per_s": rate, "counter_gaps": gaps}
-        if got:
-            values["bytes_per_s"] = float(got[-1].image.nbytes * rate)
         link_advice = ("frames are lost on the link: use jumbo frames (GevSCPSPacketSize 9000 and MTU 9000 on the "
                        "NIC), a dedicated NIC or switch port per camera, an inter-packet delay when three cameras "
                        "share a link, and check the cable")
@@ -495,11 +520,64 @@ def check_camera(station: StationFile, camera_id: str, *, frames: int = 10) -> l
             out.append(Check(dev, "frames", "warn", detail, link_advice, values))
         else:
             out.append(Check(dev, "frames", "pass", detail, values=values))
+        if got:
+            try:
+                link = camera.link()
+            except DeviceError as exc:
+                out.append(Check(dev, "packet size", "warn", f"the node map's stream channel could not be read: "
+                                 f"{exc.text}", "check GevSCPSPacketSize and GevSCPD in the vendor's tool"))
+            else:
+                out.append(packet_check(dev, link, frame_bytes=got[-1].image.nbytes, measured_rate_hz=rate))
         if len(got) >= 2:
             out.extend(_board_checks(dev, analyse_board_image(got[-2], station.board, got[-1]), cfg.exposure_us))
     finally:
         camera.close()
     return out
+
+
+STANDARD_PACKET_BYTES = 1500
+"""The largest packet without jumbo frames (Ethernet's standard MTU)."""
+JUMBO_PACKET_BYTES = 9000
+JUMBO_NEEDED_BYTES_PER_S = 0.25 * GIGABIT_WIRE_BYTES_PER_S
+"""This project's rule: a camera streaming more than a quarter of a gigabit link (31 MB/s, over 21 000 packets
+a second at 1500 bytes) gets jumbo frames, so the host handles six times fewer packets."""
+
+
+def packet_check(dev: str, link: LinkSettings | None, *, frame_bytes: int, measured_rate_hz: float) -> Check:
+    """The camera's stream channel: packet size (GevSCPSPacketSize) and inter-packet delay (GevSCPD) against
+    what it streams, ``frame_bytes`` (PayloadSize where the node map has it) times its frame rate (the larger
+    of AcquisitionFrameRate and ``measured_rate_hz``). Values in bytes, bytes/s, frames/s."""
+    payload = (link.payload_bytes if link is not None and link.payload_bytes else None) or frame_bytes
+    rate = max(measured_rate_hz, (link.frame_rate_hz or 0.0) if link is not None else 0.0)
+    stream = payload * rate
+    values: dict[str, Any] = {"frame_bytes": payload, "frame_rate_hz": rate, "stream_bytes_per_s": stream,
+                              "wire_bytes_per_s": stream, "packet_size_bytes": None, "packet_delay_ticks": None}
+    if link is None:
+        return Check(dev, "packet size", "pass", f"no GigE Vision stream channel in the node map (not a GigE camera); "
+                                                 f"{stream / 1e6:.1f} MB/s at {rate:.1f} frames/s", values=values)
+    wire = stream * (link.wire_factor() or 1.0)
+    ceiling = link.ceiling_bytes_per_s()
+    packets = stream / link.packet_payload_bytes if link.packet_payload_bytes else None
+    values.update(wire_bytes_per_s=wire, packet_size_bytes=link.packet_size_bytes,
+                  packet_delay_ticks=link.packet_delay_ticks, packet_delay_s=link.packet_delay_s,
+                  tick_frequency_hz=link.tick_frequency_hz, ceiling_bytes_per_s=ceiling, packets_per_s=packets,
+                  nodes=dict(link.nodes))
+    delay = ("" if link.packet_delay_ticks is None else f", GevSCPD {link.packet_delay_ticks} ticks"
+             + (f" ({link.packet_delay_s * 1e6:.1f} us)" if link.packet_delay_s else ""))
+    detail = (f"GevSCPSPacketSize {link.packet_size_bytes} bytes{delay}; {stream / 1e6:.1f} MB/s at {rate:.1f} "
+              f"frames/s" + (f" ({packets:,.0f} packets/s)" if packets else ""))
+    if link.packet_size_bytes is not None and link.packet_size_bytes <= STANDARD_PACKET_BYTES \
+            and stream > JUMBO_NEEDED_BYTES_PER_S:
+        return Check(dev, "packet size", "warn", detail,
+                     f"this camera streams {stream / 1e6:.1f} MB/s, over the {JUMBO_NEEDED_BYTES_PER_S / 1e6:.0f} MB/s "
+                     f"that want jumbo frames: set GevSCPSPacketSize to {JUMBO_PACKET_BYTES} (or the largest the camera "
+                     f"takes) and the NIC's MTU to {JUMBO_PACKET_BYTES} (`ip link set <nic> mtu {JUMBO_PACKET_BYTES}`; "
+                     "a switch between them must pass jumbo frames too), then run the doctor again", values)
+    if ceiling is not None and stream > ceiling:
+        return Check(dev, "packet size", "warn", detail + f"; the delay caps it at {ceiling / 1e6:.1f} MB/s",
+                     f"GevSCPD holds this camera below what it streams, so frames arrive late or incomplete: lower "
+                     f"GevSCPD, or the frame rate to {ceiling / payload:.1f} frames/s", values)
+    return Check(dev, "packet size", "pass", detail, values=values)
 
 
 def _board_checks(dev: str, seen: BoardImage, exposure_us: float | None) -> list[Check]:
@@ -537,17 +615,10 @@ def _board_checks(dev: str, seen: BoardImage, exposure_us: float | None) -> list
     return out
 
 
-def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
-    """Propose each camera's exposure and gain from the board's histogram (:func:`propose_exposure`) and
-    write them to the station file at ``path`` (the previous file kept as ``path.bak``). Returns
-    ``{"proposals": {camera: {...}}, "lines": [what was done, one line per camera]}``."""
-    import shutil
-    from pathlib import Path
-
-    from drivers.station_file import dump_station, load_station
-
-    path = Path(path)
-    sf = load_station(path)
+def propose_camera_setup(sf: StationFile) -> dict:
+    """Each camera's exposure and gain proposed from the board's histogram (:func:`propose_exposure`),
+    nothing written. Returns ``{"proposals": {camera: {...}}, "lines": [one line per camera], "station": the
+    station file with the proposals in it}``."""
     proposals: dict[str, dict] = {}
     lines: list[str] = []
     updated = dict(sf.cameras)
@@ -573,11 +644,25 @@ def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
                      + (f", focus: edges {seen.edge_width_px:.2f} px" if seen.edge_width_px else ""))
         updated[cid] = cfg.model_copy(update={"exposure_us": round(found.exposure_us, 1),
                                               "gain_db": round(found.gain_db, 2)})
-    if proposals:
+    return {"proposals": proposals, "lines": lines, "station": sf.model_copy(update={"cameras": updated})}
+
+
+def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
+    """Propose each camera's exposure and gain (:func:`propose_camera_setup`) and write them to the station
+    file at ``path`` (the previous file kept as ``path.bak``). Returns ``{"proposals": {camera: {...}},
+    "lines": [what was done, one line per camera], "station": the station file written}``."""
+    import shutil
+    from pathlib import Path
+
+    from drivers.station_file import dump_station, load_station
+
+    path = Path(path)
+    found = propose_camera_setup(load_station(path))
+    if found["proposals"]:
         shutil.copyfile(path, path.with_name(path.name + ".bak"))
-        path.write_text(dump_station(sf.model_copy(update={"cameras": updated})), encoding="utf-8")
-        lines.append(f"wrote {path} (previous file: {path.name}.bak)")
-    return {"proposals": proposals, "lines": lines}
+        path.write_text(dump_station(found["station"]), encoding="utf-8")
+        found["lines"].append(f"wrote {path} (previous file: {path.name}.bak)")
+    return found
 
 
 # --- all of it ---------------------------------------------------------------------------------
@@ -604,13 +689,13 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
         if viewer_camera is not None:
             await asyncio.to_thread(viewer_camera[1].close)
     add(await asyncio.to_thread(check_accelerometer, station, samples=noise_samples))
-    rates: dict[str, float] = {}
+    links: dict[str, dict[str, Any]] = {}
     for cid in station.cameras:
         found = await asyncio.to_thread(check_camera, station, cid, frames=frames)
         add(found)
-        rates.update({cid: c.values["bytes_per_s"] for c in found if c.check == "frames" and "bytes_per_s" in c.values})
-    if rates:
-        add([_link_check(rates)])
+        links.update({cid: c.values for c in found if c.check == "packet size" and "wire_bytes_per_s" in c.values})
+    if links:
+        add([link_check(links)])
     return checks
 
 
@@ -666,20 +751,28 @@ async def commissioning_warnings(ctx) -> list[dict]:  # noqa: ANN001 - a procedu
     return [{"device": c.device, "check": c.check, "status": c.status, "detail": c.detail} for c in checks]
 
 
-GIGE_BYTES_PER_S = 125e6
-"""One gigabit Ethernet link's payload ceiling, bytes/s (before protocol overhead)."""
-
-
-def _link_check(rates: dict[str, float]) -> Check:
-    total = sum(rates.values())
-    share = total / GIGE_BYTES_PER_S
-    detail = (f"{len(rates)} cameras together {total / 1e6:.1f} MB/s at the frame rates measured "
-              f"({share:.1%} of one gigabit link); " + ", ".join(f"{c} {r / 1e6:.1f}" for c, r in rates.items()))
-    values = {"bytes_per_s": total, "share_of_gige": share, "per_camera": rates}
-    if share > 0.9:
-        return Check("cameras", "link", "warn", detail, "the cameras would saturate one GigE link: give each its "
-                                                        "own NIC port, or lower the frame rate", values)
-    return Check("cameras", "link", "pass", detail, values=values)
+def link_check(cameras: dict[str, dict[str, Any]]) -> Check:
+    """The cameras together on one gigabit link: ``cameras`` maps a camera id to its packet check's values
+    (``wire_bytes_per_s``: what it streams with its packets' overhead; ``packet_size_bytes``,
+    ``tick_frequency_hz``). Warns above 90 % of the link, with the GevSCPD that lets them share it."""
+    total = sum(v["wire_bytes_per_s"] for v in cameras.values())
+    share = total / GIGABIT_WIRE_BYTES_PER_S
+    per = {c: v["wire_bytes_per_s"] for c, v in cameras.items()}
+    detail = (f"{len(cameras)} cameras together {total / 1e6:.1f} MB/s on the wire at their frame rates "
+              f"({share:.1%} of one gigabit link); " + ", ".join(f"{c} {r / 1e6:.1f}" for c, r in per.items()))
+    values: dict[str, Any] = {"bytes_per_s": total, "share_of_gige": share, "per_camera": per}
+    if share <= 0.9:
+        return Check("cameras", "link", "pass", detail, values=values)
+    n = len(cameras)
+    size = max((v.get("packet_size_bytes") or STANDARD_PACKET_BYTES) for v in cameras.values())
+    packet_s = (size + ETHERNET_FRAMING_BYTES) / GIGABIT_WIRE_BYTES_PER_S
+    ticks = {c: round((n - 1) * packet_s * v["tick_frequency_hz"]) for c, v in cameras.items() if v.get("tick_frequency_hz")}
+    values["suggested_packet_delay_ticks"] = ticks
+    share_advice = (f"; on one shared link set GevSCPD to about {(n - 1) * packet_s * 1e6:.0f} us on each camera "
+                    f"({', '.join(f'{c} {t} ticks' for c, t in ticks.items())}) so their packets interleave" if n > 1 else "")
+    return Check("cameras", "link", "warn", detail,
+                 f"the cameras would saturate one GigE link: give each its own NIC port, or lower the frame rates by "
+                 f"{share / 0.9:.1f} x{share_advice}", values)
 
 
 def _camera_seeing_the_board(station: StationFile) -> tuple[str, Camera] | None:
@@ -714,7 +807,7 @@ def format_table(checks: list[Check]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["Check", "commission", "check_turntable", "check_accelerometer", "check_camera", "format_table", "worst",
-           "analyse_board_image", "propose_exposure", "setup_cameras_in_file", "preparation_checks", "commissioning_warnings",
+__all__ = ["Check", "check_dict", "plain", "commission", "check_turntable", "check_accelerometer", "check_camera", "format_table", "worst",
+           "analyse_board_image", "propose_exposure", "propose_camera_setup", "packet_check", "link_check", "setup_cameras_in_file", "preparation_checks", "commissioning_warnings",
            "BoardImage",
            "ExposureProposal"]

@@ -5,6 +5,8 @@ Cameras (the contract drivers/cameras/sim_backend.py speaks):
     POST /cameras/{id}/capture       -> image/png with X-Frame-Counter, X-Timestamp, X-Exposure-Us;
                                         504 when a frame stalls past its timeout, 503 when one is dropped
     GET  /cameras/{id}/temperature   -> {"celsius": ...}
+    PUT  /cameras/{id}/nodes         -> write the camera's stream-channel nodes ({"GevSCPSPacketSize": 9000, ...};
+                                        the info JSON's "nodes" shows them), as a vendor's tool would
 Simulator-only (what a technician's hands or a fault would do; never used by drivers):
     GET  /state                      -> board placement, true turntable angles, laser, accelerometer
     GET  /turntable/log              -> what the controller saw: every target written (refused or not),
@@ -99,7 +101,20 @@ def create_app(station: "SimulatedStation") -> FastAPI:
                 "model": "SimCam-1310", "width": cam.width, "height": cam.height,
                 "pixel_formats": ["Mono8"] if station.scenario.render.bit_depth == 8 else ["Mono16"],
                 "features": {"exposure": True, "gain": True, "pixel_format": False, "software_trigger": True,
-                             "temperature": True, "frame_counter": True}}
+                             "temperature": True, "frame_counter": True},
+                "nodes": dict(station.camera_nodes[cam.id])}
+
+    @app.put("/cameras/{camera_id}/nodes")
+    def write_nodes(camera_id: str, nodes: dict[str, float]) -> dict:
+        camera_or_404(camera_id)
+        unknown = sorted(set(nodes) - set(station.CAMERA_NODE_NAMES))
+        if unknown:
+            raise HTTPException(422, f"no node {', '.join(unknown)}; writable: {', '.join(station.CAMERA_NODE_NAMES)}")
+        if any(v < 0 for v in nodes.values()):
+            raise HTTPException(422, "node values are never negative")
+        current = station.camera_nodes[camera_id]
+        current.update({k: (float(v) if k == "AcquisitionFrameRate" else int(v)) for k, v in nodes.items()})
+        return dict(current)
 
     @app.post("/cameras/{camera_id}/capture")
     async def capture(camera_id: str, request: CaptureRequest) -> Response:

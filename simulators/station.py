@@ -89,6 +89,9 @@ class SimulatedStation:
         self._camera_faults: dict[str, deque[str]] = {c: deque() for c in scenario.camera_ids}
         self._camera_light: dict[str, float] = {c: 1.0 for c in scenario.camera_ids}
         """Per camera, a factor on the light it gets (an injected fault: a lamp on the board, a sunlit window)."""
+        self.camera_nodes: dict[str, dict[str, float]] = {c: self.default_camera_nodes(c) for c in scenario.camera_ids}
+        """Per camera, its GigE Vision stream channel's node map (GevSCPSPacketSize, GevSCPD, ...): what it
+        reports, writable through the control API (as a vendor's tool would); the rendering ignores it."""
         self._t0 = time.monotonic()
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -189,6 +192,16 @@ class SimulatedStation:
     def camera_temperature(self, camera_id: str) -> float:
         return 35.0 + 0.5 * self.scenario.camera_ids.index(camera_id)
 
+    CAMERA_NODE_NAMES = ("GevSCPSPacketSize", "GevSCPD", "GevTimestampTickFrequency", "AcquisitionFrameRate",
+                         "PayloadSize")
+
+    def default_camera_nodes(self, camera_id: str) -> dict[str, float]:
+        """A camera as unboxed: standard 1500-byte packets, no inter-packet delay, a 1 GHz timestamp, 10 frames/s."""
+        cam = self.scenario.camera(camera_id)
+        depth = 1 if self.scenario.render.bit_depth == 8 else 2
+        return {"GevSCPSPacketSize": 1500, "GevSCPD": 0, "GevTimestampTickFrequency": 1_000_000_000,
+                "AcquisitionFrameRate": 10.0, "PayloadSize": cam.width * cam.height * depth}
+
     def camera_fault(self, camera_id: str) -> str | None:
         queue = self._camera_faults[camera_id]
         return queue.popleft() if queue else None
@@ -226,7 +239,8 @@ class SimulatedStation:
             "turntable_model_id": lambda: setattr(server, "model_id_override", code or self.WRONG_MODEL_ID),
             "encoder_stuck": lambda: self.turntable.freeze_encoder(),
             "camera_saturate": lambda: self._camera_light.__setitem__(camera, 8.0 * count),
-            "camera_ok": lambda: (self._camera_light.__setitem__(camera, 1.0), self._camera_faults[camera].clear()),
+            "camera_ok": lambda: (self._camera_light.__setitem__(camera, 1.0), self._camera_faults[camera].clear(),
+                                  self.camera_nodes.__setitem__(camera, self.default_camera_nodes(camera))),
             "estop": lambda: server.latch_estop(),
             "following_error": lambda: server.inject_following_error(),
             "drive_fault": lambda: server.inject_drive_fault(),

@@ -165,6 +165,34 @@ def test_exposure_and_gain_map_to_exposure_time_abs_and_gain_raw(fake):
         assert cam.capture(2.0).gain_db == 2.5
 
 
+def test_the_packet_size_and_delay_come_from_the_node_map_and_the_doctor_judges_them(fake):
+    from procedures.commissioning import JUMBO_NEEDED_BYTES_PER_S, packet_check
+
+    with open_camera(URL, name="z") as cam:
+        link = cam.link()  # the fake camera as it starts: 1400-byte packets, no delay, 512 x 512 Mono8 at 25/s
+        assert (link.packet_size_bytes, link.packet_delay_ticks, link.frame_rate_hz, link.payload_bytes) == \
+            (1400, 0, 25.0, 512 * 512)
+        assert link.nodes["packet_size"] == "GevSCPSPacketSize" and link.nodes["packet_delay"] == "GevSCPD"
+        small = packet_check("camera z", link, frame_bytes=512 * 512, measured_rate_hz=20.0)
+        assert small.status == "pass" and small.values["stream_bytes_per_s"] == 512 * 512 * 25.0
+        assert "GevSCPSPacketSize 1400 bytes" in small.detail
+        # 2048 x 2048 Mono16 at 25/s is 210 MB/s: at 1400-byte packets it wants jumbo frames
+        dev = cam.arv_device
+        dev.set_integer_feature_value("Width", 2048)
+        dev.set_integer_feature_value("Height", 2048)
+        cam.configure(pixel_format="Mono16")
+        big = packet_check("camera z", cam.link(), frame_bytes=512 * 512, measured_rate_hz=20.0)
+        assert big.values["frame_bytes"] == 2048 * 2048 * 2 and big.values["stream_bytes_per_s"] > JUMBO_NEEDED_BYTES_PER_S
+        assert big.status == "warn" and "GevSCPSPacketSize to 9000" in big.advice and "MTU" in big.advice
+        dev.set_integer_feature_value("GevSCPSPacketSize", 8000)
+        dev.set_integer_feature_value("GevSCPD", 120)
+        jumbo = cam.link()
+        assert (jumbo.packet_size_bytes, jumbo.packet_delay_ticks) == (8000, 120)
+        assert packet_check("camera z", jumbo, frame_bytes=0, measured_rate_hz=1.0).status == "pass"
+        frame = cam.capture(5.0)  # and it still streams whole frames at that packet size
+        assert frame.image.shape == (2048, 2048) and frame.metadata["incomplete_discarded"] == 0
+
+
 def test_software_triggered_frames_count_up_and_are_copies(fake):
     with open_camera(URL, name="z") as cam:
         frames, kept = [], []

@@ -52,6 +52,7 @@ def test_each_device_opens_by_serial_and_says_what_it_lacks(cti, serial):
         with pytest.raises(FeatureUnavailable, match="pixel_format.*Mono12"):
             cam.configure(pixel_format="Mono12")
         assert cam.temperature_c() is None
+        assert cam.link() is None  # a software producer: no GigE Vision stream channel in its node map
         frame = cam.capture(timeout_s=3.0)
         assert frame.image.shape == (400, 400) and frame.camera_serial == serial
 
@@ -147,3 +148,20 @@ def test_without_cti_the_producers_of_genicam_gentl64_path_are_used(cti, monkeyp
     monkeypatch.setenv("GENICAM_GENTL64_PATH", "")
     with pytest.raises(FileNotFoundError, match="GENICAM_GENTL64_PATH"):
         open_camera("gentl://1")
+
+
+def test_a_gige_node_map_gives_the_link_settings(monkeypatch):
+    """viky.cti has no GigE Vision nodes: the node names a GigE producer's node map has, read through the
+    same node reader the backend uses for every feature."""
+    from drivers.cameras.harvesters_backend import HarvestersCamera
+
+    node_map = {"GevSCPSPacketSize": 8192, "GevSCPD": 500, "GevTimestampTickFrequency": 125_000_000,
+                "AcquisitionFrameRateAbs": 30.0, "PayloadSize": 1280 * 1024}
+    cam = HarvestersCamera("0", None, name="x")
+    monkeypatch.setattr(cam, "_read", lambda name, default=None: node_map.get(name, default))
+    link = cam._link()
+    assert (link.packet_size_bytes, link.packet_delay_ticks, link.frame_rate_hz, link.payload_bytes) == \
+        (8192, 500, 30.0, 1280 * 1024)
+    assert link.packet_delay_s == pytest.approx(4e-6) and link.nodes["frame_rate"] == "AcquisitionFrameRateAbs"
+    del node_map["GevSCPSPacketSize"]
+    assert cam._link() is None

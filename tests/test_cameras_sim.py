@@ -277,3 +277,23 @@ def test_the_sim_backend_needs_neither_pygobject_nor_harvesters():
             "print(sorted(m for m in ('gi', 'harvesters', 'genicam') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_link_comes_from_the_cameras_node_map_read_afresh():
+    nodes = {"GevSCPSPacketSize": 1500, "GevSCPD": 2000, "GevTimestampTickFrequency": 1e9,
+             "AcquisitionFrameRate": 30.0, "PayloadSize": 64 * 48}
+    with StubStation([{**describe("x"), "nodes": nodes}, describe("usb")]) as stub:
+        with open_camera(stub.url("x"), name="x") as cam:
+            link = cam.link()
+            assert (link.packet_size_bytes, link.packet_delay_ticks, link.frame_rate_hz, link.payload_bytes) == \
+                (1500, 2000, 30.0, 64 * 48)
+            assert link.packet_delay_s == pytest.approx(2e-6) and link.packet_payload_bytes == 1464
+            # one packet on the wire takes (1500 + 38) bytes at 125 MB/s = 12.3 us, then 2 us of delay
+            assert link.ceiling_bytes_per_s() == pytest.approx(1464 / (1538 / 125e6 + 2e-6))
+            stub.cameras["x"]["nodes"] = {**nodes, "GevSCPSPacketSize": 9000}  # set in the vendor's tool
+            assert cam.link().packet_size_bytes == 9000
+            stub.cameras["x"]["nodes"] = {**nodes, "GevSCPD": "soon"}
+            with pytest.raises(ProtocolError, match="camera x: node GevSCPD"):
+                cam.link()
+        with open_camera(stub.url("usb"), name="usb") as cam:
+            assert cam.link() is None  # no GigE Vision stream channel: nothing to say about packets

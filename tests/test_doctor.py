@@ -90,6 +90,11 @@ def test_the_doctor_passes_on_the_simulated_station(sf, sim):
     assert f"camera {BOARD_CAMERA} saw the board move" in move.detail and move.values["image_shift_px"] > 10
     link = found[("cameras", "link")]
     assert link.status == "pass" and set(link.values["per_camera"]) == set(sf.cameras)
+    for cid in sf.cameras:  # each camera's stream channel from its node map: 1500-byte packets at 10 frames/s
+        packets = found[(f"camera {cid}", "packet size")]
+        assert packets.status == "pass" and packets.values["packet_size_bytes"] == 1500
+        assert packets.values["stream_bytes_per_s"] == 1280 * 1024 * 10.0
+        assert link.values["per_camera"][cid] == pytest.approx(1280 * 1024 * 10.0 * 1538 / 1464)
     assert found[("turntable", "identity")].values["model_id"] == 0x5153
     noise = found[("accelerometer", "noise")]
     assert noise.status == "pass" and 0.5 < noise.values["ratio"] < 2.0
@@ -141,6 +146,36 @@ def test_a_camera_dropping_frames_is_named(sf, sim):
     frames = checks[(f"camera {BOARD_CAMERA}", "frames")]
     assert frames.status == "fail" and frames.values["failed"] == 2 and frames.values["good"] == 2
     assert "frame dropped" in frames.detail and "jumbo frames" in frames.advice
+
+
+def test_a_camera_that_needs_jumbo_frames_is_named(sf, sim):
+    from procedures.commissioning import packet_check
+
+    # set to 60 frames/s in the vendor's tool, packets left at 1500 bytes: 78.6 MB/s, 53 700 packets a second
+    httpx.put(f"{sim.control_url}/cameras/{BOARD_CAMERA}/nodes", json={"AcquisitionFrameRate": 60},
+              timeout=10).raise_for_status()
+    checks = by_check(check_camera(sf, BOARD_CAMERA, frames=2))
+    packets = checks[(f"camera {BOARD_CAMERA}", "packet size")]
+    assert packets.status == "warn" and packets.values["stream_bytes_per_s"] == 1280 * 1024 * 60.0
+    assert "GevSCPSPacketSize 1500 bytes" in packets.detail and "GevSCPSPacketSize to 9000" in packets.advice
+    assert checks[(f"camera {BOARD_CAMERA}", "frames")].status == "pass"
+    httpx.put(f"{sim.control_url}/cameras/{BOARD_CAMERA}/nodes", json={"GevSCPSPacketSize": 9000},
+              timeout=10).raise_for_status()
+    with camera_from_url(sf.cameras[BOARD_CAMERA].url, name=BOARD_CAMERA) as cam:
+        assert packet_check("camera z", cam.link(), frame_bytes=0, measured_rate_hz=1.0).status == "pass"
+
+
+def test_three_cameras_that_would_saturate_one_link_get_the_delay_that_interleaves_them():
+    from procedures.commissioning import link_check
+
+    one = {"wire_bytes_per_s": 1280 * 1024 * 60.0 * 1538 / 1464, "packet_size_bytes": 1500,
+           "tick_frequency_hz": 1e9}
+    check = link_check({"x": one, "y": one, "z": one})
+    assert check.status == "warn" and check.values["share_of_gige"] == pytest.approx(3 * one["wire_bytes_per_s"] / 125e6)
+    # each camera waits for the other two's packets: 2 x 1538 bytes at 125 MB/s = 24.6 us
+    assert check.values["suggested_packet_delay_ticks"] == {"x": 24608, "y": 24608, "z": 24608}
+    assert "GevSCPD" in check.advice and "own NIC port" in check.advice
+    assert link_check({"z": one}).status == "pass"
 
 
 def test_a_saturated_board_is_named(sf, sim):

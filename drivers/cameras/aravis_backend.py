@@ -35,6 +35,7 @@ from drivers.cameras.base import (
     Deadline,
     Frame,
     FrameCounter,
+    LinkSettings,
     bytes_to_grey,
     host_time,
 )
@@ -279,6 +280,35 @@ class AravisCamera(Camera):
 
     def _temperature_c(self) -> float | None:
         return float(self._call(self._camera.get_device().get_float_feature_value, "DeviceTemperature"))
+
+    # GenICam (SFNC) names first; Aravis's own Arv* nodes (its GigE Vision bootstrap registers) where the
+    # camera's XML lacks them.
+    LINK_NODES = {"packet_size": ("GevSCPSPacketSize", "ArvGevSCPSPacketSize"), "packet_delay": ("GevSCPD", "ArvGevSCPD"),
+                  "tick_frequency": ("GevTimestampTickFrequency",), "payload": ("PayloadSize",),
+                  "frame_rate": ("AcquisitionFrameRate", "AcquisitionFrameRateAbs")}
+
+    def _link(self) -> LinkSettings | None:
+        dev = self._camera.get_device()
+        _, glib = _aravis()
+        found: dict[str, tuple[str, float]] = {}
+        for key, names in self.LINK_NODES.items():
+            for name in names:
+                if not self._available(name):
+                    continue
+                getter = dev.get_float_feature_value if key == "frame_rate" else dev.get_integer_feature_value
+                try:
+                    found[key] = (name, getter(name))
+                    break
+                except glib.Error:
+                    continue
+        if "packet_size" not in found:
+            return None
+
+        def value(key: str, kind: type) -> Any:
+            return kind(found[key][1]) if key in found else None
+        return LinkSettings(packet_size_bytes=value("packet_size", int), packet_delay_ticks=value("packet_delay", int),
+                            tick_frequency_hz=value("tick_frequency", float), frame_rate_hz=value("frame_rate", float),
+                            payload_bytes=value("payload", int), nodes={k: n for k, (n, _) in found.items()})
 
     # --- capture ---------------------------------------------------------------------------------
 

@@ -3,7 +3,8 @@
 A ``Camera`` is one physical (or simulated) camera: ``open()`` / ``close()`` (or ``with``),
 ``info`` and ``features`` to see what it is and what it can do, ``configure()`` to set exposure
 (µs), gain (dB) and pixel format where the device has them, ``capture(timeout_s)`` for one
-complete frame, ``temperature_c()``.
+complete frame, ``temperature_c()``, ``link()`` for the GigE Vision stream channel's settings
+(packet size, inter-packet delay) as the node map gives them.
 
 Errors are those of ``drivers.errors``, each naming the camera (``camera x``):
 ``FeatureUnavailable`` for a feature the device lacks, ``LimitError`` for a value outside the
@@ -60,6 +61,64 @@ class CameraInfo:
     width: int
     height: int
     pixel_formats: tuple[str, ...]
+
+
+GVSP_HEADERS_BYTES = 20 + 8 + 8
+"""IP, UDP and GVSP headers inside every stream packet: GevSCPSPacketSize counts them (GigE Vision 2.0)."""
+ETHERNET_FRAMING_BYTES = 14 + 4 + 8 + 12
+"""What each packet costs on the wire beyond its IP packet: Ethernet header, FCS, preamble, inter-frame gap."""
+GIGABIT_WIRE_BYTES_PER_S = 125e6
+"""One gigabit Ethernet link: 10^9 bits/s on the wire."""
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """A GigE Vision camera's stream channel as its node map says (None where it has no such node).
+
+    ``packet_size_bytes``: GevSCPSPacketSize, the IP packet size of each stream packet, headers included
+    (1500 or less without jumbo frames). ``packet_delay_ticks``: GevSCPD, the delay the camera inserts
+    between stream packets, in its timestamp ticks; ``tick_frequency_hz``: GevTimestampTickFrequency.
+    ``frame_rate_hz``: AcquisitionFrameRate (or ...Abs), the rate it streams at when free-running.
+    ``payload_bytes``: PayloadSize, bytes of one frame. ``nodes``: the node names read, by quantity.
+    """
+
+    packet_size_bytes: int | None
+    packet_delay_ticks: int | None = None
+    tick_frequency_hz: float | None = None
+    frame_rate_hz: float | None = None
+    payload_bytes: int | None = None
+    nodes: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def packet_delay_s(self) -> float | None:
+        """GevSCPD in seconds, where the tick frequency is known (a delay of 0 is 0 s either way)."""
+        if self.packet_delay_ticks is None:
+            return None
+        if self.packet_delay_ticks == 0:
+            return 0.0
+        return self.packet_delay_ticks / self.tick_frequency_hz if self.tick_frequency_hz else None
+
+    @property
+    def packet_payload_bytes(self) -> int | None:
+        """Image bytes each stream packet carries (packet size less its IP, UDP and GVSP headers)."""
+        if self.packet_size_bytes is None or self.packet_size_bytes <= GVSP_HEADERS_BYTES:
+            return None
+        return self.packet_size_bytes - GVSP_HEADERS_BYTES
+
+    def wire_factor(self) -> float | None:
+        """Wire bytes per image byte at this packet size (1.05 at 1500, 1.008 at 9000)."""
+        payload = self.packet_payload_bytes
+        if payload is None:
+            return None
+        return (self.packet_size_bytes + ETHERNET_FRAMING_BYTES) / payload  # type: ignore[operator]
+
+    def ceiling_bytes_per_s(self, line_rate_bytes_per_s: float = GIGABIT_WIRE_BYTES_PER_S) -> float | None:
+        """Image bytes a second this camera can send at most: one packet's wire time plus GevSCPD each."""
+        payload, delay = self.packet_payload_bytes, self.packet_delay_s
+        if payload is None or delay is None:
+            return None
+        wire_s = (self.packet_size_bytes + ETHERNET_FRAMING_BYTES) / line_rate_bytes_per_s  # type: ignore[operator]
+        return payload / (wire_s + delay)
 
 
 @dataclass(frozen=True)
@@ -211,6 +270,15 @@ class Camera(ABC):
         if not self._features().get("temperature"):
             return None
         return self._temperature_c()
+
+    def link(self) -> LinkSettings | None:
+        """The GigE Vision stream channel's settings read from the node map (GevSCPSPacketSize, GevSCPD,
+        ...), or None for a camera without one (a USB3 or software camera)."""
+        self._require_open()
+        return self._link()
+
+    def _link(self) -> LinkSettings | None:
+        return None
 
     # --- for the backends ------------------------------------------------------------------------
 

@@ -42,6 +42,7 @@ from drivers.cameras.base import (
     Deadline,
     Frame,
     FrameCounter,
+    LinkSettings,
     host_time,
     to_grey,
 )
@@ -398,6 +399,28 @@ class HarvestersCamera(Camera):
     def _temperature_c(self) -> float | None:
         value = self._read("DeviceTemperature")
         return float(value) if value is not None else None
+
+    LINK_NODES = {"packet_size": ("GevSCPSPacketSize",), "packet_delay": ("GevSCPD",),
+                  "tick_frequency": ("GevTimestampTickFrequency",), "payload": ("PayloadSize",),
+                  "frame_rate": ("AcquisitionFrameRate", "AcquisitionFrameRateAbs")}
+
+    def _link(self) -> LinkSettings | None:
+        """From the remote device's node map; None without GevSCPSPacketSize (not a GigE Vision device)."""
+        found: dict[str, tuple[str, Any]] = {}
+        for key, names in self.LINK_NODES.items():
+            for name in names:
+                value = self._read(name)
+                if value is not None:
+                    found[key] = (name, value)
+                    break
+        if "packet_size" not in found:
+            return None
+
+        def value(key: str, kind: type) -> Any:
+            return kind(found[key][1]) if key in found else None
+        return LinkSettings(packet_size_bytes=value("packet_size", int), packet_delay_ticks=value("packet_delay", int),
+                            tick_frequency_hz=value("tick_frequency", float), frame_rate_hz=value("frame_rate", float),
+                            payload_bytes=value("payload", int), nodes={k: n for k, (n, _) in found.items()})
 
     # --- capture ---------------------------------------------------------------------------------
 

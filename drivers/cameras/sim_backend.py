@@ -13,6 +13,10 @@ The contract this backend speaks (the station implements it):
                                     503 {"detail"}: the frame was dropped -> retried once, then DeviceError
     GET  /cameras/<id>/temperature  200 {"celsius": float}
 
+The description may carry ``"nodes"``, the camera's GigE Vision stream-channel nodes
+(GevSCPSPacketSize, GevSCPD, GevTimestampTickFrequency, AcquisitionFrameRate, PayloadSize):
+``link()`` reads them afresh, as a node map is read on a real camera.
+
 Exposure and gain are kept by the driver and sent with every capture (the contract has no
 separate settings call, nor a pixel format field: a pixel format other than the camera's one is
 refused as unavailable). Standard library HTTP only; every request has a socket timeout.
@@ -31,7 +35,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from drivers.cameras.base import SUPPORTED_PIXEL_FORMATS, Camera, CameraInfo, Deadline, Frame, FrameCounter, host_time
+from drivers.cameras.base import (
+    SUPPORTED_PIXEL_FORMATS, Camera, CameraInfo, Deadline, Frame, FrameCounter, LinkSettings, host_time,
+)
 from drivers.errors import ConnectionLost, DeviceError, DeviceTimeout, IdentityError, ProtocolError
 
 log = logging.getLogger(__name__)
@@ -165,6 +171,26 @@ class SimCamera(Camera):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ProtocolError(self.device, f"temperature {value!r} is not a number")
         return float(value)
+
+    def _link(self) -> LinkSettings | None:
+        status, _, body = self._request("GET", self._url, self.control_timeout_s)
+        nodes = self._json(status, body, f"GET {self._url}").get("nodes")
+        if not isinstance(nodes, dict) or "GevSCPSPacketSize" not in nodes:
+            return None
+
+        def value(name: str, kind: type) -> Any:
+            v = nodes.get(name)
+            if v is None:
+                return None
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ProtocolError(self.device, f"node {name} = {v!r} is not a number")
+            return kind(v)
+        names = {"packet_size": "GevSCPSPacketSize", "packet_delay": "GevSCPD", "tick_frequency": "GevTimestampTickFrequency",
+                 "frame_rate": "AcquisitionFrameRate", "payload": "PayloadSize"}
+        return LinkSettings(packet_size_bytes=value("GevSCPSPacketSize", int), packet_delay_ticks=value("GevSCPD", int),
+                            tick_frequency_hz=value("GevTimestampTickFrequency", float),
+                            frame_rate_hz=value("AcquisitionFrameRate", float), payload_bytes=value("PayloadSize", int),
+                            nodes={k: n for k, n in names.items() if n in nodes})
 
     def _capture(self, timeout_s: float) -> Frame:
         deadline = Deadline(timeout_s)
