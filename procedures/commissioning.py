@@ -28,6 +28,7 @@ import asyncio
 import logging
 import math
 import statistics
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -456,7 +457,9 @@ def propose_exposure(camera: Camera, board, *, exposure_us: float, gain_db: floa
 
 # --- cameras: the checks --------------------------------------------------------------------
 
-def check_camera(station: StationFile, camera_id: str, *, frames: int = 10) -> list[Check]:
+def check_camera(station: StationFile, camera_id: str, *, frames: int = 10,
+                 stop: threading.Event | None = None) -> list[Check]:
+    """The camera's checks; ``stop``, once set, ends the frame loop early (the checks so far are returned)."""
     cfg = station.cameras[camera_id]
     dev = f"camera {camera_id}"
     out: list[Check] = []
@@ -496,6 +499,9 @@ def check_camera(station: StationFile, camera_id: str, *, frames: int = 10) -> l
         dropped = 0
         t0 = time.monotonic()
         for _ in range(frames):
+            if stop is not None and stop.is_set():
+                frames = len(got) + len(failed)
+                break
             try:
                 frame = camera.capture(cfg.frame_timeout_s)
             except DeviceError as exc:
@@ -668,8 +674,11 @@ def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
 # --- all of it ---------------------------------------------------------------------------------
 
 async def commission(station: StationFile, *, frames: int = 10, move_deg: float = 1.0, move: bool = True,
-                     noise_samples: int = 20, progress: Callable[[Check], None] | None = None) -> list[Check]:
-    """Every device's checks, turntable first (its move is the only motion, small and inside the limits)."""
+                     noise_samples: int = 20, progress: Callable[[Check], None] | None = None,
+                     stop: threading.Event | None = None) -> list[Check]:
+    """Every device's checks, turntable first (its move is the only motion, small and inside the limits).
+    ``progress(check)`` is called as each check completes; ``stop``, once set, ends the checks early at the
+    next device or frame (those done are returned)."""
     checks: list[Check] = []
 
     def add(found: list[Check]) -> None:
@@ -688,10 +697,14 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
     finally:
         if viewer_camera is not None:
             await asyncio.to_thread(viewer_camera[1].close)
+    if stop is not None and stop.is_set():
+        return checks
     add(await asyncio.to_thread(check_accelerometer, station, samples=noise_samples))
     links: dict[str, dict[str, Any]] = {}
     for cid in station.cameras:
-        found = await asyncio.to_thread(check_camera, station, cid, frames=frames)
+        if stop is not None and stop.is_set():
+            return checks
+        found = await asyncio.to_thread(check_camera, station, cid, frames=frames, stop=stop)
         add(found)
         links.update({cid: c.values for c in found if c.check == "packet size" and "wire_bytes_per_s" in c.values})
     if links:

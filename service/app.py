@@ -27,6 +27,7 @@ from drivers.station_file import StationFile
 from procedures.store import SqliteRunStore, StoreError
 from service import errors
 from service.auth import TokenTable
+from service.routes_commission import router as commission_router
 from service.routes_runs import router as runs_router
 from service.routes_stations import router as stations_router
 from service.routes_uploads import UPLOAD_PATH
@@ -192,6 +193,7 @@ def create_app(settings: ServiceSettings, stations: list[StationFile], tokens: l
     app.include_router(runs_router, prefix="/api")
     app.include_router(stations_router, prefix="/api")
     app.include_router(uploads_router, prefix="/api")
+    app.include_router(commission_router, prefix="/api")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, upload_bytes=settings.max_upload_bytes,
                        upload_paths=("/api" + UPLOAD_PATH,))
     if settings.cors_origins:  # closed unless configured: no CORS headers at all

@@ -187,6 +187,54 @@ class Accepted(BaseModel):
     state: RunState
 
 
-__all__ = ["BeaconIn", "NavigationConfig", "RunConfig", "RunCreate", "ConfirmRequest", "RedoRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
+class CommissionRequest(_Request):
+    """What ``POST /api/stations/{station}/commission`` checks (``mfns doctor``'s options)."""
+
+    frames: int = Field(default=10, ge=2, le=30, description="frames per camera for the frame rate and the drop count")
+    move: bool = Field(default=True, strict=True, description="false: no small move of the turntable (status only)")
+    setup_cameras: bool = Field(default=False, strict=True, description="also propose each camera's exposure and "
+                                "gain from the board's histogram (the board must be in view)")
+    write_station_file: bool = Field(default=False, strict=True, description="with setup_cameras: write the proposal "
+                                     "to the station file (the previous one kept as .bak) and use it from now on")
+
+    @model_validator(mode="after")
+    def _write_needs_setup(self) -> "CommissionRequest":
+        if self.write_station_file and not self.setup_cameras:
+            raise ValueError("write_station_file writes camera set-up's proposal: ask for setup_cameras too")
+        return self
+
+
+class CommissionCheck(BaseModel):
+    """One finding of the commissioning check (procedures.commissioning.Check)."""
+
+    device: str = Field(description="turntable, accelerometer, camera x, cameras")
+    check: str = Field(description="what was tried: reachable, identity, status, small move, noise, frames, ...")
+    status: Literal["pass", "warn", "fail"]
+    detail: str = Field(description="what was measured")
+    advice: str = Field(default="", description="what to do (empty on a pass)")
+    values: dict[str, Any] = Field(default_factory=dict, description="the figures measured (degrees, seconds, DN, "
+                                   "bytes/s), for programs")
+
+
+class CommissionReport(BaseModel):
+    """A station's commissioning check, as it runs (``state`` running, ``checks`` so far) and once finished."""
+
+    station: str
+    state: Literal["running", "done", "failed", "interrupted"] = Field(
+        description="done: every check ran (their verdict is in verdict); failed: the check itself could not run "
+        "(error says why); interrupted: the service stopped during it")
+    requested_by: str
+    started: datetime
+    finished: datetime | None = None
+    options: CommissionRequest
+    checks: list[CommissionCheck] = Field(default_factory=list)
+    verdict: Literal["pass", "warn", "fail"] | None = Field(default=None, description="the worst status, once done")
+    summary: dict[str, int] = Field(default_factory=dict, description="checks per status")
+    camera_setup: dict[str, Any] | None = Field(default=None, description="with setup_cameras: per camera the proposed "
+                                                "exposure_us and gain_db and what the board looked like, lines, written")
+    error: str | None = None
+
+
+__all__ = ["CommissionRequest", "CommissionCheck", "CommissionReport", "BeaconIn", "NavigationConfig", "RunConfig", "RunCreate", "ConfirmRequest", "RedoRequest", "JogRequest", "QueueOrder", "SimulatorAction", "RunOut",
            "RunDetail", "PromptOut", "StationOut", "Health", "WhoAmI", "Accepted", "EventRecord",
            "FrameRecord", "StepRecord", "STEP_NAMES"]

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import threading
 import time
@@ -62,7 +63,9 @@ class StationWorker:
                  sequence: Callable[[dict], list[Step]] = cpc_sequence,
                  devices: Callable[[StationFile], Any] = open_devices,
                  scheduler_interval_s: float = 0.5, monitor_interval_s: float = 0.5,
-                 accelerometer_interval_s: float = 2.0, idle_close_s: float = 30.0) -> None:
+                 accelerometer_interval_s: float = 2.0, idle_close_s: float = 30.0,
+                 commission_checks: Callable[..., Awaitable[list]] | None = None) -> None:
+        """``commission_checks``: what POST .../commission runs (procedures.commissioning.commission by default)."""
         self.station = station
         self.name = station.name
         self.store = store
@@ -95,10 +98,17 @@ class StationWorker:
         self.progress: dict[str, dict] = {}
         #: the station's live figures, replaced (never mutated) by the monitor; read from any thread
         self.snapshot: dict[str, Any] = {"station": self.name, "session": "closed", "time": _now_iso()}
+        #: the commissioning check: its report (replaced, never mutated), kept in commission_path
+        self.commission_path = self.runs_root.parent / "commissioning" / f"{self.name}.json"
+        self.commission_report: dict[str, Any] | None = None
+        self._commission_task: asyncio.Task | None = None
+        self._commission_stop = threading.Event()  # set when the worker stops: the check ends at the next frame
+        self._commission_checks = commission_checks
 
     # --- life cycle (from the API's thread) ------------------------------------------------
 
     def start(self) -> None:
+        self.commission_report = self._load_commission_report()
         self.interrupted_at_start = self.store.mark_interrupted(station=self.name)
         for run_id in self.interrupted_at_start:
             log.warning("station %s: run %s was interrupted (the service stopped); resume it or abort it",
@@ -112,6 +122,7 @@ class StationWorker:
         """Stop: a run executing now is cancelled (it ends interrupted, after its cleanup)."""
         if self.loop is None or self._thread is None:
             return
+        self._commission_stop.set()
         with contextlib.suppress(RuntimeError):
             self.loop.call_soon_threadsafe(self._stop.set)  # type: ignore[union-attr]
         self._thread.join(timeout_s)
@@ -262,6 +273,9 @@ class StationWorker:
                 return self._devices
             if self._run_task is not None:  # between two runs' sessions: the run's opens next
                 raise StationBusy(f"station {self.name} is starting run {self._running_id}")
+            if self.commissioning:  # the check opens the devices itself
+                raise StationBusy(f"station {self.name} is being commissioned; its devices are free when the "
+                                  "check ends")
             if self._open_error and time.monotonic() - self._open_error[0] < 5.0:
                 raise DeviceUnavailable(self._open_error[1])
             stack = AsyncExitStack()
@@ -371,6 +385,8 @@ class StationWorker:
     async def _idle_action(self, what: str) -> AsyncIterator[StationDevices]:
         """The idle devices for one technician action, with the hardware held until it ends, so a
         run that is due waits for it (and the monitor does not close the devices under it)."""
+        if self.commissioning:
+            raise StationBusy(f"station {self.name} is being commissioned: {what} is refused until the check ends")
         async with self._hardware:  # type: ignore[union-attr]
             if self._run_task is not None:
                 run_id, state = self._running_id, "starting"
@@ -489,3 +505,102 @@ class StationWorker:
             return last, "last"
         raise DeviceUnavailable(f"camera {camera_id}: run {self._running_id} is opening or closing the devices and "
                                 "no frame of this camera was taken yet; ask again in a moment")
+
+    # --- commissioning (worker loop) -------------------------------------------------------
+
+    @property
+    def commissioning(self) -> bool:
+        """A commissioning check owns the devices now."""
+        return self._commission_task is not None
+
+    def _load_commission_report(self) -> dict[str, Any] | None:
+        """The last report kept; one the service stopped during is ``interrupted``."""
+        try:
+            report = json.loads(self.commission_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            log.warning("station %s: the commissioning report %s cannot be read: %s", self.name,
+                        self.commission_path, exc)
+            return None
+        if report.get("state") == "running":
+            report = {**report, "state": "interrupted", "finished": None,
+                      "error": "the service stopped during the check; run it again"}
+        return report
+
+    def _keep_commission_report(self, report: dict[str, Any]) -> None:
+        self.commission_report = report
+        try:
+            self.commission_path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.commission_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(report, indent=1, allow_nan=False), encoding="utf-8")
+            tmp.replace(self.commission_path)
+        except (OSError, ValueError) as exc:
+            log.error("station %s: the commissioning report could not be kept: %s", self.name, exc)
+
+    async def start_commission(self, options: dict[str, Any], requested_by: str,
+                               station_path: Path | None = None) -> dict[str, Any]:
+        """Start the doctor's checks (procedures.commissioning.commission) on this station: refused
+        (StationBusy) while a run executes or another check runs. Returns the report as it starts; it
+        grows a check at a time in :attr:`commission_report`. ``options``: frames, move, setup_cameras,
+        write_station_file (the station file at ``station_path``)."""
+        if self._run_task is not None:
+            raise StationBusy(f"station {self.name} is executing run {self._running_id}: commissioning needs the "
+                              "devices free; abort the run or wait for it to end")
+        if self._commission_task is not None:
+            raise StationBusy(f"station {self.name} is being commissioned already (started "
+                              f"{(self.commission_report or {}).get('started')}); wait for it to end")
+        if options.get("write_station_file") and station_path is None:
+            raise ValueError(f"the service does not know station {self.name}'s file (it was not given as a file, "
+                             "or is a simulated station started in-process): camera set-up can propose, not write")
+        report = {"station": self.name, "state": "running", "requested_by": requested_by, "started": _now_iso(),
+                  "finished": None, "options": dict(options), "checks": [], "verdict": None, "summary": {},
+                  "camera_setup": None, "error": None}
+        self._keep_commission_report(report)
+        self._commission_task = asyncio.create_task(self._commission(options, station_path), name=f"{self.name}: commission")
+        return report
+
+    async def _commission(self, options: dict[str, Any], station_path: Path | None) -> None:
+        from procedures.commissioning import ORDER, check_dict, commission, plain, propose_camera_setup, \
+            setup_cameras_in_file, worst
+
+        checks_of = self._commission_checks or commission
+
+        def add(check: Any) -> None:  # called in this loop as each check completes
+            report = self.commission_report or {}
+            self._keep_commission_report({**report, "checks": [*report.get("checks", []), check_dict(check)]})
+
+        outcome: dict[str, Any] = {}
+        try:
+            async with self._hardware:  # type: ignore[union-attr] - a jog or a preview under way ends first
+                await self._close_idle()  # the check opens every device itself: one owner at a time
+                checks = await checks_of(self.station, frames=int(options.get("frames", 10)),
+                                         move=bool(options.get("move", True)), progress=add,
+                                         stop=self._commission_stop)
+                if self._commission_stop.is_set():
+                    raise asyncio.CancelledError
+                outcome = {"verdict": worst(checks), "summary": {k: sum(c.status == k for c in checks) for k in ORDER}}
+                if options.get("setup_cameras"):
+                    if options.get("write_station_file"):
+                        found = await asyncio.to_thread(setup_cameras_in_file, station_path)
+                    else:
+                        found = await asyncio.to_thread(propose_camera_setup, self.station)
+                    written = bool(options.get("write_station_file") and found["proposals"])
+                    if written:  # used from now on, as the file now says
+                        cameras = {cid: self.station.cameras[cid].model_copy(update={
+                            "exposure_us": found["station"].cameras[cid].exposure_us,
+                            "gain_db": found["station"].cameras[cid].gain_db}) for cid in found["proposals"]}
+                        self.station = self.station.model_copy(update={"cameras": {**self.station.cameras, **cameras}})
+                    outcome["camera_setup"] = {"proposals": plain(found["proposals"]), "lines": found["lines"],
+                                               "written": written}
+            outcome["state"] = "done"
+        except asyncio.CancelledError:
+            outcome = {"state": "interrupted", "error": "the service stopped during the check"}
+            raise
+        except Exception as exc:  # noqa: BLE001 - said in the report, never raised into the loop
+            log.exception("station %s: commissioning failed", self.name)
+            outcome = {"state": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        finally:
+            self._keep_commission_report({**(self.commission_report or {}), **outcome, "finished": _now_iso()})
+            self._commission_task = None
+            self._wake.set()  # type: ignore[union-attr]

@@ -100,6 +100,8 @@ WRITES = {  # (method, path) -> the least role, and a valid body
     ("GET", "/api/stations/{station}/cameras/{camera}/preview.jpg"): (Role.technician, None),
     ("PUT", "/api/stations/{station}/queue"): (Role.scheduler, {"order": []}),
     ("POST", "/api/uploads/solve"): (Role.technician, None),
+    ("POST", "/api/stations/{station}/commission"): (Role.admin, {"frames": 2}),
+    ("GET", "/api/stations/{station}/commission"): (Role.admin, None),
 }
 
 

@@ -1,0 +1,172 @@
+"""``POST/GET /api/stations/{station}/commission``: the doctor's checks run by the service on the station's
+worker, for an admin, against one simulated station (shared by the module): it passes on the healthy
+station with each check arriving as it completes; an injected fault (a saturated board) is named, and camera
+set-up writes the station file when asked; the report survives a restart; viewers and technicians are
+refused; and it is refused with the reason while a run is active on the station.
+"""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+
+from drivers.station_file import dump_station, load_station
+from service.settings import Role
+from service_helpers import ServiceThread, brisk, wait_for
+from simulators.station import StationThread
+
+BOARD_CAMERA = "z"  # the camera that sees the board at the table's zero pose on the paper station
+
+
+@pytest.fixture(scope="module")
+def sim():
+    with StationThread(brisk("paper", 7), 7) as st:
+        yield st
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return tmp_path_factory.mktemp("commission")
+
+
+@pytest.fixture(scope="module")
+def station_path(sim, root):
+    path = root / "station.toml"
+    path.write_text(dump_station(sim.station_file()))
+    return path
+
+
+def service(root, station_path) -> ServiceThread:
+    """The service on the station, knowing its file (as `mfns serve --station FILE` does)."""
+    svc = ServiceThread(root, [load_station(station_path)])
+    svc.settings.stations = [station_path]
+    return svc
+
+
+@pytest.fixture(scope="module")
+def svc(root, station_path):
+    with service(root, station_path) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def name(station_path):
+    return load_station(station_path).name
+
+
+def fault(sim, fault_name: str, **extra) -> None:
+    httpx.post(sim.control_url + "/faults", json={"fault": fault_name, **extra}, timeout=10).raise_for_status()
+
+
+def finished(admin: httpx.Client, name: str, seen: list[dict] | None = None) -> dict:
+    """Poll the report until the check has ended (each report seen while it runs kept in ``seen``)."""
+    def look() -> dict | None:
+        report = admin.get(f"/api/stations/{name}/commission").json()
+        if report["state"] == "running":
+            if seen is not None:
+                seen.append(report)
+            return None
+        return report
+    return wait_for(look, 300, "the commissioning check to end")
+
+
+def by_check(report: dict) -> dict[tuple[str, str], dict]:
+    return {(c["device"], c["check"]): c for c in report["checks"]}
+
+
+def test_only_an_admin_may_commission_and_nothing_is_reported_before(svc, name):
+    with svc.client(Role.admin) as admin:
+        r = admin.get(f"/api/stations/{name}/commission")
+        assert r.status_code == 404 and "not been commissioned" in r.json()["message"]
+        r = admin.post("/api/stations/elsewhere/commission", json={})
+        assert r.status_code == 404
+        r = admin.post(f"/api/stations/{name}/commission", json={"write_station_file": True})
+        assert r.status_code == 422 and "setup_cameras" in r.text
+        r = admin.post(f"/api/stations/{name}/commission", json={"frames": 1})
+        assert r.status_code == 422
+    for role in (Role.viewer, Role.technician, Role.scheduler):
+        with svc.client(role) as c:
+            r = c.post(f"/api/stations/{name}/commission", json={})
+            assert r.status_code == 403 and "admin" in r.json()["message"], (role, r.text)
+            assert c.get(f"/api/stations/{name}/commission").status_code == 403
+    assert svc.hub.workers[name].commission_report is None  # nothing was started
+
+
+def test_the_healthy_station_passes_check_by_check_and_the_report_survives_a_restart(svc, name, root, station_path):
+    with svc.client(Role.technician) as tech, svc.client(Role.admin) as admin:
+        assert tech.post(f"/api/stations/{name}/home").status_code == 200
+        r = admin.post(f"/api/stations/{name}/commission", json={"frames": 2})
+        assert r.status_code == 202, r.text
+        started = r.json()
+        assert started["state"] == "running" and started["requested_by"] == "admin-user"
+        # while it runs the devices are the check's: a second check and a jog are refused with the reason
+        again = admin.post(f"/api/stations/{name}/commission", json={"frames": 2})
+        assert again.status_code == 409 and "being commissioned already" in again.json()["message"]
+        jog = tech.post(f"/api/stations/{name}/jog", json={"main_deg": 1, "aux_deg": 0})
+        assert jog.status_code == 409 and "commissioned" in jog.json()["message"]
+        seen: list[dict] = []
+        report = finished(admin, name, seen)
+    assert report["state"] == "done" and report["verdict"] == "warn", report  # x and y do not see the board
+    assert report["started"] == started["started"] and report["finished"]
+    # the checks arrived one by one, in the order they completed, the turntable first
+    counts = [len(s["checks"]) for s in seen]
+    assert counts == sorted(counts) and any(0 < n < len(report["checks"]) for n in counts)
+    assert [c["device"] for c in report["checks"]][:2] == ["turntable", "turntable"]
+    found = by_check(report)
+    move = found[("turntable", "small move")]
+    assert move["status"] == "pass" and f"camera {BOARD_CAMERA} saw the board move" in move["detail"]
+    assert found[("accelerometer", "noise")]["status"] == "pass"
+    for cid in ("x", "y", "z"):
+        assert found[(f"camera {cid}", "frames")]["values"]["good"] == 2
+        assert found[(f"camera {cid}", "packet size")]["values"]["packet_size_bytes"] == 1500
+    assert found[(f"camera {BOARD_CAMERA}", "histogram")]["status"] == "pass"
+    warns = [c for c in report["checks"] if c["status"] != "pass"]
+    assert {(c["device"], c["check"]) for c in warns} == {("camera x", "histogram"), ("camera y", "histogram")}
+    assert all("board in this camera's view" in c["advice"] for c in warns)
+    assert report["summary"] == {"pass": len(report["checks"]) - 2, "warn": 2, "fail": 0}
+    # kept on disk: a service started again on the same folders gives the same report
+    with service(root, station_path) as again, again.client(Role.admin) as admin:
+        assert admin.get(f"/api/stations/{name}/commission").json() == report
+
+
+def test_a_saturated_board_is_named_and_camera_setup_writes_the_station_file(svc, sim, name, station_path):
+    fault(sim, "camera_saturate", camera=BOARD_CAMERA)
+    exposure_before = load_station(station_path).cameras[BOARD_CAMERA].exposure_us
+    try:
+        with svc.client(Role.admin) as admin:
+            r = admin.post(f"/api/stations/{name}/commission", json={"frames": 2, "move": False,
+                                                                     "setup_cameras": True, "write_station_file": True})
+            assert r.status_code == 202, r.text
+            report = finished(admin, name)
+    finally:
+        fault(sim, "camera_ok", camera=BOARD_CAMERA)
+    assert report["state"] == "done" and report["verdict"] == "fail", report
+    failed = [c for c in report["checks"] if c["status"] == "fail"]
+    assert [(c["device"], c["check"]) for c in failed] == [(f"camera {BOARD_CAMERA}", "histogram")]
+    assert "saturated" in failed[0]["detail"] and "exposure" in failed[0]["advice"]
+    assert ("turntable", "small move") not in by_check(report)  # move: false
+    setup = report["camera_setup"]
+    proposal = setup["proposals"][BOARD_CAMERA]
+    assert setup["written"] and set(setup["proposals"]) == {BOARD_CAMERA}  # x and y see no board
+    assert proposal["exposure_us"] < exposure_before / 4 and proposal["saturated_fraction"] == 0.0
+    written = load_station(station_path).cameras[BOARD_CAMERA]
+    assert written.exposure_us == pytest.approx(proposal["exposure_us"], rel=1e-3)
+    assert station_path.with_name(station_path.name + ".bak").exists()
+    assert svc.hub.workers[name].station.cameras[BOARD_CAMERA].exposure_us == written.exposure_us  # used from now on
+    station_path.write_text(station_path.with_name(station_path.name + ".bak").read_text())  # as it was
+
+
+def test_refused_while_a_run_is_active_on_the_station(svc, name):
+    config = {"skip": ["levelling", "laser_alignment", "free_frames"], "turntable_frames_per_camera": 6}
+    with svc.client(Role.technician) as tech, svc.client(Role.admin) as admin:
+        run = tech.post("/api/runs", json={"station": name, "config": config}).json()
+        try:
+            wait_for(lambda: tech.get(f"/api/stations/{name}").json()["running_run"] == run["id"], 120,
+                     "the run to start")
+            r = admin.post(f"/api/stations/{name}/commission", json={"frames": 2})
+            assert r.status_code == 409 and f"executing run {run['id']}" in r.json()["message"]
+            assert "abort the run or wait" in r.json()["message"]
+        finally:
+            tech.post(f"/api/runs/{run['id']}/abort")
+            wait_for(lambda: tech.get(f"/api/runs/{run['id']}").json()["state"] == "aborted", 120, "the abort")
+        assert admin.get(f"/api/stations/{name}/commission").json()["state"] != "running"  # none was started
