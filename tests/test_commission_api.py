@@ -153,7 +153,9 @@ def test_a_saturated_board_is_named_and_camera_setup_writes_the_station_file(svc
     assert written.exposure_us == pytest.approx(proposal["exposure_us"], rel=1e-3)
     assert station_path.with_name(station_path.name + ".bak").exists()
     assert svc.hub.workers[name].station.cameras[BOARD_CAMERA].exposure_us == written.exposure_us  # used from now on
-    station_path.write_text(station_path.with_name(station_path.name + ".bak").read_text())  # as it was
+    # as it was, for the next tests: the file, and the service's copy of it (the proposal suits 8x the light)
+    station_path.write_text(station_path.with_name(station_path.name + ".bak").read_text())
+    svc.hub.workers[name].station = load_station(station_path)
 
 
 def test_refused_while_a_run_is_active_on_the_station(svc, name):
@@ -170,3 +172,62 @@ def test_refused_while_a_run_is_active_on_the_station(svc, name):
             tech.post(f"/api/runs/{run['id']}/abort")
             wait_for(lambda: tech.get(f"/api/runs/{run['id']}").json()["state"] == "aborted", 120, "the abort")
         assert admin.get(f"/api/stations/{name}/commission").json()["state"] != "running"  # none was started
+
+
+# --- the Commission page, in Debian's Chromium against the module's service ---------------------------
+
+def test_the_commission_page_shows_each_devices_checks_and_the_verdict(svc, name):
+    import re
+
+    import playwright.sync_api as playwright_sync
+    from browser_helpers import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS
+    from service_helpers import TOKENS
+
+    expect = playwright_sync.expect
+    shots = SCREENSHOTS / "commission"
+    shots.mkdir(parents=True, exist_ok=True)
+    with playwright_sync.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            context = browser.new_context(viewport={"width": 1366, "height": 768}, base_url=svc.url)
+            context.route(re.compile(r"^(?!https?://127\.0\.0\.1[:/]).*"), lambda route: route.abort())
+            page = context.new_page()
+            page.set_default_timeout(120_000)
+            expect.set_options(timeout=120_000)
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            # a technician has no Commission entry, and the page says who may
+            page.goto("/")
+            page.fill("#token", TOKENS[Role.technician].token)
+            page.click("#login")
+            expect(page.locator("#who-name")).to_contain_text("technician")
+            expect(page.locator('#nav a[data-nav="commission"]')).to_be_hidden()
+            page.goto("/#/commission")
+            expect(page.locator("#commission-refused")).to_contain_text("needs the admin role")
+            page.click("#logout")
+            # an admin sees the last report's date, starts the check and watches the checks arrive
+            page.fill("#token", TOKENS[Role.admin].token)
+            page.click("#login")
+            page.click('#nav a[data-nav="commission"]')
+            expect(page.locator("#commission-last")).to_contain_text("Last report:")
+            page.fill("#commission-frames", "2")
+            page.uncheck("#commission-move")
+            page.click("#commission-start")
+            expect(page.locator("#commission-verdict-badge")).to_have_text("WARN")
+            expect(page.locator("#commission-last")).to_contain_text("Last report:")
+            expect(page.locator("#commission-start")).to_be_enabled()
+            page.screenshot(path=str(shots / "01-report.png"), full_page=True)
+            sections = page.locator("section.commission-device")
+            devices = [sections.nth(i).get_attribute("data-device") for i in range(sections.count())]
+            assert devices == ["turntable", "accelerometer", "camera x", "camera y", "camera z", "cameras"]
+            z = page.locator('section[data-device="camera z"]')
+            expect(z.locator('tr[data-check="histogram"] .badge')).to_have_text("pass")
+            expect(z.locator('tr[data-check="packet size"]')).to_contain_text("GevSCPSPacketSize 1500 bytes")
+            x = page.locator('section[data-device="camera x"]')
+            expect(x.locator('tr[data-check="histogram"][data-status="warn"] .advice')).to_contain_text(
+                "put the board in this camera's view")
+            assert not errors, errors
+        finally:
+            browser.close()
+    report = svc.hub.workers[name].commission_report
+    assert report["state"] == "done" and report["options"]["move"] is False and report["verdict"] == "warn"

@@ -77,6 +77,7 @@ const pages = {
   results: () => import("./results.js").then((m) => m.resultsPage),
   schedule: () => import("./schedule.js").then((m) => m.schedulePage),
   devices: () => import("./devices.js").then((m) => m.devicesPage),
+  commission: () => import("./commission.js").then((m) => m.commissionPage),
 };
 
 export async function route() {
