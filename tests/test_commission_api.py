@@ -231,3 +231,26 @@ def test_the_commission_page_shows_each_devices_checks_and_the_verdict(svc, name
             browser.close()
     report = svc.hub.workers[name].commission_report
     assert report["state"] == "done" and report["options"]["move"] is False and report["verdict"] == "warn"
+
+
+def test_a_report_the_service_stopped_during_is_kept_as_interrupted(station_path, tmp_path):
+    import json
+
+    from service.worker import StationWorker
+
+    sf = load_station(station_path)
+    worker = StationWorker(sf, None, tmp_path / "runs")  # never started: only its report is read
+    worker.commission_path.parent.mkdir(parents=True)
+    worker.commission_path.write_text(json.dumps({
+        "station": sf.name, "state": "running", "requested_by": "admin-user", "started": "2026-01-02T03:04:05+00:00",
+        "finished": None, "options": {"frames": 2, "move": True, "setup_cameras": False, "write_station_file": False},
+        "checks": [{"device": "turntable", "check": "reachable", "status": "pass", "detail": "answers", "advice": "",
+                    "values": {}}], "verdict": None, "summary": {}, "camera_setup": None, "error": None}))
+    report = worker._load_commission_report()
+    assert report["state"] == "interrupted" and "stopped during the check" in report["error"]
+    assert len(report["checks"]) == 1  # what was found before stays
+    from service.models import CommissionReport
+
+    assert CommissionReport.model_validate(report).state == "interrupted"  # as GET answers it
+    worker.commission_path.write_text("{not json")
+    assert worker._load_commission_report() is None  # a damaged file is no report (and said in the log)
