@@ -714,8 +714,8 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
 
 async def preparation_checks(devices, *, readings: int = 5) -> list[Check]:  # noqa: ANN001 - StationDevices
     """The doctor's fast subset on a run's open devices (no motion): the turntable's status, the
-    accelerometer's noise over ``readings`` readings, one frame per camera and its histogram when the
-    board is in view. Failures are reported, never raised: the run's own steps refuse what they cannot use."""
+    accelerometer's noise over ``readings`` readings, one frame per camera, its packet size against its
+    frame rate (:func:`packet_check`) and its histogram when the board is in view. Failures are reported, never raised: the run's own steps refuse what they cannot use."""
     station = devices.station
     out: list[Check] = []
     try:
@@ -741,6 +741,14 @@ async def preparation_checks(devices, *, readings: int = 5) -> list[Check]:  # n
         except DeviceError as exc:
             out.append(Check(f"camera {cid}", "frames", "fail", exc.text, "check the camera's link"))
             continue
+        blocking = getattr(devices, "_blocking", None)  # one driver call at a time per camera
+        if blocking is not None and hasattr(camera, "link"):
+            try:
+                link = await blocking(f"camera {cid}", camera.link)
+            except DeviceError as exc:
+                log.warning("camera %s: the stream channel could not be read: %s", cid, exc)
+            else:
+                out.append(packet_check(f"camera {cid}", link, frame_bytes=frame.image.nbytes, measured_rate_hz=0.0))
         seen = await asyncio.to_thread(analyse_board_image, frame, station.board)
         if seen.seen or seen.saturated_fraction > 0.05:
             out += [c for c in _board_checks(f"camera {cid}", seen, station.cameras[cid].exposure_us)

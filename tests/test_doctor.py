@@ -272,5 +272,6 @@ def test_the_fast_subset_on_a_runs_open_devices_names_a_saturated_board(sf, sim)
     clean, bright = asyncio.run(asyncio.wait_for(go(), 120))
     assert clean[("turntable", "status")].status == "pass" and clean[("accelerometer", "noise")].status == "pass"
     assert clean[(f"camera {BOARD_CAMERA}", "histogram")].status == "pass"
+    assert {clean[(f"camera {c}", "packet size")].values["packet_size_bytes"] for c in sf.cameras} == {1500}
     assert bright[(f"camera {BOARD_CAMERA}", "histogram")].status == "fail"
     assert "saturated" in bright[(f"camera {BOARD_CAMERA}", "histogram")].detail
