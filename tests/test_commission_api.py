@@ -74,10 +74,12 @@ def by_check(report: dict) -> dict[tuple[str, str], dict]:
     return {(c["device"], c["check"]): c for c in report["checks"]}
 
 
-def test_only_an_admin_may_commission_and_nothing_is_reported_before(svc, name):
-    with svc.client(Role.admin) as admin:
+def test_only_an_admin_may_commission_and_nothing_is_reported_before(svc, name, station_path, tmp_path):
+    with service(tmp_path, station_path) as fresh, fresh.client(Role.admin) as admin:  # its own folders: no report
         r = admin.get(f"/api/stations/{name}/commission")
         assert r.status_code == 404 and "not been commissioned" in r.json()["message"]
+    before = svc.hub.workers[name].commission_report
+    with svc.client(Role.admin) as admin:
         r = admin.post("/api/stations/elsewhere/commission", json={})
         assert r.status_code == 404
         r = admin.post(f"/api/stations/{name}/commission", json={"write_station_file": True})
@@ -89,7 +91,7 @@ def test_only_an_admin_may_commission_and_nothing_is_reported_before(svc, name):
             r = c.post(f"/api/stations/{name}/commission", json={})
             assert r.status_code == 403 and "admin" in r.json()["message"], (role, r.text)
             assert c.get(f"/api/stations/{name}/commission").status_code == 403
-    assert svc.hub.workers[name].commission_report is None  # nothing was started
+    assert svc.hub.workers[name].commission_report == before  # nothing was started
 
 
 def test_the_healthy_station_passes_check_by_check_and_the_report_survives_a_restart(svc, name, root, station_path):
@@ -209,7 +211,8 @@ def test_the_commission_page_shows_each_devices_checks_and_the_verdict(svc, name
             page.fill("#token", TOKENS[Role.admin].token)
             page.click("#login")
             page.click('#nav a[data-nav="commission"]')
-            expect(page.locator("#commission-last")).to_contain_text("Last report:")
+            # the last report's date, or that there is none (when this test runs first on its own service)
+            expect(page.locator("#commission-last")).to_contain_text(re.compile("Last report:|not been commissioned"))
             page.fill("#commission-frames", "2")
             page.uncheck("#commission-move")
             page.click("#commission-start")
