@@ -70,6 +70,13 @@ def finished(admin: httpx.Client, name: str, seen: list[dict] | None = None) -> 
     return wait_for(look, 300, "the commissioning check to end")
 
 
+def home(svc, name: str) -> None:
+    """The table homed at (0, 0), where camera z sees the board (a run aborted mid-capture leaves it elsewhere)."""
+    with svc.client(Role.technician) as tech:
+        r = tech.post(f"/api/stations/{name}/home")
+        assert r.status_code == 200, r.text
+
+
 def by_check(report: dict) -> dict[tuple[str, str], dict]:
     return {(c["device"], c["check"]): c for c in report["checks"]}
 
@@ -95,8 +102,8 @@ def test_only_an_admin_may_commission_and_nothing_is_reported_before(svc, name, 
 
 
 def test_the_healthy_station_passes_check_by_check_and_the_report_survives_a_restart(svc, name, root, station_path):
+    home(svc, name)
     with svc.client(Role.technician) as tech, svc.client(Role.admin) as admin:
-        assert tech.post(f"/api/stations/{name}/home").status_code == 200
         r = admin.post(f"/api/stations/{name}/commission", json={"frames": 2})
         assert r.status_code == 202, r.text
         started = r.json()
@@ -132,6 +139,7 @@ def test_the_healthy_station_passes_check_by_check_and_the_report_survives_a_res
 
 
 def test_a_saturated_board_is_named_and_camera_setup_writes_the_station_file(svc, sim, name, station_path):
+    home(svc, name)
     fault(sim, "camera_saturate", camera=BOARD_CAMERA)
     exposure_before = load_station(station_path).cameras[BOARD_CAMERA].exposure_us
     try:
@@ -160,20 +168,25 @@ def test_a_saturated_board_is_named_and_camera_setup_writes_the_station_file(svc
     svc.hub.workers[name].station = load_station(station_path)
 
 
-def test_refused_while_a_run_is_active_on_the_station(svc, name):
+def test_refused_while_a_run_captures_on_the_station(svc, name):
     config = {"skip": ["levelling", "laser_alignment", "free_frames"], "turntable_frames_per_camera": 6}
     with svc.client(Role.technician) as tech, svc.client(Role.admin) as admin:
         run = tech.post("/api/runs", json={"station": name, "config": config}).json()
         try:
-            wait_for(lambda: tech.get(f"/api/stations/{name}").json()["running_run"] == run["id"], 120,
-                     "the run to start")
+            def capturing() -> bool:  # answering Preparation's prompts (the technician's confirm) on the way
+                detail = tech.get(f"/api/runs/{run['id']}").json()
+                if detail["prompt"]:
+                    tech.post(f"/api/runs/{run['id']}/confirm", json={"step": detail["prompt"]["step"], "inputs": {}})
+                return any(st["name"] == "turntable_capture" and st["state"] == "running" for st in detail["steps"])
+            wait_for(capturing, 180, "the run to capture")
+            before = svc.hub.workers[name].commission_report
             r = admin.post(f"/api/stations/{name}/commission", json={"frames": 2})
             assert r.status_code == 409 and f"executing run {run['id']}" in r.json()["message"]
             assert "abort the run or wait" in r.json()["message"]
         finally:
             tech.post(f"/api/runs/{run['id']}/abort")
             wait_for(lambda: tech.get(f"/api/runs/{run['id']}").json()["state"] == "aborted", 120, "the abort")
-        assert admin.get(f"/api/stations/{name}/commission").json()["state"] != "running"  # none was started
+        assert svc.hub.workers[name].commission_report == before  # none was started
 
 
 # --- the Commission page, in Debian's Chromium against the module's service ---------------------------
@@ -186,6 +199,7 @@ def test_the_commission_page_shows_each_devices_checks_and_the_verdict(svc, name
     from service_helpers import TOKENS
 
     expect = playwright_sync.expect
+    home(svc, name)
     shots = SCREENSHOTS / "commission"
     shots.mkdir(parents=True, exist_ok=True)
     with playwright_sync.sync_playwright() as p:
