@@ -666,7 +666,14 @@ def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
     found = propose_camera_setup(load_station(path))
     if found["proposals"]:
         shutil.copyfile(path, path.with_name(path.name + ".bak"))
-        path.write_text(dump_station(found["station"]), encoding="utf-8")
+        # written beside it, then renamed over it: a write that fails half way (a full disk) leaves the file
+        # as it was, never a truncated station file the next start cannot read
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            tmp.write_text(dump_station(found["station"]), encoding="utf-8")
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)
         found["lines"].append(f"wrote {path} (previous file: {path.name}.bak)")
     return found
 

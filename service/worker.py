@@ -41,6 +41,9 @@ from procedures.devices import (
 )
 from procedures.engine import Engine, Step
 from procedures.store import RunState, RunStore
+from pydantic import ValidationError
+
+from service.models import CommissionReport
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -523,9 +526,14 @@ class StationWorker:
             log.warning("station %s: the commissioning report %s cannot be read: %s", self.name,
                         self.commission_path, exc)
             return None
-        if report.get("state") == "running":
+        if isinstance(report, dict) and report.get("state") == "running":
             report = {**report, "state": "interrupted", "finished": None,
                       "error": "the service stopped during the check; run it again"}
+        try:  # what GET answers it as: JSON that is not a report is no report (not a 500, not a failed start)
+            CommissionReport.model_validate(report)
+        except ValidationError as exc:
+            log.warning("station %s: %s is not a commissioning report: %s", self.name, self.commission_path, exc)
+            return None
         return report
 
     def _keep_commission_report(self, report: dict[str, Any]) -> None:

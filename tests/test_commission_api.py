@@ -271,3 +271,19 @@ def test_a_report_the_service_stopped_during_is_kept_as_interrupted(station_path
     assert CommissionReport.model_validate(report).state == "interrupted"  # as GET answers it
     worker.commission_path.write_text("{not json")
     assert worker._load_commission_report() is None  # a damaged file is no report (and said in the log)
+
+
+def test_a_report_file_that_is_json_but_not_a_report_is_none(station_path, tmp_path):
+    """A report file that parses as JSON but is not a report (a list, one missing its fields, a wrong state)
+    is no report: the worker still starts (a list used to raise AttributeError out of start()) and GET
+    answers 404, not a 500 from the response model."""
+    import json
+
+    from service.worker import StationWorker
+
+    worker = StationWorker(load_station(station_path), None, tmp_path / "runs")  # never started
+    worker.commission_path.parent.mkdir(parents=True)
+    for damaged in ([], "done", {"state": "done"}, {"station": "s", "state": "exploded", "requested_by": "a",
+                                                   "started": "2026-01-02T03:04:05+00:00", "options": {}}):
+        worker.commission_path.write_text(json.dumps(damaged))
+        assert worker._load_commission_report() is None, damaged

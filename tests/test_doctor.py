@@ -275,3 +275,33 @@ def test_the_fast_subset_on_a_runs_open_devices_names_a_saturated_board(sf, sim)
     assert {clean[(f"camera {c}", "packet size")].values["packet_size_bytes"] for c in sf.cameras} == {1500}
     assert bright[(f"camera {BOARD_CAMERA}", "histogram")].status == "fail"
     assert "saturated" in bright[(f"camera {BOARD_CAMERA}", "histogram")].detail
+
+
+def test_a_station_file_write_that_fails_half_way_leaves_the_file_as_it_was(station_path, tmp_path, monkeypatch):
+    """Camera set-up rewrites the station file: a write that fails half way (a full disk) must leave the
+    file the station was started from readable and unchanged, never a truncated TOML. The proposal is
+    canned (no camera is needed to test the write)."""
+    import procedures.commissioning as commissioning
+
+    path = tmp_path / "station.toml"
+    path.write_text(station_path.read_text())
+    original = path.read_text()
+    sf = load_station(path)
+    cameras = {**sf.cameras, BOARD_CAMERA: sf.cameras[BOARD_CAMERA].model_copy(update={"exposure_us": 1234.5})}
+    monkeypatch.setattr(commissioning, "propose_camera_setup", lambda s: {
+        "proposals": {BOARD_CAMERA: {"exposure_us": 1234.5, "gain_db": 0.0}}, "lines": [],
+        "station": s.model_copy(update={"cameras": cameras})})
+    real_write = Path.write_text
+
+    def half_then_full_disk(self, text, *args, **kwargs):
+        real_write(self, text[: len(text) // 2], *args, **kwargs)
+        raise OSError(28, "No space left on device")
+    with monkeypatch.context() as disk_full:
+        disk_full.setattr(Path, "write_text", half_then_full_disk)
+        with pytest.raises(OSError):
+            setup_cameras_in_file(path)
+    assert path.read_text() == original and load_station(path).cameras[BOARD_CAMERA].exposure_us != 1234.5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["station.toml", "station.toml.bak"]  # no partial file left
+    # and when the disk has room, the proposal is written
+    setup_cameras_in_file(path)
+    assert load_station(path).cameras[BOARD_CAMERA].exposure_us == 1234.5

@@ -286,8 +286,12 @@ def test_per_view_noise_finds_the_noisy_view():
 def test_view_level_test_inflates_only_beyond_chance():
     from solver.intrinsics import view_test_scales
 
-    assert view_test_scales({"fx": 1.3, "cx": 2.6}, 13) == {"fx": 1.0, "cx": 2.6}   # 1 % limit: z > 1.38
-    assert view_test_scales({"fx": 1.3}, 13, level=0.2)["fx"] == 1.3               # 20 % limit: z > 1.15
+    assert view_test_scales({"fx": 1.3, "cx": 2.6}, 13) == {"fx": 1.0, "cx": 2.6}   # 1 % limit: z > 1.459
+    assert view_test_scales({"fx": 1.3}, 13, level=0.2)["fx"] == 1.3               # 20 % limit: z > 1.143
+    # the limit itself, √(χ²₁₃(0.99)/13) = 1.4594: either side of it (a 5 % level, z > 1.312, or n - 1 degrees
+    # of freedom, z > 1.478, would put 1.45 or 1.47 on the wrong side)
+    assert view_test_scales({"fx": 1.45, "fy": 1.47}, 13) == {"fx": 1.0, "fy": 1.47}
+    assert view_test_scales({"fy": 1.47}, 12) == {"fy": 1.0}                        # 12 views: z > 1.478
 
 
 def test_cli_board_sag_on_opencv_left():
