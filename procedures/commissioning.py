@@ -30,6 +30,7 @@ import math
 import statistics
 import threading
 import time
+from pathlib import Path
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
@@ -653,6 +654,22 @@ def propose_camera_setup(sf: StationFile) -> dict:
     return {"proposals": proposals, "lines": lines, "station": sf.model_copy(update={"cameras": updated})}
 
 
+def _as_written(sf: StationFile, path) -> StationFile:  # noqa: ANN001 - a Path
+    """``sf`` with its turntable profile and accelerometer dialect as the file at ``path`` names them: a path
+    relative to the station file stays relative (load_station resolved it), so the folder can still move."""
+    import tomllib
+
+    raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    profile = (raw.get("turntable") or {}).get("profile")
+    if isinstance(profile, str) and Path(sf.turntable.profile) == (path.parent / profile).resolve():
+        sf = sf.model_copy(update={"turntable": sf.turntable.model_copy(update={"profile": profile})})
+    dialect = (raw.get("accelerometer") or {}).get("dialect")
+    if (isinstance(dialect, str) and sf.accelerometer is not None
+            and Path(sf.accelerometer.dialect) == (path.parent / dialect).resolve()):
+        sf = sf.model_copy(update={"accelerometer": sf.accelerometer.model_copy(update={"dialect": dialect})})
+    return sf
+
+
 def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
     """Propose each camera's exposure and gain (:func:`propose_camera_setup`) and write them to the station
     file at ``path`` (the previous file kept as ``path.bak``). Returns ``{"proposals": {camera: {...}},
@@ -665,6 +682,7 @@ def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
     path = Path(path)
     found = propose_camera_setup(load_station(path))
     if found["proposals"]:
+        found["station"] = _as_written(found["station"], path)
         shutil.copyfile(path, path.with_name(path.name + ".bak"))
         # written beside it, then renamed over it: a write that fails half way (a full disk) leaves the file
         # as it was, never a truncated station file the next start cannot read

@@ -305,3 +305,28 @@ def test_a_station_file_write_that_fails_half_way_leaves_the_file_as_it_was(stat
     # and when the disk has room, the proposal is written
     setup_cameras_in_file(path)
     assert load_station(path).cameras[BOARD_CAMERA].exposure_us == 1234.5
+
+
+def test_camera_setup_keeps_the_station_files_relative_profile_path(station_path, tmp_path, monkeypatch):
+    """A station file names its turntable profile relative to itself (so the folder can move): camera set-up's
+    rewrite keeps it relative, instead of the absolute path load_station resolved it to."""
+    import shutil
+
+    import procedures.commissioning as commissioning
+
+    folder = tmp_path / "lab"
+    folder.mkdir()
+    shutil.copyfile(ROOT / "drivers" / "profiles" / "mfns.toml", folder / "our-table.toml")
+    text = station_path.read_text()
+    assert text.count('profile = "mfns"') == 1  # the turntable's (the accelerometer's is its dialect)
+    path = folder / "station.toml"
+    path.write_text(text.replace('profile = "mfns"', 'profile = "our-table.toml"'))
+    assert load_station(path).turntable.profile == str((folder / "our-table.toml").resolve())
+    monkeypatch.setattr(commissioning, "propose_camera_setup", lambda s: {
+        "proposals": {BOARD_CAMERA: {"exposure_us": 1234.5, "gain_db": 0.0}}, "lines": [], "station": s})
+    setup_cameras_in_file(path)
+    import tomllib
+
+    assert tomllib.loads(path.read_text())["turntable"]["profile"] == "our-table.toml"
+    moved = shutil.move(folder, tmp_path / "lab-moved")  # the folder moves: its station file still loads
+    assert load_station(Path(moved) / "station.toml").turntable.profile.endswith("lab-moved/our-table.toml")
