@@ -481,6 +481,8 @@ class StationWorker:
         DeviceUnavailable with the reason when there is neither."""
         if camera_id not in self.station.cameras:
             raise KeyError(camera_id)
+        if self.commissioning:  # the check owns the cameras: neither a frame of its own nor a stale one
+            raise StationBusy(f"station {self.name} is being commissioned: preview is refused until the check ends")
         if self._run_task is None:
             try:
                 async with self._idle_action("preview") as devices:

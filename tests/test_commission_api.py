@@ -113,6 +113,10 @@ def test_the_healthy_station_passes_check_by_check_and_the_report_survives_a_res
         assert again.status_code == 409 and "being commissioned already" in again.json()["message"]
         jog = tech.post(f"/api/stations/{name}/jog", json={"main_deg": 1, "aux_deg": 0})
         assert jog.status_code == 409 and "commissioned" in jog.json()["message"]
+        # a preview too (it used to take the check's StationBusy for a run starting: a stale frame or a 503
+        # about "run None")
+        preview = tech.get(f"/api/stations/{name}/cameras/{BOARD_CAMERA}/preview.jpg")
+        assert preview.status_code == 409 and "commissioned" in preview.json()["message"], preview.text[:200]
         seen: list[dict] = []
         report = finished(admin, name, seen)
     assert report["state"] == "done" and report["verdict"] == "warn", report  # x and y do not see the board
