@@ -559,6 +559,14 @@ def packet_check(dev: str, link: LinkSettings | None, *, frame_bytes: int, measu
     stream = payload * rate
     values: dict[str, Any] = {"frame_bytes": payload, "frame_rate_hz": rate, "stream_bytes_per_s": stream,
                               "wire_bytes_per_s": stream, "packet_size_bytes": None, "packet_delay_ticks": None}
+    if rate <= 0:  # none measured (Preparation takes one frame) and none in the node map: nothing to judge it on
+        values.update(frame_rate_hz=None, stream_bytes_per_s=None, wire_bytes_per_s=None)
+        if link is not None:
+            values.update(packet_size_bytes=link.packet_size_bytes, packet_delay_ticks=link.packet_delay_ticks,
+                          nodes=dict(link.nodes))
+        size = "" if link is None else f"GevSCPSPacketSize {link.packet_size_bytes} bytes; "
+        return Check(dev, "packet size", "pass", f"{size}frame rate unknown (no AcquisitionFrameRate in the node "
+                                                 "map, none measured): the bandwidth is not judged", values=values)
     if link is None:
         return Check(dev, "packet size", "pass", f"no GigE Vision stream channel in the node map (not a GigE camera); "
                                                  f"{stream / 1e6:.1f} MB/s at {rate:.1f} frames/s", values=values)
@@ -731,7 +739,8 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
             return checks
         found = await asyncio.to_thread(check_camera, station, cid, frames=frames, stop=stop)
         add(found)
-        links.update({cid: c.values for c in found if c.check == "packet size" and "wire_bytes_per_s" in c.values})
+        links.update({cid: c.values for c in found
+                      if c.check == "packet size" and c.values.get("wire_bytes_per_s") is not None})
     if links:
         add([link_check(links)])
     return checks
@@ -801,6 +810,7 @@ def link_check(cameras: dict[str, dict[str, Any]]) -> Check:
     """The cameras together on one gigabit link: ``cameras`` maps a camera id to its packet check's values
     (``wire_bytes_per_s``: what it streams with its packets' overhead; ``packet_size_bytes``,
     ``tick_frequency_hz``). Warns above 90 % of the link, with the GevSCPD that lets them share it."""
+    cameras = {c: v for c, v in cameras.items() if v.get("wire_bytes_per_s") is not None}  # a stream known
     total = sum(v["wire_bytes_per_s"] for v in cameras.values())
     share = total / GIGABIT_WIRE_BYTES_PER_S
     per = {c: v["wire_bytes_per_s"] for c, v in cameras.items()}

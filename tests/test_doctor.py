@@ -330,3 +330,25 @@ def test_camera_setup_keeps_the_station_files_relative_profile_path(station_path
     assert tomllib.loads(path.read_text())["turntable"]["profile"] == "our-table.toml"
     moved = shutil.move(folder, tmp_path / "lab-moved")  # the folder moves: its station file still loads
     assert load_station(Path(moved) / "station.toml").turntable.profile.endswith("lab-moved/our-table.toml")
+
+
+def test_the_packet_check_claims_no_bandwidth_it_could_not_know():
+    """Preparation's packet check measures no frame rate (one frame per camera): for a camera whose node map
+    has no AcquisitionFrameRate it said "0.0 MB/s at 0.0 frames/s" and passed, a figure nobody measured. It
+    now says the bandwidth is not judged; with the node map's rate it is judged (a 1.3 MB frame at 30
+    frames/s is 39.3 MB/s: jumbo frames wanted)."""
+    from drivers.cameras.base import LinkSettings
+    from procedures.commissioning import link_check, packet_check
+
+    unknown = packet_check("camera x", LinkSettings(packet_size_bytes=1500), frame_bytes=1280 * 1024,
+                           measured_rate_hz=0.0)
+    assert "MB/s" not in unknown.detail and "frame rate unknown" in unknown.detail, unknown.detail
+    assert unknown.values["stream_bytes_per_s"] is None and unknown.values["wire_bytes_per_s"] is None
+    no_gige = packet_check("camera x", None, frame_bytes=1280 * 1024, measured_rate_hz=0.0)
+    assert "MB/s" not in no_gige.detail and no_gige.values["stream_bytes_per_s"] is None
+    known = packet_check("camera x", LinkSettings(packet_size_bytes=1500, frame_rate_hz=30.0), frame_bytes=1280 * 1024,
+                         measured_rate_hz=0.0)
+    assert known.status == "warn" and known.values["stream_bytes_per_s"] == 1280 * 1024 * 30.0
+    assert "39.3 MB/s" in known.detail
+    # the link check counts only the cameras whose stream is known
+    assert link_check({"x": unknown.values, "z": known.values}).values["per_camera"].keys() == {"z"}
