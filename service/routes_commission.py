@@ -7,7 +7,8 @@ the station's worker, for an admin.
                                               then the verdict; kept on disk, so it survives a restart
 
 Each check is pass, warn or fail with what was measured and what to do. While the check runs the
-station's devices belong to it: jog, home and preview answer 409, and a run that is due waits for it.
+station's devices belong to it: jog, home and preview answer 409, and a run that is due stays queued until
+it ends.
 """
 
 from __future__ import annotations

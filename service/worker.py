@@ -183,7 +183,7 @@ class StationWorker:
 
     async def _scheduler(self) -> None:
         while True:
-            if self._run_task is None:
+            if self._run_task is None and not self.commissioning:  # a check owns the devices: runs stay queued
                 run_id = self._resume_id
                 self._resume_id = None
                 if run_id is None:

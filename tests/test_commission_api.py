@@ -117,8 +117,23 @@ def test_the_healthy_station_passes_check_by_check_and_the_report_survives_a_res
         # about "run None")
         preview = tech.get(f"/api/stations/{name}/cameras/{BOARD_CAMERA}/preview.jpg")
         assert preview.status_code == 409 and "commissioned" in preview.json()["message"], preview.text[:200]
+        # a run created meanwhile waits in the queue, queued (it used to be started at once and sit "running"
+        # with no step, waiting for the devices), and starts when the check has ended
+        run = tech.post("/api/runs", json={"station": name, "config": {"skip": ["levelling"]}}).json()
         seen: list[dict] = []
-        report = finished(admin, name, seen)
+        try:
+            def ended() -> dict | None:
+                state = tech.get(f"/api/runs/{run['id']}").json()["state"]
+                report = admin.get(f"/api/stations/{name}/commission").json()
+                if report["state"] == "running":  # so it was running when the run's state was read
+                    assert state == "queued", state
+                    seen.append(report)
+                    return None
+                return report
+            report = wait_for(ended, 300, "the commissioning check to end")
+        finally:
+            tech.post(f"/api/runs/{run['id']}/abort")
+            wait_for(lambda: tech.get(f"/api/runs/{run['id']}").json()["state"] == "aborted", 120, "the abort")
     assert report["state"] == "done" and report["verdict"] == "warn", report  # x and y do not see the board
     assert report["started"] == started["started"] and report["finished"]
     # the checks arrived one by one, in the order they completed, the turntable first

@@ -39,7 +39,7 @@ export async function commissionPage(el, name) {
       "position and makes a 1° move on each axis inside its limits and back (seen in the encoder and, where a camera ",
       "sees the board, in the image); the accelerometer's noise against its datasheet; each camera's frames, packet ",
       "size and, with the board in view, exposure and focus; the three cameras' bandwidth on one gigabit link. ",
-      "Refused while a run is active on the station; jog, home and previews wait for it."),
+      "Refused while a run is active on the station; while it checks, jog, home and previews are refused and a run that is due stays queued."),
     h("div", { class: "field" }, h("label", { for: "commission-frames" }, "Frames per camera"), frames),
     h("label", { class: "check" }, move, " make the turntable's small move"),
     h("label", { class: "check" }, setup, " propose each camera's exposure and gain from the board's histogram"),
