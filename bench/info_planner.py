@@ -4,19 +4,24 @@ For each station (``paper``, ``paper-misaligned`` and ``random`` seeds), planned
 file's nominal numbers (intrinsics and installation rounded as SimulatedStation.station_file
 states them, never the truth):
 - today: solver/planning.py's sweeps ordered for travel, plus 10 hand-held frames per camera;
-- info+free: today's hand-held frames kept, the turntable frames chosen to reach today's σ;
-- info+free@T: the same with today's motion time as the budget and half today's σ as the target
-  (how much smaller σ gets in the same time);
+- info+free: today's hand-held frames kept, the turntable frames chosen to reach today's σ in
+  the least motion ("same σ": its motion time against today's);
+- info+free@T: today's hand-held frames kept, first today's σ in the least motion, then the rest
+  of today's motion time spent towards half today's σ ("same time": σ against today's);
 - hands-free: the turntable alone; and hands-free+req: with the hand-held frames it asks for.
 Predicted σ is the bound at the truth for the plan's frames (what the estimator can reach);
-measured σ is the RMS error of method=joint against the truth over ``--trials`` Monte Carlo
-trials (corners at the truth projection plus 0.1 px noise, readings off by the table's 8 arcsec).
-Prints per plan: frames, motion time, measured/predicted over the 24 extrinsic components (min,
-median, max, how many within 20 %, and pooled: the RMS of the 24 ratios, whose sampling error
-is about 1/sqrt(48 trials) where a single component's is 1/sqrt(2 trials)), and the extrinsic σ
-relative to today's (predicted).
+measured σ is the RMS error over ``--trials`` model-level Monte Carlo trials: corners at the
+truth's projection plus 0.1 px noise, readings off by the table's 8 arcsec, and the joint
+estimator's fit (solver/joint.py's robust Levenberg-Marquardt on solver/model.py, started 5σ
+of the bound away from the truth in every parameter; ``--full-solve``: method=joint from the
+corners, Zhang and the closed-form rig first, 3x slower). A single component's measured σ has
+a sampling error of about 1/sqrt(2 trials) (11 % at 40 trials); the pooled ratio (RMS of the
+24 ratios) about 1/sqrt(48 trials). Prints per plan: frames, motion time, measured/predicted
+over the 24 extrinsic components (min, median, max, how many within 20 %, pooled) and the
+predicted extrinsic σ against today's; then per station and over all the two figures of
+"shorter for the same σ".
 
-    .venv/bin/python bench/info_planner.py [--trials 20] [--random 10] [--random-trials 6] [--json OUT]
+    .venv/bin/python bench/info_planner.py [--trials 40] [--random 10] [--random-trials 15] [--json OUT]
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from solver.info_planner import (  # noqa: E402
     predict, prepare,
 )
 from solver.initial import ObservabilityError  # noqa: E402
+from solver.joint import FIRST_DAMPING, StructuredSolver, levenberg_marquardt  # noqa: E402
 from solver.model import FrameObservation  # noqa: E402
 from solver.planning import MountedCamera, StationGeometry  # noqa: E402
 
@@ -86,9 +92,9 @@ def extrinsic_errors(scenario: Scenario, result) -> np.ndarray:  # noqa: ANN001
     return np.array(out)
 
 
-def monte_carlo(scenario: Scenario, truth: PlannerStation, frames: list[Candidate], trials: int,
+def monte_carlo_full(scenario: Scenario, truth: PlannerStation, frames: list[Candidate], trials: int,
                 seed: int) -> tuple[np.ndarray, int]:
-    """RMS error of method=joint over ``trials`` simulated captures of ``frames``; and how many solved."""
+    """RMS error of method=joint (from the corners) over ``trials`` simulated captures of ``frames``; and how many solved."""
     layout, x = _layout(truth, frames)
     rng = np.random.default_rng(seed)
     sizes = {c.id: (c.width, c.height) for c in scenario.cameras}
@@ -113,7 +119,39 @@ def monte_carlo(scenario: Scenario, truth: PlannerStation, frames: list[Candidat
     return np.sqrt(sq / max(n, 1)), n
 
 
-def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
+def monte_carlo(scenario: Scenario, truth: PlannerStation, frames: list[Candidate], trials: int,
+                seed: int, start_sigmas: float = 5.0) -> tuple[np.ndarray, int]:
+    """RMS error of the joint fit over ``trials`` simulated captures of ``frames`` (model level: the
+    fit starts ``start_sigmas`` times the bound away from the truth in every parameter, drawn anew
+    each trial); and how many converged. The 24 extrinsic errors in the layout's units (rad, mm)."""
+    layout, x = _layout(truth, frames)
+    rig_size = layout.o_readings
+    bound = truth_bound(truth, frames)
+    ext = np.array([k * 15 + 9 + j for k in range(len(layout.camera_ids)) for j in range(6)]
+                   + list(range(len(layout.camera_ids) * 15, rig_size)))
+    spread = np.where(np.isfinite(bound), bound, 0.0) * start_sigmas
+    rng = np.random.default_rng(seed)
+    blocks = layout.nuisance_blocks()
+    structured = lambda M, b: StructuredSolver(M, layout.o_readings, blocks).solve(b)  # noqa: E731
+    sigma = truth.corner_noise_px
+    fun = lambda p: layout.residuals(p, sigma)  # noqa: E731
+    normal = lambda p, w, r: layout.normal_equations(p, sigma, w, r)  # noqa: E731
+    sq, n = np.zeros(len(ext)), 0
+    for _ in range(trials):
+        xt = x.copy()
+        xt[layout.o_readings:layout.o_free] = rng.normal(0.0, truth.reading_sigma_arcsec, layout.o_free - layout.o_readings)
+        layout.image_points = layout.project(xt) + rng.normal(0.0, sigma, (layout.n_corners, 2))
+        x0 = x.copy()
+        x0[:rig_size] += rng.normal(0.0, 1.0, rig_size) * spread
+        fit = levenberg_marquardt(fun, normal, x0, damping=FIRST_DAMPING, solve=structured)
+        if not fit.converged:
+            continue
+        sq += (fit.x[ext] - xt[ext]) ** 2
+        n += 1
+    return np.sqrt(sq / max(n, 1)), n
+
+
+def bench_station(scenario: Scenario, trials: int, seed: int, full_solve: bool = False, label: str = "") -> dict:
     nominal, truth = stations(scenario)
     t0 = time.perf_counter()
     planning = prepare(nominal)
@@ -124,7 +162,8 @@ def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
     t0 = time.perf_counter()
     plans = {
         "info+free": plan_capture(planning, free_frames=True),
-        "info+free@T": plan_capture(planning, free_frames=True, targets=half, time_budget_s=base.motion_s),
+        "info+free@T": plan_capture(planning, free_frames=True, targets=half, time_budget_s=base.motion_s,
+                                    floor=targets),
         "hands-free": plan_capture(planning, free_frames=False),
     }
     plan_s = (time.perf_counter() - t0) / len(plans)
@@ -139,13 +178,18 @@ def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
     if hf.free_requests:
         frame_sets["hands-free+req"] = frame_sets["hands-free"] + [r.candidate for r in hf.free_requests]
         frame_motion["hands-free+req"] = hf.motion_s
-    today_pred = None
+    today_pred = today_meas = None
     rows = {}
     for name, frames in frame_sets.items():
         pred = truth_bound(truth, frames)[ext]
         today_pred = pred if name == "today" else today_pred
-        meas, solved = monte_carlo(scenario, truth, frames, trials, seed) if trials else (np.full(24, np.nan), 0)
+        t0 = time.perf_counter()
+        mc = monte_carlo_full if full_solve else monte_carlo
+        meas, solved = mc(scenario, truth, frames, trials, seed) if trials else (np.full(24, np.nan), 0)
+        print(f"  {label or scenario.name}: {name}: {len(frames)} frames, {solved}/{trials} trials in "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
         ratio = meas / pred
+        today_meas = meas if name == "today" and solved else today_meas
         rows[name] = {
             "turntable_frames": sum(c.kind == "turntable" for c in frames),
             "free_frames": sum(c.kind == "free" for c in frames),
@@ -156,11 +200,14 @@ def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
                                         "within_20pct": int(np.sum(np.abs(ratio - 1) <= 0.2))} if solved else None,
             "predicted_over_today": {"max": float(np.max(pred / today_pred)), "median": float(np.median(pred / today_pred))},
             "measured_over_today_predicted": {"max": float(np.max(meas / today_pred))} if solved else None,
+            "measured_over_today_measured": {"max": float(np.max(meas / today_meas)),
+                                             "median": float(np.median(meas / today_meas))}
+            if solved and today_meas is not None else None,
             "worst_predicted_rotation_deg": float(np.degrees(max(pred[i] for i in range(24) if (i % 6 < 3 and i < 18) or 18 <= i < 21))),
             "worst_predicted_position_mm": float(max(pred[i] for i in range(24) if (i < 18 and i % 6 >= 3) or i >= 21)),
         }
     proj = {"today": base.prediction.projection_px, "hands-free": hf.prediction.projection_px}
-    return {"station": scenario.name, "plan_prepare_s": round(prep_s, 2), "plan_s": round(plan_s, 2), "plans": rows,
+    return {"station": label or scenario.name, "plan_prepare_s": round(prep_s, 2), "plan_s": round(plan_s, 2), "plans": rows,
             "projection_px_nominal": proj, "hands_free_met": hf.met, "hands_free_shortfall": hf.shortfall,
             "free_requests": len(hf.free_requests)}
 
@@ -168,14 +215,15 @@ def bench_station(scenario: Scenario, trials: int, seed: int) -> dict:
 def print_station(doc: dict) -> None:
     print(f"\n== {doc['station']}  (prepare {doc['plan_prepare_s']} s, plan {doc['plan_s']} s each)")
     print(f"{'plan':<15} {'tt':>3} {'free':>4} {'motion s':>8} {'MC n':>4}  {'meas/pred min med max':>22} {'≤20%':>5}"
-          f" {'pool':>5}  {'pred/today max med':>18}  {'rot° max':>8} {'pos mm max':>10}")
+          f" {'pool':>5}  {'pred/today max med':>18}  {'meas/today max med':>18}  {'rot° max':>8} {'pos mm max':>10}")
     for name, r in doc["plans"].items():
-        m, p = r["measured_over_predicted"], r["predicted_over_today"]
+        m, p, q = r["measured_over_predicted"], r["predicted_over_today"], r["measured_over_today_measured"]
+        mq = f"{q['max']:>8.2f} {q['median']:>8.2f}" if q else f"{'-':>17}"
         mc = (f"{m['min']:>6.2f} {m['median']:>6.2f} {m['max']:>6.2f}   {m['within_20pct']:>2}/24 {m['pooled']:>5.2f}"
               if m else f"{'(no Monte Carlo)':>37}")
         print(f"{name:<15} {r['turntable_frames']:>3} {r['free_frames']:>4} {r['motion_s']:>8.1f} {r['solved']:>4}  "
               f"{mc}"
-              f"  {p['max']:>8.2f} {p['median']:>8.2f}  {r['worst_predicted_rotation_deg']:>8.4f} "
+              f"  {p['max']:>8.2f} {p['median']:>8.2f}  {mq}  {r['worst_predicted_rotation_deg']:>8.4f} "
               f"{r['worst_predicted_position_mm']:>10.3f}")
     pj = doc["projection_px_nominal"]
     print("projection σ px (nominal, observable area): today " + ", ".join(f"{c} {v:.3f}" for c, v in pj["today"].items())
@@ -187,17 +235,18 @@ def print_station(doc: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=int, default=20, help="Monte Carlo trials on paper and paper-misaligned")
+    ap.add_argument("--trials", type=int, default=40, help="Monte Carlo trials on paper and paper-misaligned")
     ap.add_argument("--random", type=int, default=10, help="random stations (seeds 1..N)")
-    ap.add_argument("--random-trials", type=int, default=6, help="Monte Carlo trials per random station (0: predicted only)")
+    ap.add_argument("--random-trials", type=int, default=15, help="Monte Carlo trials per random station (0: predicted only)")
+    ap.add_argument("--full-solve", action="store_true", help="Monte Carlo through method=joint from the corners")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure as JSON")
     args = ap.parse_args()
     docs = []
-    jobs = [(load_scenario("paper"), args.trials), (load_scenario("paper-misaligned"), args.trials)]
-    jobs += [(load_scenario("random", s), args.random_trials) for s in range(1, args.random + 1)]
+    jobs = [(load_scenario("paper"), args.trials, "paper"), (load_scenario("paper-misaligned"), args.trials, "paper-misaligned")]
+    jobs += [(load_scenario("random", s), args.random_trials, f"random-{s}") for s in range(1, args.random + 1)]
     t0 = time.perf_counter()
-    for n, (scenario, trials) in enumerate(jobs):
-        doc = bench_station(scenario, trials, seed=100 + n)
+    for n, (scenario, trials, label) in enumerate(jobs):
+        doc = bench_station(scenario, trials, seed=100 + n, full_solve=args.full_solve, label=label)
         docs.append(doc)
         print_station(doc)
         sys.stdout.flush()
@@ -221,6 +270,21 @@ def main() -> None:
                  f"pooled (RMS over components) {np.min([r['measured_over_predicted']['pooled'] for r in mcs]):.2f}.."
                  f"{np.max([r['measured_over_predicted']['pooled'] for r in mcs]):.2f} on {len(mcs)} stations"
                  if (mcs := [r for r in rs if r["measured_over_predicted"]]) else ""))
+    print("\n== shorter for the same σ, per station: same σ (info+free): motion / today's; "
+          "same time (info+free@T): σ / today's, predicted (and measured) worst and median component")
+    for d in docs:
+        a, b, today = d["plans"]["info+free"], d["plans"]["info+free@T"], d["plans"]["today"]
+        q = b["measured_over_today_measured"]
+        print(f"{d['station']:<17} same σ: {a['motion_s']:.1f} s / {today['motion_s']:.1f} s = "
+              f"{a['motion_s'] / today['motion_s']:.2f}x (worst σ {a['predicted_over_today']['max']:.2f}x);  "
+              f"same time ({b['motion_s']:.1f} s): worst {b['predicted_over_today']['max']:.2f}x, median "
+              f"{b['predicted_over_today']['median']:.2f}x"
+              + (f" (measured {q['max']:.2f}x, {q['median']:.2f}x)" if q else ""))
+    within = [r["measured_over_predicted"]["within_20pct"] for d in docs for r in d["plans"].values()
+              if r["measured_over_predicted"]]
+    if within:
+        print(f"measured within 20 % of predicted: {sum(within)} of {24 * len(within)} components over "
+              f"{len(within)} plans")
     print(f"total {time.perf_counter() - t0:.0f} s")
 
 

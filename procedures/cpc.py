@@ -613,15 +613,36 @@ class TurntableCapture(Step):
             if bound is not None:  # the information planner's bound once this frame is in: worst σ / target
                 ctx.emit("predicted_sigma", frame_id=fid, worst_ratio=bound[n - 1][0], worst=bound[n - 1][1],
                          target_met=bound[n - 1][0] <= 1.0)
-        out = {"frames": len(planned), "retaken": retaken}
+        out = {"frames": len(planned), "retaken": retaken, "plan": capture_plan_summary(ctx, planned)}
         if bound is not None:  # hands-free: the planner's bound for the captured plan, for the report
             plan = info_plan(station)
             finite = lambda d: {k: (v if np.isfinite(v) else None) for k, v in d.items()}  # noqa: E731
             out["predicted"] = {"sigma": finite(plan.prediction.extrinsics()),
                                 "projection_px": finite(plan.prediction.projection_px),
                                 "worst_ratio": bound[-1][0] if bound else None, "met": plan.met,
-                                "shortfall": plan.shortfall}
+                                "shortfall": plan.shortfall,
+                                "target": finite(plan.target_extrinsics()),
+                                "projection_target_px": finite(plan.targets.projection_px),
+                                "worst": bound[-1][1] if bound else None}
         return out
+
+
+def capture_plan_summary(ctx: StepContext, planned: list[tuple[str, str, float, float]]) -> dict:
+    """The plan a run's capture followed, for the report: which planner, turntable frames (per
+    camera), the hand-held frames taken, and the motion time of the planned moves from the zero
+    pose (s: both axes at once on the station's trapezoid, the longer axis, plus settling)."""
+    from solver.info_planner import MotionProfile
+
+    tt = station_of(ctx).turntable
+    per_camera: dict[str, int] = {}
+    for _, cid, _, _ in planned:
+        per_camera[cid] = per_camera.get(cid, 0) + 1
+    motion = MotionProfile(tt.max_speed_deg_s, tt.accel_deg_s2, tt.settle_s)
+    free = hands_free(ctx.config)
+    return {"planner": "information (hands-free)" if free else "sweeps through the facing pose",
+            "hands_free": free, "turntable_frames": len(planned), "per_camera": per_camera,
+            "free_frames": sum(1 for f in ctx.store.frames(ctx.run_id) if f.kind == "free"),
+            "motion_s": round(motion.sequence_time_s([(m, a) for _, _, m, a in planned]), 2)}
 
 
 def write_manifest(ctx: StepContext, truth: dict | None) -> Path:
@@ -760,7 +781,8 @@ class Report(Step):
         return {"folder": str(ctx.folder), "dataset": "dataset/", "result": "result.json", "summary": summary,
                 "verify": ctx.outputs.get("verify", {}), "preconditions": preconditions,
                 "export_warnings": solve.get("export_warnings", {}),
-                "predicted": ctx.outputs.get("turntable_capture", {}).get("predicted")}
+                "predicted": ctx.outputs.get("turntable_capture", {}).get("predicted"),
+                "plan": ctx.outputs.get("turntable_capture", {}).get("plan")}
 
 
 def cpc_sequence(config: dict) -> list[Step]:

@@ -11,7 +11,8 @@ pass/fail against the station's tolerances.
 
 ``run`` keys: ``run_id``, ``station``, ``operator``, ``date``, ``identities`` (device -> dict or
 text), ``levelling``, ``laser_alignment``, ``verify`` (the steps' outputs), ``tolerances``
-(``levelling_arcsec``, ``laser_trace_deg``, ``verify_rms_px``).
+(``levelling_arcsec``, ``laser_trace_deg``, ``verify_rms_px``), ``plan`` (the turntable capture's
+``plan`` output with its ``predicted`` bound, when the information planner chose the poses).
 
 Every number a test checks carries ``data-value`` (the value as written in result.json or
 covariance.json, full precision) so a reader need not parse the rounded text.
@@ -236,6 +237,48 @@ def _alignment_section(run: dict, tolerances: dict) -> tuple[str, list[tuple[str
     return _kv_table(rows), checks
 
 
+def _plan_section(plan: dict | None) -> str:
+    """The capture plan the run followed (turntable frames, hand-held frames or none, motion time)
+    and, when the information planner chose it, its final predicted 1σ of every extrinsic against
+    the target (deg, mm), each with ``data-value``."""
+    if not plan:
+        return "<p class='note'>The capture plan was not recorded in this run.</p>"
+    per_camera = ", ".join(f"{_e(c)} {n}" for c, n in (plan.get("per_camera") or {}).items())
+    free = plan.get("free_frames") or 0
+    rows = [("Planner", _e(plan.get("planner", "?"))),
+            ("Turntable frames", f"<span data-value='{plan.get('turntable_frames')!r}'>{plan.get('turntable_frames')}</span>"
+             + (f" ({per_camera})" if per_camera else "")),
+            ("Hand-held frames", f"<span data-value='{free!r}'>{free}</span>" + (" (hands-free)" if not free else "")),
+            ("Motion time", f"<span data-value='{plan.get('motion_s')!r}'>{float(plan.get('motion_s') or 0):.1f}</span> s "
+             "(planned moves from the zero pose, both axes on the table's trapezoid, plus settling)")]
+    predicted = plan.get("predicted")
+    if not predicted:
+        return _kv_table(rows) + ("<p class='note'>No predicted σ: this capture followed today's sweeps, which are "
+                                  "not chosen by their information (<code>mfns plan</code> gives the bound of a plan).</p>")
+    worst = predicted.get("worst_ratio")
+    met = predicted.get("met")
+    rows.append(("Predicted σ against the target", (
+        f"worst σ / target <span id='plan-worst-ratio' data-value='{worst!r}'>"
+        f"{'–' if worst is None else f'{worst:.3f}'}</span>"
+        + (f" ({_e(predicted['worst'])})" if predicted.get("worst") else "") + "; "
+        + _verdict(met, "every target met", "targets missed"))))
+    sigma, target = predicted.get("sigma") or {}, predicted.get("target") or {}
+    body = "".join(
+        f"<tr data-parameter='{_e(k)}'><td>{_e(k)}</td>{_num(v, 5)}{_num(target.get(k), 5)}"
+        f"{_num(None if v is None or not target.get(k) else v / target[k], 3)}"
+        f"<td>{'deg' if k.endswith('_deg') else 'mm'}</td></tr>" for k, v in sigma.items())
+    proj, ptarget = predicted.get("projection_px") or {}, predicted.get("projection_target_px") or {}
+    body += "".join(
+        f"<tr data-parameter='{_e(c)}.projection'><td>camera {_e(c)}: projection uncertainty over the observed area</td>"
+        f"{_num(v, 4)}{_num(ptarget.get(c), 4)}{_num(None if v is None or not ptarget.get(c) else v / ptarget[c], 3)}"
+        "<td>px</td></tr>" for c, v in proj.items())
+    short = "".join(f"<li>{_e(x)}</li>" for x in predicted.get("shortfall") or [])
+    return (_kv_table(rows)
+            + "<table id='plan-table'><tr><th>component</th><th>predicted 1σ</th><th>target 1σ</th><th>ratio</th>"
+            f"<th>unit</th></tr>{body}</table>"
+            + (f"<p>The turntable alone misses:</p><ul id='plan-shortfall'>{short}</ul>" if short else ""))
+
+
 def certificate_html(result: dict, covariance: dict | None, run: dict | None = None) -> str:
     """The certificate of one calibration as a self-contained HTML string (see the module docstring)."""
     run = run or {}
@@ -303,6 +346,7 @@ def certificate_html(result: dict, covariance: dict | None, run: dict | None = N
         f"<h2>Cameras (U: expanded uncertainty, k = 2)</h2>{cam_table}"
         f"<h2>Turntable in the world</h2>{tt_table}"
         f"<h2>Uncertainty budget</h2>{budget_html}"
+        f"<h2>Capture plan</h2>{_plan_section(run.get('plan'))}"
         f"<h2>Verification on held-back poses</h2>{ver_html}"
         f"<h2>Residuals and projection uncertainty</h2><div class='plots'>{''.join(plots)}</div>"
         f"<h2>Pass / fail</h2><table id='checks'>{verdict_rows}</table>"
@@ -325,6 +369,9 @@ def certificate_from_folder(folder: str | os.PathLike[str], *, run_id: str, stat
            "identities": (outputs.get("preparation") or {}).get("identities") or {},
            "levelling": outputs.get("levelling"), "laser_alignment": outputs.get("laser_alignment"),
            "verify": outputs.get("verify"), "tolerances": station.get("tolerances") or {}}
+    capture = outputs.get("turntable_capture") or {}
+    if capture.get("plan"):
+        run["plan"] = {**capture["plan"], "predicted": capture.get("predicted")}
     return certificate_html(result, covariance, run)
 
 

@@ -5,7 +5,10 @@ planner predicts the covariance of the joint estimator (solver/model.py, the sam
 solver/crlb.py) for any set of frames, and builds a capture greedily: at each step it takes
 the candidate frame (a turntable pose any main/aux combination the limits allow at which a
 camera sees the whole board with the margin, tilted views included) with the largest drop of
-the criterion per second of table time, starting from where the table is.
+the criterion per second of table time, starting from where the table is; then drops what the
+targets do not need, orders the rest for travel (2-opt) and exchanges one or two frames for one
+wherever that keeps every target met in less motion. For "smaller σ in the same time" it first
+meets today's σ in the least motion and spends the rest of the time budget on tighter targets.
 
 The criterion (dimensionless): F = Σ_j log max(1, (σ_j / t_j)²) over the targets j: every
 extrinsic component (C_k^b about x, y, z in rad, r_bk^b in mm, C_t^w, r_wt^w) and, per camera,
@@ -499,6 +502,12 @@ class InfoPlan:
     def readings(self) -> list[tuple[str, float, float]]:
         return [(p.camera_id, *p.reading_deg) for p in self.poses if p.kind == "turntable"]
 
+    def target_extrinsics(self) -> dict[str, float]:
+        """The target 1σ of every extrinsic component, keyed and in units as Prediction.extrinsics() (deg, mm)."""
+        p = self.prediction
+        return Prediction(p.names, np.asarray(self.targets.extrinsic, float), dict(self.targets.projection_px),
+                          camera_ids=list(p.camera_ids)).extrinsics()
+
     def frames_per_camera(self) -> dict[str, int]:
         out: dict[str, int] = {}
         for p in self.poses:
@@ -532,12 +541,14 @@ class _Greedy:
         m = len(index)
         M = np.linalg.solve(np.eye(m)[None] + blocks @ S[None], blocks)       # I (I + S I)^-1 = (I + I S)^-1 I
         C = cov[:, index]                                                    # (G, m)
-        dd = np.einsum("ja,nab,jb->nj", C[self.ext], M, C[self.ext])
+        Ce = C[self.ext]                                                     # (J, m)
+        dd = np.einsum("ja,naj->nj", Ce, M @ Ce.T)
         r_ext = (np.diag(cov)[self.ext][None] - dd) / self.t_ext**2
         r_proj = []
+        Mflat = M.reshape(len(M), -1)
         for c, i in zip(self.rig.camera_ids, self.intr):
             Q = C[i].T @ self.weights[c] @ C[i]                              # (m, m)
-            r_proj.append((np.trace(self.weights[c] @ cov[np.ix_(i, i)]) - np.einsum("nab,ba->n", M, Q)))
+            r_proj.append((np.trace(self.weights[c] @ cov[np.ix_(i, i)]) - Mflat @ Q.T.ravel()))
         return np.c_[r_ext, np.stack(r_proj, axis=1) / self.t_proj[None] ** 2]
 
 
@@ -558,26 +569,31 @@ def greedy_plan(rig: RigModel, candidates: list[Candidate], infos: list[FrameInf
                 weights: dict[str, Array], motion: MotionProfile, *, fixed: list[int] = (),
                 start: tuple[float, float] = (0.0, 0.0), max_frames: int = 90,
                 time_budget_s: float | None = None, min_gain: float = 0.02,
-                time_exponent: float = 1.0) -> tuple[list[PlannedPose], Array]:
+                time_exponent: float = 1.0, initial: list[int] = ()) -> tuple[list[PlannedPose], Array]:
     """Greedy: repeatedly take the turntable candidate with the largest drop of the criterion per
     second it adds to the capture (inserted where in the tour from ``start`` it lengthens the
     motion least, plus its capture time), until every target is met and the capture is
     one the solver accepts, or no frame cuts the criterion by ``min_gain`` (2 %: one target's σ²
     by 2 %) or by a quarter of what is left of it, or ``max_frames``, or the motion time would pass ``time_budget_s``. ``fixed`` frames
-    (e.g. today's free frames) count from the start. Returns the poses in tour order and the information."""
+    (e.g. today's free frames) count from the start; ``initial`` turntable frames (in tour order)
+    are already in the tour and the greedy adds to them. Returns the poses in tour order (``initial``
+    ones included) and the information."""
     g = _Greedy(rig, targets, weights)
     info = _prior(rig)
-    for i in fixed:
+    for i in list(fixed) + list(initial):
         info[np.ix_(infos[i].index, infos[i].index)] += infos[i].block
-    fixed_set = set(fixed)
+    fixed_set = set(fixed) | set(initial)
     left = [i for i, c in enumerate(candidates) if c.kind == "turntable" and i not in fixed_set]
     by_index: dict[tuple[int, ...], list[int]] = {}
     for i in left:
         by_index.setdefault(tuple(infos[i].index), []).append(i)
     groups = {k: (np.array(k), np.stack([infos[i].block for i in v]), np.array(v)) for k, v in by_index.items()}
     alive = {k: np.ones(len(v[2]), bool) for k, v in groups.items()}
-    chosen, poses = [candidates[i] for i in fixed], []
-    tour = [start]           # the capture order so far, from the start pose: a new frame goes where it costs least
+    chosen = [candidates[i] for i in list(fixed) + list(initial)]
+    poses = [PlannedPose(candidates[i].camera_id, candidates[i].kind, candidates[i].reading_deg, 0.0, math.inf, "",
+                         candidates[i]) for i in initial]
+    # the capture order so far, from the start pose: a new frame goes where it costs least
+    tour = [start] + [candidates[i].reading_deg for i in initial]
     reading = np.array([c.reading_deg if c.reading_deg is not None else start for c in candidates], dtype=float)
     for _ in range(max_frames):
         cov = np.linalg.inv(info)
@@ -745,15 +761,20 @@ HANDS_FREE_MAX_FRAMES = 45
 
 
 def plan_capture(planning: Planning, *, free_frames: bool = True, targets: Targets | None = None,
-                 max_frames: int | None = None, time_budget_s: float | None = None) -> InfoPlan:
+                 max_frames: int | None = None, time_budget_s: float | None = None,
+                 floor: Targets | None = None, exchange: bool = True) -> InfoPlan:
     """The information-based plan: with ``free_frames`` today's hand-held frames are kept and the
     turntable frames only add what they lack; without, the turntable alone, and where it cannot
     reach a target the shortfall is stated with the figures and the fewest free frames that close
     the gap are requested (where in the image, how tilted, how far).
 
-    Greedy selection, then frames the targets do not need are dropped (last chosen first) and
-    the rest ordered for travel (nearest neighbour, then 2-opt on the motion profile's times).
+    Greedy selection, then frames the targets do not need are dropped (last chosen first), the
+    rest ordered for travel (nearest neighbour, then 2-opt on the motion profile's times) and, when
+    every target is met and ``exchange``, improved by exchanges (one or two frames for one) that
+    keep every target met and shorten the motion.
     ``time_budget_s`` stops the greedy once the motion time of the chosen frames would exceed it;
+    with ``floor`` (e.g. today's σ), the plan first meets ``floor`` in the least motion, then spends
+    the rest of ``time_budget_s`` on ``targets``: no σ ends above ``floor``'s.
     ``max_frames`` caps the turntable frames (default 90 with free frames, 45 hands-free: past that a
     hand-held frame or two buys more than another minute of turning).
     """
@@ -763,11 +784,24 @@ def plan_capture(planning: Planning, *, free_frames: bool = True, targets: Targe
     cands, infos, rig = planning.candidates, planning.infos, planning.rig
     motion_profile = planning.station.motion
     fixed = [cands.index(c) for c in planning.baseline.free] if free_frames else []
-    poses, _ = greedy_plan(rig, cands, infos, t, planning.weights, motion_profile, fixed=fixed,
-                           max_frames=max_frames, time_budget_s=time_budget_s)
-    chosen_idx = [cands.index(p.candidate) for p in poses]
-    chosen_idx = _prune(rig, cands, infos, t, planning.weights, fixed, chosen_idx)
-    chosen_idx = _order(cands, chosen_idx, motion_profile)
+
+    def least_motion(goal: Targets) -> list[int]:
+        poses, _ = greedy_plan(rig, cands, infos, goal, planning.weights, motion_profile, fixed=fixed,
+                               max_frames=max_frames, time_budget_s=None if floor is not None else time_budget_s)
+        chosen = [cands.index(p.candidate) for p in poses]
+        chosen = _prune(rig, cands, infos, goal, planning.weights, fixed, chosen)
+        chosen = _order(cands, chosen, motion_profile)
+        if exchange:
+            chosen = _exchange(rig, cands, infos, goal, planning.weights, motion_profile, fixed, chosen)
+        return chosen
+
+    if floor is None:
+        chosen_idx = least_motion(t)
+    else:
+        first = least_motion(floor)
+        poses, _ = greedy_plan(rig, cands, infos, t, planning.weights, motion_profile, fixed=fixed,
+                               max_frames=max_frames, time_budget_s=time_budget_s, initial=first)
+        chosen_idx = _order(cands, [cands.index(p.candidate) for p in poses], motion_profile)
     poses = _trajectory(rig, cands, infos, t, planning.weights, motion_profile, fixed, chosen_idx)
     info = np.zeros((rig.size, rig.size))
     for i in fixed + chosen_idx:
@@ -847,6 +881,88 @@ def _order(cands: list[Candidate], chosen: list[int], motion: MotionProfile,
                     order, best, improved = trial, tt, True
         if not improved:
             break
+    return order
+
+
+def _insertion_times(motion: MotionProfile, tour: Array, readings: Array) -> tuple[Array, Array]:
+    """Extra motion time (s) of inserting each of ``readings`` (n, 2) where it costs least in ``tour``
+    ((p, 2), from the start pose), and after which tour entry."""
+    legs = np.r_[motion.move_times_s(tour[:-1], tour[1:]).diagonal() if len(tour) > 1 else np.zeros(0), 0.0]
+    into = motion.move_times_s(tour, readings)
+    out_of = np.vstack([motion.move_times_s(readings, tour[1:]).T, np.zeros((1, len(readings)))])
+    extra = into + out_of - legs[:, None]
+    pos = np.argmin(extra, axis=0)
+    return extra[pos, np.arange(len(readings))], pos
+
+
+MET_RATIO_SQ = 1.0005 ** 2
+"""A target counts as met when σ ≤ 1.0005 target (the shortfall's tolerance)."""
+
+
+def _exchange(rig: RigModel, cands: list[Candidate], infos: list[FrameInformation], t: Targets,
+              weights: dict[str, Array], motion: MotionProfile, fixed: list[int], order: list[int],
+              start: tuple[float, float] = (0.0, 0.0), max_rounds: int = 40) -> list[int]:
+    """Local search on a plan that meets its targets: replace one chosen frame, or two, by one
+    candidate (inserted where it lengthens the tour least) whenever every target stays met and
+    the motion time drops; re-order (2-opt) after each exchange. The greedy's per-second choice
+    takes cheap frames early that a single well-placed frame later makes redundant; this undoes that.
+    A plan that does not meet its targets is returned as it is."""
+    g = _Greedy(rig, t, weights)
+    prior = _prior(rig)
+    fixed_set = set(fixed)
+    pool = np.array([i for i, c in enumerate(cands) if c.kind == "turntable" and i not in fixed_set])
+    by_index: dict[tuple[int, ...], list[int]] = {}
+    for i in pool:
+        by_index.setdefault(tuple(infos[i].index), []).append(int(i))
+    groups = [(np.array(k), np.stack([infos[i].block for i in v]), np.array(v)) for k, v in by_index.items()]
+    reading = np.array([c.reading_deg if c.reading_deg is not None else start for c in cands], dtype=float)
+
+    def info_of(idx: list[int]) -> Array:
+        info = prior.copy()
+        for i in idx:
+            info[np.ix_(infos[i].index, infos[i].index)] += infos[i].block
+        return info
+
+    def met(idx: list[int]) -> bool:
+        return bool(np.all(g.ratios_sq(np.linalg.inv(info_of(idx))) <= MET_RATIO_SQ))
+
+    def seq_time(seq: list[int]) -> float:
+        return motion.sequence_time_s([cands[i].reading_deg for i in seq], start)
+
+    if not met(fixed + order):
+        return order
+    best_time = seq_time(order)
+    for _ in range(max_rounds):
+        info_all = info_of(fixed + order)
+        best = None
+        drops = [(i,) for i in order] + list(zip(order, order[1:]))  # one frame, or two taken one after the other
+        for drop in drops:
+            rest = [i for i in order if i not in drop]
+            info = info_all.copy()
+            for i in drop:
+                info[np.ix_(infos[i].index, infos[i].index)] -= infos[i].block
+            cov = np.linalg.inv(info)
+            tour = np.array([start] + [cands[i].reading_deg for i in rest], dtype=float)
+            base = seq_time(rest)
+            if base >= best_time - 1e-6:
+                continue
+            bar = best_time if best is None else best[0]
+            for index, blocks, ids in groups:
+                extra, pos = _insertion_times(motion, tour, reading[ids])
+                # only candidates not in the plan that would shorten it are worth the covariance update
+                try_ = ~np.isin(ids, rest) & (base + extra < bar - 1e-6)
+                if not try_.any():
+                    continue
+                ok = np.all(g.after(cov, index, blocks[try_]) <= MET_RATIO_SQ, axis=1)
+                for k in np.nonzero(try_)[0][ok][np.argsort(extra[try_][ok])]:
+                    trial = rest[:pos[k]] + [int(ids[k])] + rest[pos[k]:]
+                    if _structurally_complete([cands[i] for i in fixed + trial], rig.camera_ids):
+                        best, bar = (base + extra[k], trial), base + extra[k]
+                        break
+        if best is None:
+            break
+        order = _order(cands, best[1], motion, start)
+        best_time = seq_time(order)
     return order
 
 

@@ -27,7 +27,8 @@ from solver.crlb import cramer_rao
 from solver.dataset import load_dataset, load_result
 from solver.frames import rotation_error_body_deg
 from solver.info_planner import (
-    Candidate, MotionProfile, PlannerStation, capture_order, frame_information, plan_capture, predict, prepare,
+    Candidate, MotionProfile, PlannerStation, Targets, capture_order, default_targets, frame_information, plan_capture,
+    predict, prepare,
 )
 from solver.planning import board_view
 
@@ -122,6 +123,42 @@ def test_with_free_frames_kept_the_plan_meets_todays_sigma_in_less_motion(paper_
     assert plan.motion_s < base.motion_s
 
 
+def test_exchanges_keep_every_target_met_and_never_lengthen_the_motion(paper_planning, paper_plans):
+    """The exchange pass (one or two frames for one) starts from the greedy's plan, so its motion
+    is at most the greedy's, and every target stays met at the model level (the planner's bound)."""
+    greedy = plan_capture(paper_planning, free_frames=True, exchange=False)
+    plan = paper_plans[True]
+    assert greedy.met and plan.met
+    assert plan.motion_s <= greedy.motion_s + 1e-9
+    assert len({(p.camera_id, p.reading_deg) for p in plan.poses}) == len(plan.poses), "a pose twice"
+
+
+def test_in_todays_motion_time_no_sigma_is_above_todays_and_most_are_well_below(paper_planning):
+    """Same time: today's σ first in the least motion, then the rest of today's motion time spent
+    towards half today's σ. The motion stays within today's, no extrinsic σ ends above today's and
+    the median component falls below 0.8x (the bound on the nominal station, as planned)."""
+    base, today = paper_planning.baseline, default_targets(paper_planning)
+    half = Targets(today.extrinsic * 0.5, {c: v * 0.5 for c, v in today.projection_px.items()})
+    plan = plan_capture(paper_planning, free_frames=True, targets=half, time_budget_s=base.motion_s, floor=today)
+    assert plan.motion_s <= base.motion_s + 1e-9
+    ext = paper_planning.rig.extrinsic_index()
+    ratio = plan.prediction.sigma[ext] / base.prediction.sigma[ext]
+    assert ratio.max() <= 1.0005 and np.median(ratio) < 0.8, ratio
+    g = paper_planning.station.geometry
+    for p in plan.poses:
+        assert board_view(g, p.camera_id, *p.reading_deg, paper_planning.station.margin_px).visible, p
+
+
+def test_the_certificates_plan_section_says_what_it_does_not_know():
+    """A capture on today's sweeps has no predicted σ, and says so; a run that recorded no plan says that."""
+    from solver.certificate import _plan_section
+
+    html = _plan_section({"planner": "sweeps through the facing pose", "hands_free": False, "turntable_frames": 32,
+                          "per_camera": {"x": 11, "y": 10, "z": 11}, "free_frames": 30, "motion_s": 59.84})
+    assert "No predicted σ" in html and "data-value='32'" in html and "data-value='59.84'" in html
+    assert "not recorded" in _plan_section(None)
+
+
 def test_a_station_the_turntable_cannot_calibrate_alone_is_told_so_with_the_figures():
     """Camera z alone, aux held within ±1°: the main axis only turns z's view in its image plane, so
     the focal length (and so the projection and r_bk_b along the optic axis) is barely constrained.
@@ -192,7 +229,19 @@ def test_a_hands_free_run_through_the_service_completes_and_agrees_with_the_trut
     # The report carries the planner's bound of the captured plan beside the result's σ.
     assert report["predicted"]["worst_ratio"] == pytest.approx(bound[-1]["worst_ratio"])
     assert len(report["predicted"]["sigma"]) == 24 and report["predicted"]["shortfall"]
+    # ... and the plan it followed: the planner's frames, no hand-held frame, the motion time of its moves.
+    plan = report["plan"]
+    assert plan["hands_free"] and plan["free_frames"] == 0 and plan["turntable_frames"] == len(planned)
+    assert plan["motion_s"] == pytest.approx(info_plan(sf).motion_s, abs=0.01)
+    assert set(report["predicted"]["target"]) == set(report["predicted"]["sigma"])
     folder = tmp_path / "runs" / run_id
+    cert = (folder / "report.html").read_text()
+    assert "Capture plan" in cert and f"data-value='{plan['motion_s']!r}'" in cert
+    worst = re.search(r"id='plan-worst-ratio' data-value='([^']+)'", cert)
+    assert worst and float(worst.group(1)) == pytest.approx(bound[-1]["worst_ratio"])
+    for name, sigma in report["predicted"]["sigma"].items():
+        row = re.search(rf"data-parameter='{re.escape(name)}'><td>[^<]*</td><td class=\"num\" data-value=\"([^\"]+)\"", cert)
+        assert row and float(row.group(1)) == pytest.approx(sigma), name
     ds = load_dataset(folder / "dataset")
     truth, result = ds.truth_result(), load_result(folder / "result.json")
     for cid, cam in result.cameras.items():
