@@ -15,13 +15,15 @@ truth's projection plus 0.1 px noise, readings off by the table's 8 arcsec, and 
 estimator's fit (solver/joint.py's robust Levenberg-Marquardt on solver/model.py, started 5σ
 of the bound away from the truth in every parameter; ``--full-solve``: method=joint from the
 corners, Zhang and the closed-form rig first, 3x slower). A single component's measured σ has
-a sampling error of about 1/sqrt(2 trials) (11 % at 40 trials); the pooled ratio (RMS of the
+a sampling error of about 1/sqrt(2 trials) (9 % at 60 trials, 16 % at 20); the pooled ratio (RMS of the
 24 ratios) about 1/sqrt(48 trials). Prints per plan: frames, motion time, measured/predicted
 over the 24 extrinsic components (min, median, max, how many within 20 %, pooled) and the
 predicted extrinsic σ against today's; then per station and over all the two figures of
 "shorter for the same σ".
 
-    .venv/bin/python bench/info_planner.py [--trials 40] [--random 10] [--random-trials 15] [--json OUT]
+    .venv/bin/python bench/info_planner.py [--trials 60] [--random 10] [--random-trials 20] [--json OUT]
+
+(29 min on two loaded cores with the defaults.)
 """
 
 from __future__ import annotations
@@ -235,9 +237,9 @@ def print_station(doc: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=int, default=40, help="Monte Carlo trials on paper and paper-misaligned")
+    ap.add_argument("--trials", type=int, default=60, help="Monte Carlo trials on paper and paper-misaligned")
     ap.add_argument("--random", type=int, default=10, help="random stations (seeds 1..N)")
-    ap.add_argument("--random-trials", type=int, default=15, help="Monte Carlo trials per random station (0: predicted only)")
+    ap.add_argument("--random-trials", type=int, default=20, help="Monte Carlo trials per random station (0: predicted only)")
     ap.add_argument("--full-solve", action="store_true", help="Monte Carlo through method=joint from the corners")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure as JSON")
     args = ap.parse_args()
