@@ -40,7 +40,7 @@ from solver.dataset import Gauge
 from solver.frames import matrix_to_rotvec, rotvec_to_matrix, rvec_tvec_to_pose
 from solver.joint import SparseJacobian, column_groups, finite_difference_steps
 from solver.model import CAMERA_BLOCK, INTRINSIC_NAMES, FrameObservation, ModelOptions, ParameterLayout
-from solver.planning import StationGeometry, board_view, order_for_travel, plan_camera
+from solver.planning import StationGeometry, board_view, order_for_travel, plan_camera, possible_views
 
 Array = NDArray[np.float64]
 
@@ -141,8 +141,12 @@ def turntable_candidates(station: PlannerStation, step_deg: float = 5.0,
     readings = [(round(float(m), 4), round(float(a), 4)) for m in mains for a in auxes]
     readings += [r for r in (extra or []) if r not in readings]
     out = []
+    grid = np.array(readings, dtype=float).reshape(-1, 2)
     for cid in sorted(g.cameras):
-        for m, a in readings:
+        possible = possible_views(g, cid, grid)
+        for (m, a), maybe in zip(readings, possible):
+            if not maybe:
+                continue
             view = board_view(g, cid, m, a, station.margin_px)
             if not view.visible:
                 continue

@@ -84,6 +84,43 @@ def board_view(geometry: StationGeometry, camera_id: str, main_deg: float, aux_d
     return BoardView(visible, margin, obliquity, float(area))
 
 
+def _rotations(axis: int, angles_deg: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrices (n, 3, 3) about x (0) or z (2) by ``angles_deg``, as solver/frames.py's Rx, Rz."""
+    c, s = np.cos(np.radians(angles_deg)), np.sin(np.radians(angles_deg))
+    R = np.zeros((len(c), 3, 3))
+    i, j = (1, 2) if axis == 0 else (0, 1)
+    R[:, axis, axis] = 1.0
+    R[:, i, i], R[:, i, j], R[:, j, i], R[:, j, j] = c, -s, s, c
+    return R
+
+
+def possible_views(geometry: StationGeometry, camera_id: str, readings: NDArray[np.float64],
+                   max_obliquity_deg: float = 60.0, slack_deg: float = 2.0) -> NDArray[np.bool_]:
+    """Which readings (n, 2: main, aux, deg) could show camera ``camera_id`` the whole board, for
+    many readings at once: the camera on the board's side, every outline point in front within
+    the widest ray angle of the sensor's edge (plus ``slack_deg``), and the obliquity within
+    ``max_obliquity_deg``. Necessary for board_view(...).visible, not sufficient: it only spares
+    board_view the readings that cannot pass."""
+    r = np.asarray(readings, dtype=float).reshape(-1, 2)
+    mounted = geometry.cameras[camera_id]
+    cam = mounted.camera
+    Rm, Ra = _rotations(2, r[:, 0]), _rotations(0, r[:, 1])
+    C_b_t = Ra @ Rm if geometry.kinematics is Kinematics.OUTER_AUX_X else Rm @ Ra
+    C_b_w = np.asarray(geometry.C_t_w) @ C_b_t
+    C_k_w = C_b_w @ np.asarray(mounted.C_k_b)
+    lever = np.array([0.0, 0.0, geometry.mount_height_mm]) + np.asarray(mounted.r_bk_b, dtype=float)
+    r_wk_w = np.asarray(geometry.r_wt_w, dtype=float) + C_b_w @ lever
+    pts = (np.asarray(geometry.board_outline_w, dtype=float)[None] - r_wk_w[:, None, :]) @ C_k_w  # (n, N, 3) camera frame
+    w, h = cam.width, cam.height
+    edge = np.r_[np.c_[np.linspace(-0.5, w - 0.5, 64), np.full(64, -0.5)], np.c_[np.linspace(-0.5, w - 0.5, 64), np.full(64, h - 0.5)],
+                 np.c_[np.full(64, -0.5), np.linspace(-0.5, h - 0.5, 64)], np.c_[np.full(64, w - 0.5), np.linspace(-0.5, h - 0.5, 64)]]
+    widest = np.degrees(np.arctan(np.hypot(*cam.normalized_rays(edge).T).max())) + slack_deg
+    angle = np.degrees(np.arctan2(np.hypot(pts[..., 0], pts[..., 1]), pts[..., 2]))
+    obliquity = np.degrees(np.arccos(np.clip(C_k_w[:, 2, 2], -1.0, 1.0)))
+    return ((pts[..., 2] > 1e-6).all(axis=1) & (angle <= widest).all(axis=1) & (r_wk_w[:, 2] < 0)
+            & (obliquity <= max_obliquity_deg + 1e-6))
+
+
 @dataclass
 class CameraPlan:
     """Planned turntable readings for one camera."""
@@ -104,12 +141,12 @@ def find_facing_pose(geometry: StationGeometry, camera_id: str, step_deg: float 
 
     def best_of(mains: np.ndarray, auxes: np.ndarray) -> tuple[float, float] | None:
         scored = []
-        for m in mains:
-            for a in auxes:
-                m_, a_ = round(float(m), 4), round(float(a), 4)
-                view = board_view(geometry, camera_id, m_, a_, margin_px)
-                if view.visible:
-                    scored.append((round(view.obliquity_deg, 3), abs(m_) + abs(a_), m_, a_))
+        grid = np.array([(round(float(m), 4), round(float(a), 4)) for m in mains for a in auxes]).reshape(-1, 2)
+        for m_, a_ in grid[possible_views(geometry, camera_id, grid)]:
+            m_, a_ = float(m_), float(a_)
+            view = board_view(geometry, camera_id, m_, a_, margin_px)
+            if view.visible:
+                scored.append((round(view.obliquity_deg, 3), abs(m_) + abs(a_), m_, a_))
         return min(scored)[2:] if scored else None
 
     main_lo = max(geometry.main_limits_deg[0], -180.0)
