@@ -16,7 +16,7 @@ import pytest
 from simulators.scene import load_scenario
 from solver.dataset import ResultDocument
 from solver.frames import body_origin_in_world, euler213_to_matrix, matrix_to_euler213
-from solver.planning import board_view, order_for_travel, plan_camera
+from solver.planning import board_view, order_for_travel, plan_camera, possible_views
 
 CAMERAS = ("x", "y", "z")
 TABLE3_R_WT_W = (34.0949, -128.9281, -684.7134)
@@ -371,3 +371,17 @@ def test_board_outline(paper):
     np.testing.assert_array_equal(outline, [[-s, -s, 0], [11 * s, -s, 0], [11 * s, 8 * s, 0], [-s, 8 * s, 0]])
     spec = paper.board.spec
     assert spec.inner_corners == (11, 8) and spec.square_mm == s and spec.origin_square == "black"
+
+
+@pytest.mark.parametrize("name,seed", [("paper", 0), ("random", 1)])
+def test_possible_views_never_rule_out_a_view_board_view_accepts(name, seed):
+    """The vectorised pre-filter the planners use before board_view: every reading at which a
+    camera sees the whole board (margin 40 px, the truth's distortion) passes it, and it spares
+    board_view most of a 5° grid over one turn and the aux limits."""
+    g = load_scenario(name, seed).geometry()
+    grid = np.array([(m, a) for m in np.arange(-180.0, 180.0, 5.0) for a in np.arange(-95.0, 95.1, 5.0)])
+    for cid in CAMERAS:
+        possible = possible_views(g, cid, grid)
+        visible = np.array([board_view(g, cid, m, a).visible for m, a in grid])
+        assert visible.any() and not (visible & ~possible).any(), cid
+        assert possible.mean() < 0.5, (cid, possible.mean())
