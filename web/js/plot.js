@@ -242,3 +242,129 @@ export function coverageMap(map, { width = 1280, height = 1024, w = 320 } = {}) 
   }
   return root;
 }
+
+// --- projection uncertainty over the image, and the predicted σ's sparkline -----------------------
+
+/** A perceptually ordered colour map (viridis, 9 stops), low values dark. */
+export const HEAT_STOPS = ["#440154", "#482878", "#3e4a89", "#31688e", "#26828e", "#1f9e89", "#35b779", "#6ece58", "#fde725"];
+
+/** The colour of t in [0, 1] (clamped): linear between HEAT_STOPS, as "rgb(r, g, b)". */
+export function heatColour(t) {
+  const x = Math.max(0, Math.min(1, Number.isFinite(t) ? t : 1)) * (HEAT_STOPS.length - 1);
+  const i = Math.min(HEAT_STOPS.length - 2, Math.floor(x)), f = x - i;
+  const rgb = (hex) => [1, 3, 5].map((k) => parseInt(hex.slice(k, k + 2), 16));
+  const [a, b] = [rgb(HEAT_STOPS[i]), rgb(HEAT_STOPS[i + 1])];
+  return `rgb(${a.map((v, k) => Math.round(v + (b[k] - v) * f)).join(", ")})`;
+}
+
+/** The smallest of 1, 2, 2.5, 5 x 10^k at or above v (v > 0): a colour bar's top. */
+export function niceCeil(v) {
+  if (!(v > 0)) return 1;
+  const mag = 10 ** Math.floor(Math.log10(v));
+  for (const f of [1, 2, 2.5, 5, 10]) if (f * mag >= v * (1 - 1e-12)) return f * mag;
+  return 10 * mag;
+}
+
+/** Cell edges along one axis: half way between grid samples, the image's edges at the ends (px). */
+function cellEdges(grid, size) {
+  const e = [0];
+  for (let i = 1; i < grid.length; i++) e.push((grid[i - 1] + grid[i]) / 2);
+  e.push(size);
+  return e;
+}
+
+/** The outline of the cells where mask[r][c] is true, as an SVG path (cell edges, in plot units). */
+function maskOutline(mask, xe, ye) {
+  const rows = mask.length, cols = rows ? mask[0].length : 0, at = (r, c) => r >= 0 && c >= 0 && r < rows && c < cols && mask[r][c];
+  const d = [];
+  for (let r = 0; r < rows; r++) {
+    for (let c = 0; c < cols; c++) {
+      if (!mask[r][c]) continue;
+      if (!at(r - 1, c)) d.push(`M${xe[c]} ${ye[r]}H${xe[c + 1]}`);
+      if (!at(r + 1, c)) d.push(`M${xe[c]} ${ye[r + 1]}H${xe[c + 1]}`);
+      if (!at(r, c - 1)) d.push(`M${xe[c]} ${ye[r]}V${ye[r + 1]}`);
+      if (!at(r, c + 1)) d.push(`M${xe[c + 1]} ${ye[r]}V${ye[r + 1]}`);
+    }
+  }
+  return d.join("");
+}
+
+/**
+ * One camera's projection uncertainty (covariance.json's projection_uncertainty.<id>: the 1σ in
+ * px of where a body-fixed point lands, sampled on grid_x_px x grid_y_px) over its width x height
+ * image, in the same frame and scale as vectorField (w plot units across the image): one cell per
+ * sample, coloured on 0..vmax px (clamped above), carrying the file's value in data-sigma; the
+ * valid-intrinsics region (σ <= threshold_px, the file's `valid`) outlined solid, the area the
+ * boards covered (`observed`) dashed, and a colour bar in px under the image with the threshold marked.
+ */
+export function uncertaintyMap(width, height, pu, { vmax, w = 560, label = "projection uncertainty" } = {}) {
+  const hpx = Math.round((w * height) / width), k = w / width, barTop = hpx + 14, barH = 12, total = hpx + 52;
+  const root = svg(w, total, { label, cls: "uncertainty" });
+  const top = vmax > 0 ? vmax : niceCeil(Math.max(...pu.sigma_px.flat()));
+  const xe = cellEdges(pu.grid_x_px, width).map((v) => v * k), ye = cellEdges(pu.grid_y_px, height).map((v) => v * k);
+  root.dataset.vmax = String(top);
+  root.dataset.threshold = String(pu.threshold_px);
+  pu.sigma_px.forEach((row, r) => row.forEach((v, c) => {
+    root.append(s("rect", { x: xe[c], y: ye[r], width: xe[c + 1] - xe[c], height: ye[r + 1] - ye[r], fill: heatColour(v / top),
+      class: "mark cell", "data-row": r, "data-col": c, "data-sigma": v, "data-observed": pu.observed[r][c], "data-valid": pu.valid[r][c],
+      "data-x": pu.grid_x_px[c], "data-y": pu.grid_y_px[r] },
+    s("title", {}, `(${Math.round(pu.grid_x_px[c])}, ${Math.round(pu.grid_y_px[r])}) px: 1σ ${v.toFixed(4)} px${pu.observed[r][c] ? ", where the boards were" : ""}${pu.valid[r][c] ? "" : `, above ${pu.threshold_px} px`}`)));
+  }));
+  root.append(s("rect", { x: 0, y: 0, width: w, height: hpx, class: "image-frame" }));
+  const observed = maskOutline(pu.observed, xe, ye), valid = maskOutline(pu.valid, xe, ye);
+  if (observed) root.append(s("path", { d: observed, class: "observed-outline" }));
+  if (valid) {
+    root.append(s("path", { d: valid, class: "valid-outline-halo" }));
+    root.append(s("path", { d: valid, class: "valid-outline", "data-threshold": pu.threshold_px }));
+  }
+  // the colour bar: n swatches, each carrying the value at its centre (px)
+  const n = 40, left = 40, right = w - 40, sw = (right - left) / n;
+  const bar = s("g", { class: "colour-bar", "data-vmax": top });
+  for (let i = 0; i < n; i++) {
+    const v = ((i + 0.5) / n) * top;
+    bar.append(s("rect", { x: left + i * sw, y: barTop, width: sw + 0.5, height: barH, fill: heatColour(v / top), class: "swatch", "data-value": v }));
+  }
+  const X = (v) => left + (Math.min(v, top) / top) * (right - left);
+  for (const t of ticks(0, top, 4)) {
+    bar.append(s("line", { x1: X(t), x2: X(t), y1: barTop + barH, y2: barTop + barH + 4, class: "grid-dark" }));
+    bar.append(s("text", { x: X(t), y: barTop + barH + 15, class: "tick", "text-anchor": "middle" }, tickLabel(t)));
+  }
+  if (pu.threshold_px <= top) {
+    bar.append(s("line", { x1: X(pu.threshold_px), x2: X(pu.threshold_px), y1: barTop - 3, y2: barTop + barH + 3, class: "threshold-mark" },
+      s("title", {}, `valid-intrinsics threshold ${pu.threshold_px} px`)));
+  }
+  bar.append(s("text", { x: right + 4, y: barTop + barH - 1, class: "tick" }, "px"));
+  bar.append(s("text", { x: left - 4, y: barTop + barH - 1, class: "tick", "text-anchor": "end" }, "1σ"));
+  bar.append(s("text", { x: right, y: barTop - 3, class: "tick", "text-anchor": "end" }, `≥ ${tickLabel(top)} px: the top colour`));
+  root.append(bar);
+  return root;
+}
+
+/**
+ * A small line of values over their index (frames), on a log scale when they span more than a
+ * decade, with a dashed reference line (the target, 1); each point carries data-value.
+ */
+export function sparkline(values, { w = 320, h = 80, ref = 1, label = "sparkline" } = {}) {
+  const root = svg(w, h, { label, cls: "sparkline" });
+  const finite = values.filter((v) => Number.isFinite(v) && v > 0);
+  if (!finite.length) return root;
+  let lo = Math.min(...finite, ref), hi = Math.max(...finite, ref);
+  const log = hi / lo > 10;
+  const f = log ? Math.log10 : (v) => v;
+  if (f(hi) === f(lo)) { hi *= 1.5; lo /= 1.5; }
+  const pad = 6, left = 36, n = values.length;
+  const X = (i) => left + (n > 1 ? (i / (n - 1)) * (w - left - pad) : (w - left - pad) / 2);
+  const Y = (v) => h - pad - ((f(v) - f(lo)) / (f(hi) - f(lo))) * (h - 2 * pad);
+  root.dataset.scale = log ? "log" : "linear";
+  root.append(s("line", { x1: left, x2: w - pad, y1: Y(ref), y2: Y(ref), class: "ref" }, s("title", {}, `target: ${ref}`)));
+  root.append(s("text", { x: left - 4, y: Y(ref) + 4, class: "tick", "text-anchor": "end" }, tickLabel(ref)));
+  root.append(s("text", { x: left - 4, y: pad + 8, class: "tick", "text-anchor": "end" }, tickLabel(Number(hi.toPrecision(2)))));
+  const pts = values.map((v, i) => [X(i), Number.isFinite(v) && v > 0 ? Y(v) : null]).filter(([, y]) => y !== null);
+  if (pts.length > 1) root.append(s("polyline", { points: pts.map(([x, y]) => `${x},${y}`).join(" "), fill: "none", class: "series spark" }));
+  values.forEach((v, i) => {
+    if (!(Number.isFinite(v) && v > 0)) return;
+    root.append(s("circle", { cx: X(i), cy: Y(v), r: i === n - 1 ? 3.5 : 2, class: `mark spark-point${i === n - 1 ? " last" : ""}`,
+      "data-value": v, "data-index": i }, s("title", {}, `frame ${i + 1}: ${tickLabel(v)}`)));
+  });
+  return root;
+}

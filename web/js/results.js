@@ -1,10 +1,11 @@
 // The results of a run: per-camera table with 1σ, the method=paper figures beside the joint
-// ones, residual plots (per frame, per camera, vectors over the image) and the station's
-// history of calibrations (the drift of each parameter over time, with 1σ bars).
+// ones, residual plots (per frame, per camera, vectors over the image) beside each camera's
+// projection uncertainty over the image (covariance.json), and the station's history of
+// calibrations (the drift of each parameter over time, with 1σ bars).
 
 import { ApiError, get } from "./api.js";
 import { act, button, clear, fmt, fmtTime, h, messageBox } from "./dom.js";
-import { PALETTE, barChart, errorPlot, vectorField } from "./plot.js";
+import { PALETTE, barChart, errorPlot, niceCeil, uncertaintyMap, vectorField } from "./plot.js";
 import { downloads } from "./run.js";
 import { stateBadge } from "./runs.js";
 
@@ -39,6 +40,26 @@ export function nearGimbalLock(cam) {
 }
 const GIMBAL_MARGIN_DEG = 5;
 
+/** Width of the plots over the image (SVG units): the residual vectors and the projection uncertainty share it. */
+const OVER_IMAGE_W = 560;
+
+/**
+ * The top of the projection-uncertainty colour scale shared by the cameras (px): twice the
+ * valid-intrinsics threshold, or 1.25 x the largest 1σ where the boards were if larger, rounded
+ * up to 1, 2, 2.5 or 5 x 10^k. Values above it take the top colour (the extrapolated corners).
+ */
+export function projectionScale(list) {
+  const top = Math.max(...list.map((pu) => Math.max(2 * (pu.threshold_px || 0), 1.25 * (pu.max_observed_px || 0))), 0);
+  return niceCeil(top || Math.max(...list.flatMap((pu) => pu.sigma_px.flat())));
+}
+
+/** The image size of a camera (px): its residual vectors', else from the grid (its last sample is width - 1, height - 1). */
+function imageSize(pu, vectors, cid) {
+  const v = Object.values(vectors || {}).find((e) => e.camera === cid && e.width);
+  if (v) return [v.width, v.height];
+  return [Math.round(pu.grid_x_px[pu.grid_x_px.length - 1] + 1), Math.round(pu.grid_y_px[pu.grid_y_px.length - 1] + 1)];
+}
+
 const pm = (v, s, d) => (Number.isFinite(s) && s > 0 ? `${fmt(v, d)} ± ${fmt(s, d + 1)}` : fmt(v, d));
 const digits = (key) => (key.startsWith("euler") ? 4 : key.startsWith("position") ? 3 : 2);
 
@@ -50,8 +71,11 @@ export async function resultsPage(el, runId) {
     h("a", { href: `#/run/${id}`, class: "btn" }, "The run's steps")), box);
   const joint = await optional(`/runs/${id}/result`);
   if (joint.missing) { box.error(joint.missing); return; }
-  const [paper, residuals, history] = await Promise.all([optional(`/runs/${id}/result?method=paper`),
-    optional(`/runs/${id}/residuals`), get(`/stations/${encodeURIComponent(run.station)}/history`).catch((e) => ({ missing: e.message }))]);
+  const hasCovariance = (run.files || []).includes("covariance.json");
+  const [paper, residuals, history, covariance] = await Promise.all([optional(`/runs/${id}/result?method=paper`),
+    optional(`/runs/${id}/residuals`), get(`/stations/${encodeURIComponent(run.station)}/history`).catch((e) => ({ missing: e.message })),
+    hasCovariance ? optional(`/runs/${id}/files/covariance.json`)
+      : { missing: "this run has no covariance.json (a method=paper result, or a run from before it was written)" }]);
   const cams = Object.keys(joint.cameras || {});
 
   // --- the per-camera table ----------------------------------------------------------------
@@ -163,33 +187,63 @@ export async function resultsPage(el, runId) {
   res.append(h("div", { class: "toolbar" }, h("label", { for: "residual-source" }, "Show"), sourceSel,
     SOURCES.predicted ? null : h("span", { class: "muted" }, `re-prediction not available: ${residuals.missing || "no residuals for this run"}`)), resHost);
   drawResiduals();
+  // --- over the image, per camera: the residual vectors beside the projection uncertainty (same frame and scale) ---
   const vecHost = h("div", { class: "plot-card", id: "plot-vectors" });
-  res.append(vecHost);
-  if (residuals.missing || !residuals.vectors) {
-    clear(vecHost, h("h4", {}, "Residual vectors over the image"), h("p", { class: "muted" }, residuals.missing || "no residual vectors in this result"));
-  } else {
-    const vectors = residuals.vectors;
-    const camSel = h("select", { id: "vec-camera" }, cams.map((c) => h("option", { value: c }, `camera ${c}`)));
-    const frameSel = h("select", { id: "vec-frame" });
-    const plotHost = h("div", {});
-    const fillFrames = () => clear(frameSel, h("option", { value: "" }, "all its frames"),
-      Object.entries(vectors).filter(([, v]) => v.camera === camSel.value).map(([f]) => h("option", { value: f }, f)));
-    const draw = () => {
-      const entries = Object.entries(vectors).filter(([f, v]) => v.camera === camSel.value && (!frameSel.value || f === frameSel.value));
-      if (!entries.length) { clear(plotHost, h("p", { class: "muted" }, "no residuals for this choice")); return; }
-      const { width, height } = entries[0][1];
-      const pts = entries.flatMap(([, v]) => v.points);
-      clear(plotHost, vectorField(width, height, pts, { label: `residual vectors of camera ${camSel.value}`, w: 620 }),
-        h("p", { class: "hint" }, `${pts.length} corners over the ${width} × ${height} image; each arrow is the residual, magnified.`));
-    };
-    camSel.addEventListener("change", () => { fillFrames(); draw(); });
-    frameSel.addEventListener("change", draw);
-    fillFrames();
-    clear(vecHost, h("h4", {}, "Residual vectors over the image, re-predicted from the recorded readings"),
-      h("p", { class: "hint" }, "Turntable frames only: predicted minus detected corner, from the result and the frame's recorded turntable reading."),
-      h("div", { class: "toolbar" }, h("label", { for: "vec-camera" }, "Camera"), camSel, h("label", { for: "vec-frame" }, "Frame"), frameSel), plotHost);
-    draw();
-  }
+  const uncHost = h("div", { class: "plot-card", id: "plot-uncertainty" });
+  const camSel = h("select", { id: "vec-camera" }, cams.map((c) => h("option", { value: c }, `camera ${c}`)));
+  const frameSel = h("select", { id: "vec-frame" });
+  const vectors = residuals.missing ? null : residuals.vectors;
+  const projection = covariance.missing ? null : covariance.projection_uncertainty || null;
+  const fillFrames = () => clear(frameSel, h("option", { value: "" }, "all its frames"),
+    Object.entries(vectors || {}).filter(([, v]) => v.camera === camSel.value).map(([f]) => h("option", { value: f }, f)));
+  const drawVectors = () => {
+    const head = h("h4", {}, "Residual vectors over the image, re-predicted from the recorded readings");
+    if (!vectors) { clear(vecHost, head, h("p", { class: "muted" }, residuals.missing || "no residual vectors in this result")); return; }
+    const entries = Object.entries(vectors).filter(([f, v]) => v.camera === camSel.value && (!frameSel.value || f === frameSel.value));
+    if (!entries.length) { clear(vecHost, head, h("p", { class: "muted" }, "no residuals for this choice")); return; }
+    const { width, height } = entries[0][1];
+    const pts = entries.flatMap(([, v]) => v.points);
+    clear(vecHost, head, h("p", { class: "hint" }, "Turntable frames only: predicted minus detected corner, from the result and the frame's recorded turntable reading."),
+      vectorField(width, height, pts, { label: `residual vectors of camera ${camSel.value}`, w: OVER_IMAGE_W }),
+      h("p", { class: "hint" }, `${pts.length} corners over the ${width} × ${height} image; each arrow is the residual, magnified.`));
+  };
+  // one colour scale for every camera, so switching cameras compares like with like
+  const vmax = projection ? projectionScale(Object.values(projection)) : 1;
+  const drawUncertainty = () => {
+    const cid = camSel.value, pu = projection?.[cid];
+    const head = h("h4", {}, `Projection uncertainty of camera ${cid} over the image (1σ, px)`);
+    if (!pu) {
+      clear(uncHost, head, h("p", { class: "muted", id: "uncertainty-missing" }, covariance.missing
+        ? `no projection uncertainty: ${covariance.missing}` : `covariance.json has no projection uncertainty for camera ${cid}`));
+      return;
+    }
+    const [width, height] = imageSize(pu, vectors, cid);
+    clear(uncHost, head,
+      h("p", { class: "hint" }, `Where a point fixed in the body at ${fmt(pu.distance_mm, 0)} mm from the camera lands, as a 1σ in px `,
+        "(from this camera's intrinsics, C_k^b and r_bk^b with their correlations; covariance.json)."),
+      uncertaintyMap(width, height, pu, { vmax, w: OVER_IMAGE_W, label: `projection uncertainty of camera ${cid}` }),
+      h("p", { class: "uncertainty-summary", id: "uncertainty-summary", dataset: { camera: cid } },
+        "Median where the boards were: ", h("b", { id: "uncertainty-median", dataset: { value: String(pu.median_observed_px) } }, `${fmt(pu.median_observed_px, 4)} px`),
+        ` (max ${fmt(pu.max_observed_px, 4)} px) · valid-intrinsics region (1σ ≤ ${pu.threshold_px} px): `,
+        h("b", { id: "uncertainty-valid", dataset: { value: String(pu.valid_fraction) } }, `${fmt(100 * pu.valid_fraction, 0)} %`), " of the image"),
+      h("p", { class: "legend" }, h("span", { class: "key key-valid" }, `solid outline: valid-intrinsics region (1σ ≤ ${pu.threshold_px} px)`),
+        h("span", { class: "key key-observed" }, "dashed: where the boards were")));
+  };
+  const drawOverImage = () => { drawVectors(); drawUncertainty(); };
+  camSel.addEventListener("change", () => { fillFrames(); drawOverImage(); });
+  frameSel.addEventListener("change", drawVectors);
+  fillFrames();
+  res.append(h("h3", { id: "over-image" }, "Over the image, per camera: residuals beside the projection uncertainty"),
+    h("div", { class: "toolbar" }, h("label", { for: "vec-camera" }, "Camera"), camSel, h("label", { for: "vec-frame" }, "Frame"), frameSel),
+    h("div", { class: "plot-row over-image" }, vecHost, uncHost),
+    projection ? h("table", { class: "table compact", id: "uncertainty-table" },
+      h("caption", {}, "Projection uncertainty per camera (covariance.json): 1σ of a body-fixed point's projection, px"),
+      h("thead", {}, h("tr", {}, ["Camera", "Median where the boards were", "Max there", "Max over the image", "Valid-intrinsics region", "Depth of the point"].map((t) => h("th", { scope: "col" }, t)))),
+      h("tbody", {}, Object.entries(projection).map(([c, pu]) => h("tr", { dataset: { camera: c } }, h("th", { scope: "row" }, c),
+        h("td", { class: "num", dataset: { value: String(pu.median_observed_px) } }, fmt(pu.median_observed_px, 4)), h("td", { class: "num" }, fmt(pu.max_observed_px, 4)),
+        h("td", { class: "num" }, fmt(pu.max_px, 4)), h("td", { class: "num" }, `${fmt(100 * pu.valid_fraction, 0)} % (1σ ≤ ${pu.threshold_px} px)`),
+        h("td", { class: "num" }, `${fmt(pu.distance_mm, 0)} mm`))))) : null);
+  drawOverImage();
 
   // --- history and drift -------------------------------------------------------------------
   const hist = h("section", { class: "history", id: "history" }, h("h3", {}, `History of ${run.station}: drift of each parameter (1σ bars)`));

@@ -5,7 +5,7 @@
 import { blob, download, get, post, stream } from "./api.js";
 import { go, may, onLeave, session } from "./app.js";
 import { act, button, clear, fmt, fmtDuration, fmtTime, h, messageBox } from "./dom.js";
-import { bubbleLevel, coverageMap, dial, laserTrace } from "./plot.js";
+import { bubbleLevel, coverageMap, dial, laserTrace, sparkline } from "./plot.js";
 import { STEPS, stateBadge } from "./runs.js";
 import { nearGimbalLock } from "./results.js";
 import { ActiveClock, STATUS_BADGE, STATUS_TEXT, TERMINAL, humanize, overall, stepDurations, stepStatus, stepTitle, wasAborted } from "./runclock.js";
@@ -77,6 +77,7 @@ export async function runPage(el, runId) {
   // the navigation check is a step only of runs configured for it: other runs do not show it at all
   const SHOWN = STEPS.filter(([n]) => n !== "navigation" || detail.config?.navigation);
   if (!detail.config?.navigation) skip.add("navigation");
+  if (detail.config?.free_frames === false) skip.add("free_frames");  // hands-free: the sequence leaves it out (procedures/cpc.py)
   const steps = STEPS.filter(([n]) => !skip.has(n)).map(([n]) => n);
   const technician = may("technician");
 
@@ -86,6 +87,7 @@ export async function runPage(el, runId) {
     guidance: {}, progress: null, progressStart: null, frames: [], lastFrame: null, logs: [], warnings: [],
     free: {}, device: null, lastSeq: 0, stepStarted: {}, clock: new ActiveClock(), typical: {}, historyRuns: 0,
     laserSweep: 0, laserGuidanceSweep: 0, frozenLeft: null, redo: null,
+    sigma: [],  // the predicted_sigma events, one per turntable frame: {seq, frame_id, worst_ratio, worst, target_met}
   };
   for (const s of detail.steps) {
     st.steps[s.name] = { state: s.state, outputs: s.outputs, message: s.message, attempts: s.attempts };
@@ -109,6 +111,7 @@ export async function runPage(el, runId) {
   const runBar = h("progress", { id: "run-progress", max: 1, value: 0, "aria-label": "Progress of the whole run" });
   const runText = h("span", { id: "run-progress-text", class: "run-progress-text" });
   const overallEl = h("div", { class: "run-progress", id: "run-overall" }, runBar, runText);
+  const sigmaChip = h("span", { id: "sigma-chip", class: "chip", hidden: true });
   const resultsLink = h("a", { class: "btn primary", id: "results-link", href: `#/results/${encodeURIComponent(runId)}`, hidden: true }, "Results");
 
   clear(el,
@@ -116,7 +119,7 @@ export async function runPage(el, runId) {
       h("h2", {}, "Run ", h("span", { class: "mono" }, runId)), badge,
       h("span", { class: "muted" }, `station ${detail.station}${station.simulated ? " (simulated)" : ""} · by ${detail.requested_by} · ${fmtTime(detail.created)}`),
       resultsLink),
-    h("div", { class: "run-bar" }, controls, stateMsg, strip, overallEl),
+    h("div", { class: "run-bar" }, controls, stateMsg, strip, sigmaChip, overallEl),
     box,
     h("div", { class: "run-body" }, h("div", { class: "run-left" }, h("nav", { class: "steps-nav", "aria-label": "Steps of the run" }, stepper), side),
       screenHost));
@@ -161,6 +164,13 @@ export async function runPage(el, runId) {
     stateMsg.textContent = st.state === "waiting_for_operator" ? "Waiting for you: the station asks below." :
       humanize(st.message) || (st.state === "queued" ? "Queued: it starts when the station is free." : "");
     resultsLink.hidden = st.state !== "done";
+    const last = st.sigma[st.sigma.length - 1];
+    sigmaChip.hidden = !last;
+    if (last) {
+      sigmaChip.className = `chip ${last.target_met ? "sigma-met" : "sigma-not-met"}`;
+      sigmaChip.textContent = `predicted σ: worst ${fmtRatio(last.worst_ratio)} × its target · target ${last.target_met ? "met" : "not met"}`;
+      sigmaChip.dataset.met = String(last.target_met);
+    }
     renderOverall();
   }
 
@@ -609,10 +619,12 @@ export async function runPage(el, runId) {
       const prog = progressView();
       const dials = h("div", { class: "dials", id: "dials" });
       const camHost = h("div", { class: "tt-cam" });
-      live.append(prog.el, h("div", { class: "two" }, dials, camHost));
+      const sigma = predictedSigmaView();
+      live.append(prog.el, sigma.el, h("div", { class: "two" }, dials, camHost));
       let camView = null, camFor = null;
       return {
         update() {
+          sigma.update();
           const out = st.steps.turntable_capture?.outputs;
           prog.update(st.live === "turntable_capture" && st.steps.turntable_capture?.state !== "done" ? liveProgress()
             : status("turntable_capture") === "done" && Number.isFinite(out?.frames)
@@ -686,11 +698,67 @@ export async function runPage(el, runId) {
                 h("td", { class: nearGimbalLock(v) ? "ill" : null }, v.sigma.euler_213_deg.map((x) => fmt(x, 4)).join(", "), nearGimbalLock(v) ? h("span", { class: "ill-mark" }, " †") : null),
                 h("td", {}, v.position_in_body_mm.map((x) => fmt(x, 2)).join(", ")), h("td", {}, v.sigma.position_in_body_mm.map((x) => fmt(x, 3)).join(", ")))))),
             Object.values(o.summary || {}).some(nearGimbalLock) ? h("p", { class: "note", id: "report-gimbal-note" }, `† ${Object.entries(o.summary).filter(([, v]) => nearGimbalLock(v)).map(([c, v]) => `camera ${c}: φ = ${fmt(v.euler_213_deg[0], 2)}°`).join(", ")}, within 5° of 90°: its 2-1-3 Euler angles are near gimbal lock (θ and ψ trade off, so their σ are large); the σ about the body axes is the measure to read.`) : null,
+            predictedSummary(st.steps.turntable_capture?.outputs?.predicted),
             downloads(runId, box, detail.files?.length ? detail.files : undefined, reportResult));
         },
       };
     },
   };
+
+  /** A hands-free capture's bound (the capture step's outputs.predicted), for the report screen. */
+  function predictedSummary(pr) {
+    if (!pr) return null;
+    return h("div", { class: "predicted-summary", id: "report-predicted" },
+      h("p", {}, h("span", { class: ["badge", pr.met ? "sigma-met" : "sigma-not-met"], dataset: { met: String(pr.met === true) } },
+        pr.met ? "target met: yes" : "target met: no"),
+      ` Predicted σ of the captured plan (information planner): worst σ / target ${fmtRatio(pr.worst_ratio)}.`),
+      (pr.shortfall || []).length ? h("ul", { class: "hint" }, pr.shortfall.map((t) => h("li", {}, t))) : null);
+  }
+
+  /**
+   * The predicted σ as the capture proceeds (hands-free runs): after each turntable frame the
+   * information planner's bound on every target (each extrinsic's σ against today's plan's, each
+   * camera's projection uncertainty against 1.5x today's), as the worst ratio σ / target and which
+   * target it is; "met" is the last predicted_sigma event's own target_met. A sparkline of the worst
+   * ratio over the frames so far (log scale; dashed: the target, 1).
+   */
+  function predictedSigmaView() {
+    const el = h("div", { class: "card predicted-sigma", id: "predicted-sigma", role: "region", "aria-label": "Predicted σ" });
+    let key = null;
+    return {
+      el,
+      update() {
+        const list = st.sigma, last = list[list.length - 1];
+        const planned = st.steps.turntable_capture?.outputs?.predicted;  // the finished step's record, if no event came
+        const k = JSON.stringify([list.length, last?.seq, Boolean(planned), st.progress?.total]);
+        if (k === key) return;
+        key = k;
+        const head = h("h4", {}, "Predicted σ once each frame is in");
+        if (!last && !planned) {
+          clear(el, head, h("p", { class: "muted", id: "sigma-none" }, detail.config?.free_frames === false
+            ? "The bound appears with the first turntable frame."
+            : "Shown for hands-free runs (no hand-held frames), whose turntable poses the information planner chose by what each adds."));
+          return;
+        }
+        const ratio = last ? last.worst_ratio : planned.worst_ratio;
+        const met = last ? last.target_met : planned.met === true;
+        const total = st.progress?.total;
+        clear(el, head,
+          h("p", { class: "sigma-line" },
+            h("span", { class: ["badge", met ? "sigma-met" : "sigma-not-met"], id: "sigma-badge", dataset: { met: String(met), frame: last?.frame_id || "" } },
+              met ? "target met: yes" : "target met: no"),
+            " ",
+            h("span", { id: "sigma-worst", dataset: { ratio: String(ratio), worst: last?.worst || "" } },
+              `worst σ / target ${fmtRatio(ratio)}`, last ? ` (${targetName(last.worst)})` : "",
+              last ? ` after frame ${last.frame_id}` : "", last ? ` · ${list.length}${Number.isFinite(total) ? ` of ${total}` : ""} frames` : "")),
+          list.length ? h("figure", { class: "sigma-spark" }, sparkline(list.map((x) => x.worst_ratio), { label: "worst σ / target over the frames", w: 360, h: 84 }),
+            h("figcaption", { class: "hint" }, "Worst σ / target after each frame (log scale when it spans decades); dashed: the target, 1.")) : null,
+          h("p", { class: "hint" }, "σ here is the Cramér-Rao bound of the frames taken so far, before any solve; ",
+            "targets: today's plan's σ on every extrinsic, 1.5 × its projection uncertainty per camera. At or below 1 on all of them, the target is met."),
+          !last && planned ? h("p", { class: "hint" }, "From the capture step's record (no predicted_sigma event in this run).") : null);
+      },
+    };
+  }
 
   /** The live step's progress event, marked live (its time left runs on the active clock). */
   function liveProgress() {
@@ -817,6 +885,14 @@ export async function runPage(el, runId) {
         st.movingTo = [p.main_deg, p.aux_deg];
         schedule();
         break;
+      case "predicted_sigma": {  // the planner's bound once this frame is in (hands-free runs)
+        if (st.sigma.some((x) => x.seq === ev.seq)) break;  // replayed twice: once is enough
+        const entry = { seq: ev.seq, frame_id: p.frame_id, worst_ratio: p.worst_ratio, worst: p.worst, target_met: p.target_met === true };
+        const again = st.sigma.findIndex((x) => x.frame_id === p.frame_id);  // a frame taken again replaces its bound
+        if (again >= 0) st.sigma.splice(again, 1);
+        st.sigma.push(entry);
+        break;
+      }
       case "frame_captured":
         st.frames.push(p);
         if (p.kind === "free") {
@@ -906,6 +982,23 @@ export async function runPage(el, runId) {
   const tick = setInterval(() => { if (st.clock.running) { renderOverall(); screen?.update(); } }, 1000);  // the time left counts down
   loadTypical();
   onLeave(() => { runStream.close(); devStream.close(); clearInterval(poll); clearInterval(tick); screen?.stop?.(); });
+}
+
+/** A worst-σ / target ratio for the page: 3 significant figures (5.13, 27.1, 3933). */
+export function fmtRatio(r) {
+  if (!Number.isFinite(r)) return "–";
+  return r >= 1000 ? r.toFixed(0) : r.toPrecision(3);
+}
+
+/** What a planner target name (solver/model.py's parameter names) means, for the page. */
+export function targetName(name) {
+  let m;
+  if ((m = /^(.+)\.rotation_body_([xyz])$/.exec(name || ""))) return `camera ${m[1]}: rotation about ${m[2].toUpperCase()}_b`;
+  if ((m = /^(.+)\.r_bk_b_([xyz])$/.exec(name || ""))) return `camera ${m[1]}: position ${m[2]} in the body`;
+  if ((m = /^(.+)\.projection$/.exec(name || ""))) return `camera ${m[1]}: projection uncertainty`;
+  if ((m = /^C_t_w\.rotation_([xyz])$/.exec(name || ""))) return `turntable C_t^w: rotation about ${m[1].toUpperCase()}_w`;
+  if ((m = /^r_wt_w_([xyz])$/.exec(name || ""))) return `turntable origin r_wt^w ${m[1]}`;
+  return name || "?";
 }
 
 function meter(label, value) {
