@@ -20,6 +20,7 @@ from __future__ import annotations
 import ast
 import json
 import re
+import shutil
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -28,6 +29,7 @@ import pytest
 
 import playwright.sync_api as playwright_sync
 from browser_helpers import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS
+from service.residuals import CACHE, run_residuals
 from service.settings import Role
 from service_helpers import TOKENS, ServiceThread
 from simulators.scene import load_scenario
@@ -94,10 +96,37 @@ def solved_run(service, rendered_capture):
     result = solve_dataset(dataset, "joint")
     write_atomic(folder / "result.json", to_json(result))
     assert write_covariance_beside(folder, result, {c.id: (c.width, c.height) for c in dataset.manifest.cameras})
-    run_id = store.create_run({"station": name, "folder": str(folder)}, station=name, requested_by="tech", scheduled_for=NEVER)
+    run_residuals(folder)  # what the Report screen asks for: computed once, kept beside the result
+    run_id = finished_run(store, name, folder)
+    return run_id, json.loads((folder / "covariance.json").read_text(encoding="utf-8"))
+
+
+@pytest.fixture(scope="module")
+def damaged_run(service, solved_run):
+    """The solved run's folder again with a damaged covariance.json: camera y's grid lost its last
+    row, camera z's `valid` contradicts its threshold at one sample; camera x is intact."""
+    source = service.settings.runs_root / "solved"
+    folder = service.settings.runs_root / "damaged"
+    folder.mkdir()
+    (folder / "dataset").symlink_to((source / "dataset").resolve(), target_is_directory=True)
+    for name in ("result.json", CACHE):  # the residuals' cache after the result it was computed from
+        shutil.copy2(source / name, folder / name)
+    cov = json.loads((source / "covariance.json").read_text(encoding="utf-8"))
+    cov["projection_uncertainty"]["y"]["sigma_px"].pop()
+    z = cov["projection_uncertainty"]["z"]
+    r, c = np.argwhere(np.array(z["valid"]))[0]
+    z["valid"][r][c] = False
+    (folder / "covariance.json").write_text(json.dumps(cov), encoding="utf-8")
+    return finished_run(service.hub.store, next(iter(service.hub.workers)), folder), cov
+
+
+def finished_run(store, station: str, folder: Path) -> str:
+    """A done run of ``station`` whose folder is ``folder`` (its record only: nothing executes)."""
+    run_id = store.create_run({"station": station, "folder": str(folder)}, station=station, requested_by="tech",
+                              scheduled_for=NEVER)
     store.set_state(run_id, "running")
     store.set_state(run_id, "done")
-    return run_id, json.loads((folder / "covariance.json").read_text(encoding="utf-8"))
+    return run_id
 
 
 @pytest.fixture(scope="module")
@@ -183,6 +212,18 @@ def boundary_edges(mask: np.ndarray) -> int:
     return int(np.sum(padded[1:, :] != padded[:-1, :]) + np.sum(padded[:, 1:] != padded[:, :-1]))
 
 
+def expect_cells_as_in_the_file(page, cid: str, pu: dict) -> None:
+    """Every cell of the heatmap is the file's sample, exactly (data-sigma is the JSON number as
+    JavaScript prints it), with its observed and valid flags."""
+    expect(page.locator("#uncertainty-summary")).to_have_attribute("data-camera", cid)
+    cells = cells_of(page)
+    assert len(cells) == np.array(pu["sigma_px"]).size
+    for c in cells:
+        r, k = c["row"], c["col"]
+        assert float(c["sigma"]) == pu["sigma_px"][r][k], (cid, r, k)
+        assert c["observed"] == str(pu["observed"][r][k]).lower() and c["valid"] == str(pu["valid"][r][k]).lower()
+
+
 def test_the_report_screen_shows_the_files_projection_uncertainty_beside_the_residuals(page, solved_run):
     run_id, cov = solved_run
     log_in(page, Role.viewer, f"#/results/{run_id}")
@@ -190,15 +231,8 @@ def test_the_report_screen_shows_the_files_projection_uncertainty_beside_the_res
     expect(page.locator("#plot-vectors svg.vectors")).to_be_visible()
     for cid, pu in cov["projection_uncertainty"].items():
         page.select_option("#vec-camera", cid)
-        expect(page.locator("#uncertainty-summary")).to_have_attribute("data-camera", cid)
-        sigma = np.array(pu["sigma_px"])
+        expect_cells_as_in_the_file(page, cid, pu)
         cells = cells_of(page)
-        assert len(cells) == sigma.size
-        # every cell is the file's sample, exactly (data-sigma is the JSON number as JavaScript prints it)
-        for c in cells:
-            r, k = c["row"], c["col"]
-            assert float(c["sigma"]) == pu["sigma_px"][r][k], (cid, r, k)
-            assert c["observed"] == str(pu["observed"][r][k]).lower() and c["valid"] == str(pu["valid"][r][k]).lower()
         # and its colour says the same: the nearest colour-bar swatch holds the value (within one swatch)
         swatches = page.eval_on_selector_all("#plot-uncertainty .colour-bar rect.swatch",
                                              "els => els.map(e => [+e.dataset.value, getComputedStyle(e).fill])")
@@ -230,6 +264,20 @@ def test_the_report_screen_shows_the_files_projection_uncertainty_beside_the_res
     table = page.locator("#uncertainty-table tbody tr")
     expect(table).to_have_count(3)
     page.locator(".plot-row.over-image").screenshot(path=str(SCREENSHOTS / "report-uncertainty.png"))
+    assert not page.errors, page.errors
+
+
+def test_a_damaged_covariance_file_is_refused_camera_by_camera_never_drawn_wrong(page, damaged_run):
+    run_id, cov = damaged_run
+    log_in(page, Role.viewer, f"#/results/{run_id}")
+    expect(page.locator("#plot-uncertainty svg.uncertainty")).to_be_visible()
+    expect_cells_as_in_the_file(page, "x", cov["projection_uncertainty"]["x"])
+    for cid, why in (("y", "its sigma_px is not 13 rows of 16 samples"), ("z", "its valid cells are not those with 1σ ≤ threshold_px")):
+        page.select_option("#vec-camera", cid)
+        expect(page.locator("#uncertainty-missing")).to_contain_text(f"camera {cid} is not drawn: {why}")
+        expect(page.locator("#plot-uncertainty svg")).to_have_count(0)
+        expect(page.locator(f'#uncertainty-table tr[data-camera="{cid}"]')).to_contain_text("not shown")
+        expect(page.locator("#plot-vectors svg.vectors")).to_be_visible()  # the residuals stay
     assert not page.errors, page.errors
 
 

@@ -53,6 +53,25 @@ export function projectionScale(list) {
   return niceCeil(top || Math.max(...list.flatMap((pu) => pu.sigma_px.flat())));
 }
 
+/**
+ * What makes a projection_uncertainty entry unusable (docs/FORMATS.md), or null: a grid of at
+ * least 2 x 2 increasing samples, sigma_px / observed / valid of rows x columns, every 1σ a finite
+ * number ≥ 0, a positive threshold, and `valid` what the threshold says of `sigma_px`.
+ */
+export function projectionProblem(pu) {
+  const gx = pu?.grid_x_px, gy = pu?.grid_y_px;
+  const increasing = (g) => Array.isArray(g) && g.length >= 2 && g.every((v, i) => Number.isFinite(v) && (i === 0 || v > g[i - 1]));
+  if (!increasing(gx) || !increasing(gy)) return "its grid_x_px / grid_y_px are not two increasing lists of pixels";
+  const shaped = (m) => Array.isArray(m) && m.length === gy.length && m.every((r) => Array.isArray(r) && r.length === gx.length);
+  for (const key of ["sigma_px", "observed", "valid"]) {
+    if (!shaped(pu[key])) return `its ${key} is not ${gy.length} rows of ${gx.length} samples (the grid's)`;
+  }
+  if (!pu.sigma_px.flat().every((v) => typeof v === "number" && Number.isFinite(v) && v >= 0)) return "a 1σ in sigma_px is not a finite number ≥ 0";
+  if (!(pu.threshold_px > 0)) return "its threshold_px is not a positive number";
+  if (pu.sigma_px.some((r, i) => r.some((v, j) => (v <= pu.threshold_px) !== (pu.valid[i][j] === true)))) return "its valid cells are not those with 1σ ≤ threshold_px";
+  return null;
+}
+
 /** The image size of a camera (px): its residual vectors', else from the grid (its last sample is width - 1, height - 1). */
 function imageSize(pu, vectors, cid) {
   const v = Object.values(vectors || {}).find((e) => e.camera === cid && e.width);
@@ -74,7 +93,7 @@ export async function resultsPage(el, runId) {
   const hasCovariance = (run.files || []).includes("covariance.json");
   const [paper, residuals, history, covariance] = await Promise.all([optional(`/runs/${id}/result?method=paper`),
     optional(`/runs/${id}/residuals`), get(`/stations/${encodeURIComponent(run.station)}/history`).catch((e) => ({ missing: e.message })),
-    hasCovariance ? optional(`/runs/${id}/files/covariance.json`)
+    hasCovariance ? optional(`/runs/${id}/files/covariance.json`).catch((e) => ({ missing: `covariance.json could not be read (${e.message})` }))
       : { missing: "this run has no covariance.json (a method=paper result, or a run from before it was written)" }]);
   const cams = Object.keys(joint.cameras || {});
 
@@ -208,13 +227,15 @@ export async function resultsPage(el, runId) {
       h("p", { class: "hint" }, `${pts.length} corners over the ${width} × ${height} image; each arrow is the residual, magnified.`));
   };
   // one colour scale for every camera, so switching cameras compares like with like
-  const vmax = projection ? projectionScale(Object.values(projection)) : 1;
+  const vmax = projection ? projectionScale(Object.values(projection).filter((pu) => !projectionProblem(pu))) : 1;
   const drawUncertainty = () => {
     const cid = camSel.value, pu = projection?.[cid];
     const head = h("h4", {}, `Projection uncertainty of camera ${cid} over the image (1σ, px)`);
-    if (!pu) {
-      clear(uncHost, head, h("p", { class: "muted", id: "uncertainty-missing" }, covariance.missing
-        ? `no projection uncertainty: ${covariance.missing}` : `covariance.json has no projection uncertainty for camera ${cid}`));
+    const wrong = pu ? projectionProblem(pu) : null;
+    if (!pu || wrong) {  // never a heatmap of numbers that do not fit their grid
+      clear(uncHost, head, h("p", { class: wrong ? "message error" : "muted", id: "uncertainty-missing" }, wrong
+        ? `covariance.json's projection uncertainty of camera ${cid} is not drawn: ${wrong}`
+        : covariance.missing ? `no projection uncertainty: ${covariance.missing}` : `covariance.json has no projection uncertainty for camera ${cid}`));
       return;
     }
     const [width, height] = imageSize(pu, vectors, cid);
@@ -239,7 +260,9 @@ export async function resultsPage(el, runId) {
     projection ? h("table", { class: "table compact", id: "uncertainty-table" },
       h("caption", {}, "Projection uncertainty per camera (covariance.json): 1σ of a body-fixed point's projection, px"),
       h("thead", {}, h("tr", {}, ["Camera", "Median where the boards were", "Max there", "Max over the image", "Valid-intrinsics region", "Depth of the point"].map((t) => h("th", { scope: "col" }, t)))),
-      h("tbody", {}, Object.entries(projection).map(([c, pu]) => h("tr", { dataset: { camera: c } }, h("th", { scope: "row" }, c),
+      h("tbody", {}, Object.entries(projection).map(([c, pu]) => projectionProblem(pu)
+        ? h("tr", { dataset: { camera: c } }, h("th", { scope: "row" }, c), h("td", { colspan: 5, class: "bad" }, `not shown: ${projectionProblem(pu)}`))
+        : h("tr", { dataset: { camera: c } }, h("th", { scope: "row" }, c),
         h("td", { class: "num", dataset: { value: String(pu.median_observed_px) } }, fmt(pu.median_observed_px, 4)), h("td", { class: "num" }, fmt(pu.max_observed_px, 4)),
         h("td", { class: "num" }, fmt(pu.max_px, 4)), h("td", { class: "num" }, `${fmt(100 * pu.valid_fraction, 0)} % (1σ ≤ ${pu.threshold_px} px)`),
         h("td", { class: "num" }, `${fmt(pu.distance_mm, 0)} mm`))))) : null);
