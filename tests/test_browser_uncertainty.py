@@ -322,6 +322,8 @@ def test_the_run_page_shows_the_predicted_sigma_frame_by_frame_and_after_a_recon
     page.on("request", lambda r: streams.append(r.url) if f"/runs/{run_id}/events/stream" in r.url else None)
     log_in(page, Role.viewer, f"#/run/{run_id}")
     expect(page.locator('.screen-inner[data-step="turntable_capture"]')).to_be_visible()
+    # hands-free: the sequence leaves the hand-held frames out, and so does the list
+    expect(page.locator('.step[data-step="free_frames"]')).to_have_attribute("data-state", "skipped")
     # opened mid-run: the stored events replayed, the panel as the 30th frame left it
     expect_last(page, *RECORDED[OPENED_AT - 1], OPENED_AT)
     expect(page.locator("#sigma-chip")).to_contain_text("target not met")
