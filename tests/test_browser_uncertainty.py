@@ -351,6 +351,16 @@ def test_the_run_page_shows_the_predicted_sigma_frame_by_frame_and_after_a_recon
     expect(page.locator("#sigma-chip")).to_contain_text("target met")
     expect(page.locator("#sigma-worst")).to_contain_text("camera x: projection uncertainty")
     page.screenshot(path=str(SCREENSHOTS / "capture-predicted-sigma.png"))
+    # the report screen carries the capture step's record of the plan's bound (outputs.predicted)
+    shortfall = ["x.r_bk_b_z: predicted σ 0.6153 mm, target 0.1362 mm"]
+    predicted = {"sigma": {}, "projection_px": {}, "worst_ratio": 4.52, "met": False, "shortfall": shortfall}
+    emit("step_finished", {"step": "turntable_capture", "outputs": {"frames": 46, "retaken": [], "predicted": predicted}})
+    emit("step_started", {"step": "report", "title": "Report", "operator": False, "attempt": 1})
+    emit("step_finished", {"step": "report", "outputs": {"summary": {}}})
+    page.click('.step[data-step="report"]')
+    expect(page.locator("#report-predicted .badge")).to_have_attribute("data-met", "false")
+    expect(page.locator("#report-predicted")).to_contain_text("worst σ / target 4.52")
+    expect(page.locator("#report-predicted li")).to_have_text(shortfall)
     store.set_state(run_id, "aborting")
     store.set_state(run_id, "aborted", "test over")
     emit("state", {"state": "aborted", "message": "test over"})  # the page's stream ends with the run
