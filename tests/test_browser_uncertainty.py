@@ -18,6 +18,8 @@ Timeouts are safety nets for a hung service, never assertions about speed.
 from __future__ import annotations
 
 import ast
+import fcntl
+import hashlib
 import json
 import re
 import shutil
@@ -39,6 +41,7 @@ from solver.pipeline import solve_dataset
 from solver.uncertainty import write_covariance_beside
 
 expect = playwright_sync.expect
+pytestmark = pytest.mark.xdist_group("browser-uncertainty")  # one service and browser, with --dist loadgroup
 ROOT = Path(__file__).resolve().parents[1]
 SAFETY_MS = 60_000
 VIEWPORT = {"width": 1366, "height": 768}
@@ -83,31 +86,52 @@ def service(tmp_path_factory):
             yield svc
 
 
-@pytest.fixture(scope="module")
-def solved_run(service, rendered_capture):
-    """A finished run of the service's station: the session's rendered paper capture, solved
-    (result.json, covariance.json beside it), as the CPC sequence leaves its folder."""
-    store = service.hub.store
-    name = next(iter(service.hub.workers))
-    folder = service.settings.runs_root / "solved"
-    folder.mkdir(parents=True)
-    (folder / "dataset").symlink_to(rendered_capture("paper", 1), target_is_directory=True)
-    dataset = load_dataset(folder / "dataset")
-    result = solve_dataset(dataset, "joint")
-    write_atomic(folder / "result.json", to_json(result))
-    assert write_covariance_beside(folder, result, {c.id: (c.width, c.height) for c in dataset.manifest.cameras})
-    run_residuals(folder)  # what the Report screen asks for: computed once, kept beside the result
-    run_id = finished_run(store, name, folder)
-    return run_id, json.loads((folder / "covariance.json").read_text(encoding="utf-8"))
+def _solver_fingerprint() -> str:
+    """Changes whenever what goes into a solved run folder changes: the solver, the residuals."""
+    h = hashlib.sha256()
+    for pattern in ("solver/*.py", "service/residuals.py", "procedures/guidance.py"):
+        for p in sorted(ROOT.glob(pattern)):
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
 
 
 @pytest.fixture(scope="module")
-def damaged_run(service, solved_run):
+def solved_folder(rendered_capture, tmp_path_factory) -> Path:
+    """The session's rendered paper capture solved as the CPC sequence leaves a run's folder
+    (dataset/, result.json, covariance.json, the residuals' cache): once per test run, shared by
+    the xdist workers the way rendered_capture is (a file lock; built aside, then renamed)."""
+    capture = rendered_capture("paper", 1)
+    shared = tmp_path_factory.getbasetemp().parent / f"solved-{capture.parent.name}-{_solver_fingerprint()}"
+    with open(f"{shared}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not shared.is_dir():
+            work = Path(f"{shared}.partial")
+            shutil.rmtree(work, ignore_errors=True)
+            work.mkdir()
+            (work / "dataset").symlink_to(capture, target_is_directory=True)
+            dataset = load_dataset(work / "dataset")
+            result = solve_dataset(dataset, "joint")
+            write_atomic(work / "result.json", to_json(result))
+            assert write_covariance_beside(work, result, {c.id: (c.width, c.height) for c in dataset.manifest.cameras})
+            run_residuals(work)  # what the Report screen asks for, kept beside the result
+            work.rename(shared)
+    return shared
+
+
+@pytest.fixture(scope="module")
+def solved_run(service, solved_folder):
+    """A finished run of the service's station whose folder is the solved capture."""
+    run_id = finished_run(service.hub.store, next(iter(service.hub.workers)), solved_folder)
+    return run_id, json.loads((solved_folder / "covariance.json").read_text(encoding="utf-8"))
+
+
+@pytest.fixture(scope="module")
+def damaged_run(service, solved_folder):
     """The solved run's folder again with a damaged covariance.json: camera y's grid lost its last
     row, camera z's `valid` contradicts its threshold at one sample; camera x is intact."""
-    source = service.settings.runs_root / "solved"
+    source = solved_folder
     folder = service.settings.runs_root / "damaged"
-    folder.mkdir()
+    folder.mkdir(parents=True)
     (folder / "dataset").symlink_to((source / "dataset").resolve(), target_is_directory=True)
     for name in ("result.json", CACHE):  # the residuals' cache after the result it was computed from
         shutil.copy2(source / name, folder / name)
