@@ -145,6 +145,89 @@ def mfns() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "cli.main"]
 
 
+STAGES = (("load_dataset", "cli.solve_commands", "load_dataset"),
+          ("read + decode + detect", "solver.pipeline", "detect_dataset"),
+          ("Zhang per camera", "solver.calibrate", "calibrate_intrinsics"),
+          ("closed-form start", "solver.calibrate", "initial_rig"),
+          ("joint solve + covariance", "solver.calibrate", "solve_joint"),
+          ("result document", "solver.calibrate", "joint_result"),
+          ("exports + result.json", "cli.solve_commands", "to_json"),
+          ("exports + result.json", "cli.solve_commands", "opencv_yaml"),
+          ("exports + result.json", "cli.solve_commands", "kalibr_camchain"),
+          ("exports + result.json", "cli.solve_commands", "write_atomic"),
+          ("covariance.json (projection σ, budget)", "cli.solve_commands", "write_covariance_beside"),
+          ("summary table", "cli.solve_commands", "summary_table"))
+"""(stage, module, function): the leaves of ``mfns solve`` timed by ``--breakdown``."""
+
+
+def cpu_s() -> float:
+    """CPU time of this process so far, every thread, user + system, s."""
+    import resource
+    u = resource.getrusage(resource.RUSAGE_SELF)
+    return u.ru_utime + u.ru_stime
+
+
+def breakdown(folder: Path) -> None:
+    """``mfns solve --method joint`` run in this fresh process, stage by stage: CPU s (all threads) and wall s.
+
+    Interpreter start-up is the CPU spent before this function runs (Python, site, this script's
+    own imports: os, argparse, subprocess); imports are ``cli.main`` and the solve command's module.
+    """
+    import importlib
+
+    start_cpu, t0 = cpu_s(), time.perf_counter()
+    totals: dict[str, list[float]] = {"interpreter start": [start_cpu, 0.0]}
+    import cli.main
+    cli.main.load_command("solve")
+    totals["imports (cli.main, solve command)"] = [cpu_s() - start_cpu, time.perf_counter() - t0]
+
+    def timed(stage: str, inner):  # noqa: ANN001, ANN202
+        def wrapper(*a, **kw):  # noqa: ANN002, ANN003, ANN202
+            c, t = cpu_s(), time.perf_counter()
+            try:
+                return inner(*a, **kw)
+            finally:
+                row = totals.setdefault(stage, [0.0, 0.0])
+                row[0] += cpu_s() - c
+                row[1] += time.perf_counter() - t
+        return wrapper
+
+    for stage, module, name in STAGES:
+        mod = importlib.import_module(module)
+        setattr(mod, name, timed(stage, getattr(mod, name)))
+    c1, t1 = cpu_s(), time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            cli.main.app(["solve", str(folder), "--method", "joint", "--out", tmp], prog_name="mfns")
+        except SystemExit as exc:
+            if exc.code:
+                raise
+    run_cpu, run_wall = cpu_s() - c1, time.perf_counter() - t1
+    inner_cpu = sum(v[0] for k, v in totals.items() if k not in ("interpreter start", "imports (cli.main, solve command)"))
+    inner_wall = sum(v[1] for k, v in totals.items() if k not in ("interpreter start", "imports (cli.main, solve command)"))
+    totals["other (typer, imports on first use, glue)"] = [run_cpu - inner_cpu, run_wall - inner_wall]
+    print("BREAKDOWN=" + __import__("json").dumps(totals))
+
+
+def print_breakdown(folder: Path, repeat: int) -> None:
+    """Median over ``repeat`` fresh processes of each stage's CPU and wall time."""
+    import json
+
+    runs = []
+    for _ in range(repeat):
+        out = subprocess.run([sys.executable, __file__, "--breakdown", str(folder)], cwd=ROOT, check=True,
+                             capture_output=True, text=True).stdout
+        runs.append(json.loads(out.rsplit("BREAKDOWN=", 1)[1]))
+    print(f"  where mfns solve spends its time (median of {repeat} processes; CPU of all threads, wall):")
+    total = 0.0
+    for stage in runs[0]:
+        cpu = statistics.median(r[stage][0] for r in runs)
+        wall = statistics.median(r[stage][1] for r in runs)
+        total += cpu
+        print(f"    {stage:42} {cpu:6.3f} s CPU  {wall:6.3f} s wall")
+    print(f"    {'sum':42} {total:6.3f} s CPU")
+
+
 def in_process_breakdown(folder: Path) -> tuple[float, float, float, int]:
     """Seconds of detection, of Zhang + closed-form start, and of the joint solve; the frame count."""
     import solver.calibrate as calibrate
@@ -178,7 +261,11 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--stations", nargs="+", default=list(STATIONS), choices=list(STATIONS))
     ap.add_argument("--opencv-pipeline", type=Path, metavar="FOLDER", help=argparse.SUPPRESS)
+    ap.add_argument("--breakdown", type=Path, metavar="FOLDER", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.breakdown:
+        breakdown(args.breakdown)
+        return
     if args.opencv_pipeline:
         opencv_pipeline(args.opencv_pipeline)
         return

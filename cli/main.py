@@ -3,7 +3,9 @@
 Start-up is kept short by importing a subcommand's module (and with it OpenCV, SciPy, FastAPI,
 pymodbus, ...) only when that subcommand runs: ``mfns --help`` lists the commands from the
 modules' source (their ``register`` functions and the commands' docstrings, read with ``ast``)
-without importing them.
+without importing them. Running a command parses no source at all: its module is found by a
+regular expression over the ``register`` lines (parsing the eleven modules with ``ast`` cost
+212 M instructions, about an eighth of ``mfns solve``'s start-up, measured with cachegrind).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import ast
 import importlib
 import os
+import re
 from functools import lru_cache
 from pathlib import Path
 
@@ -45,6 +48,18 @@ def _registered_in(source: str) -> list[tuple[str, str]]:
     return out
 
 
+_REGISTER_LINE = re.compile(r"""app\.command\(\s*["']([^"']+)["']\s*\)\s*\(\s*\w+\s*\)""")
+
+
+@lru_cache(maxsize=1)
+def command_modules() -> dict[str, str]:
+    """{command name: module} from the ``app.command("name")(function)`` lines of the modules' source,
+    by a regular expression (no parse, nothing imported): what running one command needs."""
+    here = Path(__file__).resolve().parent
+    return {name: module for module in COMMAND_MODULES
+            for name in _REGISTER_LINE.findall((here / f"{module}.py").read_text(encoding="utf-8"))}
+
+
 @lru_cache(maxsize=1)
 def declared_commands() -> dict[str, tuple[str, str | None]]:
     """{command name: (module, the command function's docstring)}, read from source, nothing imported."""
@@ -61,7 +76,7 @@ def declared_commands() -> dict[str, tuple[str, str | None]]:
 
 def load_command(name: str) -> typer.core.click.Command:
     """The real command: its module imported and registered on a scratch app."""
-    module = importlib.import_module(f"cli.{declared_commands()[name][0]}")
+    module = importlib.import_module(f"cli.{command_modules()[name]}")
     scratch = typer.Typer(add_completion=False)
     module.register(scratch)
 
@@ -72,16 +87,59 @@ def load_command(name: str) -> typer.core.click.Command:
     return typer.main.get_group(scratch).commands[name]
 
 
+class _Placeholders(dict):
+    """The group's command table: placeholders (name and help only), read from source on first look."""
+
+    _filled = False
+
+    def _fill(self) -> None:
+        if not self._filled:
+            self._filled = True
+            for name, (_, doc) in declared_commands().items():
+                super().__setitem__(name, TyperCommand(name=name, help=doc, callback=None))
+
+    def __getitem__(self, key):  # noqa: ANN001, ANN204
+        self._fill()
+        return super().__getitem__(key)
+
+    def __iter__(self):  # noqa: ANN204
+        self._fill()
+        return super().__iter__()
+
+    def __len__(self) -> int:
+        self._fill()
+        return super().__len__()
+
+    def __contains__(self, key) -> bool:  # noqa: ANN001
+        self._fill()
+        return super().__contains__(key)
+
+    def get(self, key, default=None):  # noqa: ANN001, ANN201
+        self._fill()
+        return super().get(key, default)
+
+    def keys(self):  # noqa: ANN201
+        self._fill()
+        return super().keys()
+
+    def items(self):  # noqa: ANN201
+        self._fill()
+        return super().items()
+
+    def values(self):  # noqa: ANN201
+        self._fill()
+        return super().values()
+
+
 class LazyCommands(TyperGroup):
     """A group that lists placeholders (name and help only) and loads a command when it is invoked."""
 
     def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
         super().__init__(*args, **kwargs)
-        for name, (_, doc) in declared_commands().items():
-            self.commands[name] = TyperCommand(name=name, help=doc, callback=None)
+        self.commands = _Placeholders()
 
     def resolve_command(self, ctx, args):  # noqa: ANN001, ANN201
-        if args and args[0] in declared_commands():
+        if args and args[0] in command_modules():
             return args[0], load_command(args[0]), args[1:]
         return super().resolve_command(ctx, args)
 

@@ -149,3 +149,18 @@ def test_observed_mask_agrees_with_opencv_point_in_polygon():
         hull = cv2.convexHull(pts.astype(np.float32).reshape(-1, 1, 2))
         want = np.array([cv2.pointPolygonTest(hull, (float(u), float(v)), False) >= 0 for u, v in points])
         assert np.array_equal(observed_mask(points, [pts]), want)
+
+
+def test_running_a_command_parses_no_source():
+    """``mfns solve --help`` (and so ``mfns solve``) finds its module by the register lines alone: the
+    ``ast`` parse of every command module (what ``mfns --help`` needs for the listing) is not run."""
+    code = ("import cli.main\ntry:\n    cli.main.app(['solve', '--help'], prog_name='mfns')\nexcept SystemExit as e:\n"
+            "    assert e.code == 0, e.code\nprint('PARSED=%d' % cli.main.declared_commands.cache_info().misses)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    assert "PARSED=0" in out
+
+
+def test_the_register_lines_name_what_the_parse_finds():
+    from cli.main import command_modules
+
+    assert command_modules() == {name: module for name, (module, _) in declared_commands().items()}
