@@ -1,22 +1,33 @@
-"""``mfns solve`` and ``mfns crlb``: calibrate a capture folder, and the bound any estimator can reach."""
+"""``mfns solve`` and ``mfns crlb``: calibrate a capture folder, and the bound any estimator can reach.
+
+The solver is imported inside the commands, not here: ``mfns solve`` first starts reading and
+decoding the frames (solver/image_prefetch.py: the standard library, NumPy and OpenCV, which
+releases the GIL while it decodes), and imports pydantic and the solver (pure Python, about half
+of its start-up) while those threads decode on the other core.
+"""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
 import typer
 
 from cli.errors import one_line_errors
-from solver.crlb import cramer_rao
-from solver.dataset import DatasetError, ResultDocument, load_dataset, to_json, write_atomic
-from solver.exports import kalibr_camchain, opencv_yaml
-from solver.initial import ObservabilityError
-from solver.intrinsics import CalibrationError
-from solver.paper_method import PaperMethodError
-from solver.pipeline import solve_dataset
-from solver.uncertainty import write_covariance_beside
+
+if TYPE_CHECKING:
+    from solver.dataset import ResultDocument
+
+
+class _Nothing:
+    """A stand-in for an ImagePrefetch that could not start (``with`` gives None)."""
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
 
 
 def _detection_progress(done: int, total: int) -> None:
@@ -64,13 +75,24 @@ def solve(
     nonorthogonality: bool = typer.Option(False, help="also estimate the turntable axes' non-orthogonality"),
 ) -> None:
     """Calibrate a capture folder: result.json, one OpenCV YAML per camera, and a Kalibr camchain."""
-    try:
-        ds = load_dataset(dataset)
-        result = solve_dataset(ds, method, detector=detector, estimate_nonorthogonality=nonorthogonality,
-                               progress=lambda m: typer.echo(m, err=True), detection_progress=_detection_progress)
-    except (DatasetError, ObservabilityError, PaperMethodError, CalibrationError, ValueError) as exc:
-        typer.echo(f"refused: {exc}", err=True)
-        raise typer.Exit(1) from None
+    from solver.image_prefetch import ImagePrefetch
+
+    with ImagePrefetch.for_folder(dataset) or _Nothing() as prefetch:   # decoding starts now
+        from solver.dataset import DatasetError, load_dataset, to_json, write_atomic
+        from solver.exports import kalibr_camchain, opencv_yaml
+        from solver.initial import ObservabilityError
+        from solver.intrinsics import CalibrationError
+        from solver.paper_method import PaperMethodError
+        from solver.pipeline import solve_dataset
+        from solver.uncertainty import write_covariance_beside
+
+        try:
+            ds = load_dataset(dataset, prefetch=prefetch)
+            result = solve_dataset(ds, method, detector=detector, estimate_nonorthogonality=nonorthogonality,
+                                   progress=lambda m: typer.echo(m, err=True), detection_progress=_detection_progress)
+        except (DatasetError, ObservabilityError, PaperMethodError, CalibrationError, ValueError) as exc:
+            typer.echo(f"refused: {exc}", err=True)
+            raise typer.Exit(1) from None
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "result.json", to_json(result))
     sizes = {c.id: (c.width, c.height) for c in ds.manifest.cameras}
@@ -88,6 +110,11 @@ def crlb(
     noise: float = typer.Option(0.1, help="corner noise, px (1σ per coordinate)"),
 ) -> None:
     """The Cramér-Rao bound of the joint problem at the dataset's truth, per camera and turntable."""
+    import numpy as np
+
+    from solver.crlb import cramer_rao
+    from solver.dataset import DatasetError, load_dataset
+
     try:
         bound = cramer_rao(load_dataset(dataset, check_images=False), noise)
     except (DatasetError, ValueError, np.linalg.LinAlgError) as exc:

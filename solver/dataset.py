@@ -11,7 +11,7 @@ import hashlib
 import json
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Any, Literal
@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from solver.frames import Kinematics
+from solver.image_prefetch import DECODE_FLAGS, PNG_HEADER_BYTES, ImagePrefetch, png_header
 
 DATASET_FORMAT = "mfns-dataset/1"
 RESULT_FORMAT = "mfns-result/1"
@@ -345,6 +346,8 @@ class Dataset:
 
     root: Path
     manifest: Manifest
+    prefetch: ImagePrefetch | None = field(default=None, compare=False, repr=False)
+    """Frames read and decoded ahead (solver/image_prefetch.py); their bytes are checked here all the same."""
 
     def image_path(self, frame: Frame) -> Path:
         return self.root / frame.file
@@ -357,10 +360,15 @@ class Dataset:
         decoding is then bounded by the declared size."""
         path = self.image_path(frame)
         inside(self.root, path, f"frames[{frame.id}].file {frame.file!r}")  # again: the folder may have changed
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise DatasetError(f"{path}: cannot read image of frame {frame.id!r}: {exc.strerror}") from exc
+        ahead = self.prefetch.take(path) if self.prefetch is not None else None
+        if ahead is not None:
+            data, decoded = ahead
+        else:
+            decoded = None
+            try:
+                data = path.read_bytes()
+            except OSError as exc:
+                raise DatasetError(f"{path}: cannot read image of frame {frame.id!r}: {exc.strerror}") from exc
         if verify_hash and frame.sha256 and hashlib.sha256(data).hexdigest() != frame.sha256:
             raise DatasetError(f"{path}: sha256 does not match frames[{frame.id}].sha256 in manifest.json")
         header = png_header(data)
@@ -374,7 +382,7 @@ class Dataset:
         if camera is not None and (height, width) != (camera.height, camera.width):
             raise DatasetError(f"{path}: image is {width} x {height}, camera {camera.id} is "
                                f"{camera.width} x {camera.height} (frame {frame.id!r})")
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH)
+        image = decoded if decoded is not None else cv2.imdecode(np.frombuffer(data, np.uint8), DECODE_FLAGS)
         if image is None:
             raise DatasetError(f"{path}: not a decodable image (frame {frame.id!r}, {len(data)} bytes)")
         if image.shape != (height, width):  # pragma: no cover - the decoder keeps to the header
@@ -414,18 +422,8 @@ class Dataset:
         return ResultDocument.model_validate({k: v for k, v in truth.items() if k != "frames"})
 
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_HEADER_BYTES = 33  # signature (8), IHDR length and type (8), IHDR data (13), CRC (4)
+_PNG_HEADER_BYTES = PNG_HEADER_BYTES
 _PNG_CHANNELS = {2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels once decoded
-
-
-def png_header(data: bytes) -> tuple[int, int, int, int] | None:
-    """(width, height, bit depth, colour type) from a PNG's IHDR, or None if ``data`` does not start
-    like a PNG. Nothing is decoded."""
-    if len(data) < _PNG_HEADER_BYTES or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR":
-        return None
-    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-    return width, height, data[24], data[25]
 
 
 def _json_text(text: str, source: str) -> Any:
@@ -448,8 +446,12 @@ def parse_manifest(data: Any, source: str = "manifest.json") -> Manifest:
         raise DatasetError(_describe(exc, source)) from None
 
 
-def load_dataset(folder: str | os.PathLike[str], check_images: bool = True) -> Dataset:
-    """Read and validate a capture folder. With ``check_images`` every listed image must exist inside it."""
+def load_dataset(folder: str | os.PathLike[str], check_images: bool = True,
+                 prefetch: ImagePrefetch | None = None) -> Dataset:
+    """Read and validate a capture folder. With ``check_images`` every listed image must exist inside it.
+
+    ``prefetch``: an ``ImagePrefetch`` of this folder started earlier; ``load_image`` takes its frames
+    from it (and checks their bytes as its own)."""
     root = Path(folder)
     manifest_path = root / "manifest.json"
     if manifest_path.is_symlink():
@@ -465,7 +467,7 @@ def load_dataset(folder: str | os.PathLike[str], check_images: bool = True) -> D
         manifest = parse_manifest(data, str(manifest_path))
     except RecursionError:  # pragma: no cover - json.loads refuses such nesting first
         raise DatasetError(f"{manifest_path}: nested too deeply") from None
-    dataset = Dataset(root=root, manifest=manifest)
+    dataset = Dataset(root=root, manifest=manifest, prefetch=prefetch)
     if check_images:
         for n, frame in enumerate(manifest.frames):
             path = inside(root, dataset.image_path(frame), f"frames[{n}].file {frame.file!r}")

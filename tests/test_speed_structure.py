@@ -164,3 +164,57 @@ def test_the_register_lines_name_what_the_parse_finds():
     from cli.main import command_modules
 
     assert command_modules() == {name: module for name, (module, _) in declared_commands().items()}
+
+
+def test_prefetched_frames_are_the_frames_read_in_place(rendered_capture):
+    """``mfns solve`` decodes frames ahead while it imports the solver (solver/image_prefetch.py):
+    every frame comes out of the prefetch, bit for bit what ``load_image`` decodes itself, and no
+    more than ``ahead`` frames are held at any time."""
+    from solver.image_prefetch import ImagePrefetch
+
+    folder = rendered_capture("paper", 1)
+    plain = load_dataset(folder)
+    with ImagePrefetch.for_folder(folder, ahead=5) as prefetch:
+        ds = load_dataset(folder, prefetch=prefetch)
+        taken, frames = 0, ds.manifest.frames[:12]
+        for frame in frames:
+            assert len(prefetch._pending) <= 5
+            taken += prefetch._pending.get(ds.image_path(frame).absolute()) is not None
+            assert np.array_equal(ds.load_image(frame), plain.load_image(frame)), frame.id
+        assert taken == len(frames)
+        assert prefetch.take(ds.image_path(ds.manifest.frames[0])) is None   # handed over once only
+
+
+def test_prefetched_bytes_are_checked_as_the_loaders_own(rendered_capture, tmp_path):
+    """The prefetch trusts nothing: a frame whose file was swapped for another valid PNG (wrong sha256)
+    or for an image of another size is refused by ``load_image`` with the same message as without
+    the prefetch (the size checked with the hash check off), and a manifest entry pointing outside the folder is never read by it."""
+    import shutil
+
+    from solver.dataset import DatasetError
+    from solver.image_prefetch import ImagePrefetch
+
+    folder = tmp_path / "capture"
+    shutil.copytree(rendered_capture("paper", 1), folder)
+    frames = load_dataset(folder).manifest.frames
+    swapped, resized = frames[0], frames[1]
+    (folder / swapped.file).write_bytes((folder / frames[2].file).read_bytes())
+    import cv2
+    (folder / resized.file).write_bytes(cv2.imencode(".png", np.zeros((64, 80), np.uint8))[1].tobytes())
+    messages = {}
+    for label, prefetch in (("plain", None), ("prefetch", ImagePrefetch.for_folder(folder))):
+        ds = load_dataset(folder, prefetch=prefetch)
+        for frame, verify in ((swapped, True), (resized, False)):
+            with pytest.raises(DatasetError) as err:
+                ds.load_image(frame, verify_hash=verify)
+            messages.setdefault(frame.id, set()).add(str(err.value))
+        assert np.array_equal(ds.load_image(frames[3]), load_dataset(rendered_capture("paper", 1)).load_image(frames[3]))
+        if prefetch is not None:
+            prefetch.close()
+    assert all(len(m) == 1 for m in messages.values()), messages
+    assert "sha256" in next(iter(messages[swapped.id])) and "80 x 64" in next(iter(messages[resized.id]))
+
+    (tmp_path / "outside.png").write_bytes((folder / frames[3].file).read_bytes())
+    w, h = load_dataset(folder).manifest.cameras[0].width, load_dataset(folder).manifest.cameras[0].height
+    with ImagePrefetch(folder, ["../outside.png"], {"../outside.png": (w, h)}) as outside:
+        assert outside.take(tmp_path / "outside.png") is None
