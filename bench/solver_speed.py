@@ -10,13 +10,15 @@ For each station, each repeat runs as its own process (what a user waits for):
   and detected serially with findChessboardCorners + cornerSubPix (the same flags and subpixel
   window as solver/detection.py), calibrateCamera on all its frames, solvePnP per turntable frame,
   calibrateRobotWorldHandEye on the turntable frames with the recorded readings.
-Also ``mfns --help`` (start-up alone), and one in-process breakdown per station: detection,
-Zhang + closed-form start, and the joint solve itself (solver/joint.py's solve_joint).
+Also ``mfns --help`` (start-up alone), and per station where ``mfns solve`` spends its time, stage by
+stage in fresh processes (``--breakdown``: interpreter, imports, manifest, read + decode + detect,
+Zhang, start, joint solve with covariance, result files, covariance.json), CPU of all threads and wall.
+The load average is printed at the start and the end: on a shared machine wall times scale with it,
+so ours and the peer's run interleaved and their ratio is the figure; CPU time is the steadier one.
 
 Targets (issue 15): ``mfns solve`` of the 63-frame station at or under the OpenCV pipeline's wall
 time; ``mfns --help`` under 0.5 s; the joint solve well under 1 s; the 201-frame station under
-3x the 63-frame time and under 500 MB peak. Medians are printed; the machine is shared, so
-figures move with its load.
+3x the 63-frame time and under 500 MB peak; the last lines say which are met.
 
     .venv/bin/python bench/solver_speed.py [--repeat 5] [--stations paper paper-201]
 """
@@ -24,6 +26,7 @@ figures move with its load.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -145,19 +148,22 @@ def mfns() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "cli.main"]
 
 
-STAGES = (("load_dataset", "cli.solve_commands", "load_dataset"),
-          ("read + decode + detect", "solver.pipeline", "detect_dataset"),
+STAGES = (("load_dataset (manifest validated)", "solver.dataset", "load_dataset"),
+          ("read + decode + detect (threads)", "solver.pipeline", "detect_dataset"),
           ("Zhang per camera", "solver.calibrate", "calibrate_intrinsics"),
           ("closed-form start", "solver.calibrate", "initial_rig"),
           ("joint solve + covariance", "solver.calibrate", "solve_joint"),
           ("result document", "solver.calibrate", "joint_result"),
-          ("exports + result.json", "cli.solve_commands", "to_json"),
-          ("exports + result.json", "cli.solve_commands", "opencv_yaml"),
-          ("exports + result.json", "cli.solve_commands", "kalibr_camchain"),
-          ("exports + result.json", "cli.solve_commands", "write_atomic"),
-          ("covariance.json (projection σ, budget)", "cli.solve_commands", "write_covariance_beside"),
+          ("result.json + exports", "solver.dataset", "to_json"),
+          ("result.json + exports", "solver.exports", "opencv_yaml"),
+          ("result.json + exports", "solver.exports", "kalibr_camchain"),
+          ("result.json + exports", "solver.dataset", "write_atomic"),
+          ("covariance.json (projection σ, budget)", "solver.uncertainty", "write_covariance_beside"),
           ("summary table", "cli.solve_commands", "summary_table"))
-"""(stage, module, function): the leaves of ``mfns solve`` timed by ``--breakdown``."""
+"""(stage, module, function): the leaves of ``mfns solve`` timed by ``--breakdown`` (outermost call only)."""
+SOLVER_MODULES = ("solver.dataset", "solver.exports", "solver.initial", "solver.intrinsics", "solver.paper_method",
+                  "solver.pipeline", "solver.uncertainty")
+"""What ``mfns solve`` imports once it runs (cli/solve_commands.py)."""
 
 
 def cpu_s() -> float:
@@ -171,25 +177,41 @@ def breakdown(folder: Path) -> None:
     """``mfns solve --method joint`` run in this fresh process, stage by stage: CPU s (all threads) and wall s.
 
     Interpreter start-up is the CPU spent before this function runs (Python, site, this script's
-    own imports: os, argparse, subprocess); imports are ``cli.main`` and the solve command's module.
+    own imports: os, argparse, subprocess). The solver's modules are imported here before the run,
+    to time them (``mfns solve`` imports them while its threads decode the first frames).
     """
     import importlib
 
     start_cpu, t0 = cpu_s(), time.perf_counter()
     totals: dict[str, list[float]] = {"interpreter start": [start_cpu, 0.0]}
+
+    def mark(stage: str, c: float, t: float) -> tuple[float, float]:
+        totals[stage] = [cpu_s() - c, time.perf_counter() - t]
+        return cpu_s(), time.perf_counter()
+
     import cli.main
     cli.main.load_command("solve")
-    totals["imports (cli.main, solve command)"] = [cpu_s() - start_cpu, time.perf_counter() - t0]
+    c, t = mark("import cli.main, the solve command (typer)", start_cpu, t0)
+    import numpy  # noqa: F401
+    import cv2  # noqa: F401
+    c, t = mark("import NumPy, OpenCV", c, t)
+    for module in SOLVER_MODULES:
+        importlib.import_module(module)
+    mark("import the solver (pydantic models)", c, t)
+    depth = [0]
 
     def timed(stage: str, inner):  # noqa: ANN001, ANN202
         def wrapper(*a, **kw):  # noqa: ANN002, ANN003, ANN202
+            depth[0] += 1
             c, t = cpu_s(), time.perf_counter()
             try:
                 return inner(*a, **kw)
             finally:
-                row = totals.setdefault(stage, [0.0, 0.0])
-                row[0] += cpu_s() - c
-                row[1] += time.perf_counter() - t
+                depth[0] -= 1
+                if depth[0] == 0:
+                    row = totals.setdefault(stage, [0.0, 0.0])
+                    row[0] += cpu_s() - c
+                    row[1] += time.perf_counter() - t
         return wrapper
 
     for stage, module, name in STAGES:
@@ -203,14 +225,15 @@ def breakdown(folder: Path) -> None:
             if exc.code:
                 raise
     run_cpu, run_wall = cpu_s() - c1, time.perf_counter() - t1
-    inner_cpu = sum(v[0] for k, v in totals.items() if k not in ("interpreter start", "imports (cli.main, solve command)"))
-    inner_wall = sum(v[1] for k, v in totals.items() if k not in ("interpreter start", "imports (cli.main, solve command)"))
-    totals["other (typer, imports on first use, glue)"] = [run_cpu - inner_cpu, run_wall - inner_wall]
+    staged = [stage for stage, _, _ in STAGES]
+    inner_cpu = sum(v[0] for k, v in totals.items() if k in staged)
+    inner_wall = sum(v[1] for k, v in totals.items() if k in staged)
+    totals["other (typer's parsing, prefetch start, glue)"] = [run_cpu - inner_cpu, run_wall - inner_wall]
     print("BREAKDOWN=" + __import__("json").dumps(totals))
 
 
-def print_breakdown(folder: Path, repeat: int) -> None:
-    """Median over ``repeat`` fresh processes of each stage's CPU and wall time."""
+def print_breakdown(folder: Path, repeat: int) -> dict[str, tuple[float, float]]:
+    """Median over ``repeat`` fresh processes of each stage's CPU and wall time; returns them by stage."""
     import json
 
     runs = []
@@ -219,41 +242,15 @@ def print_breakdown(folder: Path, repeat: int) -> None:
                              capture_output=True, text=True).stdout
         runs.append(json.loads(out.rsplit("BREAKDOWN=", 1)[1]))
     print(f"  where mfns solve spends its time (median of {repeat} processes; CPU of all threads, wall):")
-    total = 0.0
+    total, out = 0.0, {}
     for stage in runs[0]:
         cpu = statistics.median(r[stage][0] for r in runs)
         wall = statistics.median(r[stage][1] for r in runs)
         total += cpu
-        print(f"    {stage:42} {cpu:6.3f} s CPU  {wall:6.3f} s wall")
-    print(f"    {'sum':42} {total:6.3f} s CPU")
-
-
-def in_process_breakdown(folder: Path) -> tuple[float, float, float, int]:
-    """Seconds of detection, of Zhang + closed-form start, and of the joint solve; the frame count."""
-    import solver.calibrate as calibrate
-    from solver.dataset import load_dataset
-    from solver.pipeline import detect_dataset, solve_joint_dataset
-
-    ds = load_dataset(folder)
-    t0 = time.perf_counter()
-    detected = detect_dataset(ds)
-    t1 = time.perf_counter()
-    joint_s = []
-    inner = calibrate.solve_joint
-
-    def timed(*a, **kw):  # noqa: ANN002, ANN003, ANN202
-        t = time.perf_counter()
-        out = inner(*a, **kw)
-        joint_s.append(time.perf_counter() - t)
-        return out
-
-    calibrate.solve_joint = timed
-    try:
-        solve_joint_dataset(ds, detected)
-    finally:
-        calibrate.solve_joint = inner
-    t2 = time.perf_counter()
-    return t1 - t0, t2 - t1 - joint_s[0], joint_s[0], len(ds.manifest.frames)
+        out[stage] = (cpu, wall)
+        print(f"    {stage:48} {cpu:6.3f} s CPU  {wall:6.3f} s wall")
+    print(f"    {'sum':48} {total:6.3f} s CPU")
+    return out
 
 
 def main() -> None:
@@ -270,9 +267,15 @@ def main() -> None:
         opencv_pipeline(args.opencv_pipeline)
         return
     folders = {name: station(name) for name in args.stations}
+    load_before = os.getloadavg()
+    print(f"load average (1, 5, 15 min) at the start: {', '.join(f'{v:.1f}' for v in load_before)} "
+          f"on {os.cpu_count()} cores: wall times scale with it, compare ratios within this run")
+    verdicts: list[tuple[str, bool]] = []
     helps = [run_process(mfns() + ["--help"]) for _ in range(args.repeat)]
-    print(f"mfns --help: median {statistics.median(h[0] for h in helps):.2f} s wall, "
-          f"{statistics.median(h[2] for h in helps):.2f} s CPU over {args.repeat} (target < 0.5 s)")
+    help_wall = statistics.median(h[0] for h in helps)
+    help_cpu = statistics.median(h[2] for h in helps)
+    print(f"mfns --help: median {help_wall:.2f} s wall, {help_cpu:.2f} s CPU over {args.repeat}")
+    verdicts.append((f"CLI start-up under 0.5 s: mfns --help {help_wall:.2f} s wall, {help_cpu:.2f} s CPU", help_wall < 0.5))
     medians = {}
     for name, folder in folders.items():
         with tempfile.TemporaryDirectory() as tmp:
@@ -282,23 +285,36 @@ def main() -> None:
                              run_process([sys.executable, __file__, "--opencv-pipeline", str(folder)])))
         ours = statistics.median(r[0][0] for r in rows)
         peer = statistics.median(r[1][0] for r in rows)
+        ratio = statistics.median(r[0][0] / r[1][0] for r in rows)     # pairwise: each pair ran back to back
         ours_mb = max(r[0][1] for r in rows)
         peer_mb = max(r[1][1] for r in rows)
         ours_cpu = statistics.median(r[0][2] for r in rows)
         peer_cpu = statistics.median(r[1][2] for r in rows)
-        detect_s, start_s, joint_s, n_frames = in_process_breakdown(folder)
-        medians[name] = (ours, n_frames)
-        print(f"{name} ({n_frames} frames), whole process, median of {args.repeat}:")
+        n_frames = len(json.loads((folder / "manifest.json").read_text())["frames"])
+        medians[name] = (ours, n_frames, ours_mb)
+        print(f"{name} ({n_frames} frames), whole process, median of {args.repeat} interleaved pairs:")
         print(f"  mfns solve --method joint  {ours:6.2f} s wall  {ours_cpu:6.2f} s CPU  peak {ours_mb:5.0f} MB   "
               f"(runs: {', '.join(f'{r[0][0]:.2f}' for r in rows)})")
         print(f"  OpenCV pipeline            {peer:6.2f} s wall  {peer_cpu:6.2f} s CPU  peak {peer_mb:5.0f} MB   "
               f"(runs: {', '.join(f'{r[1][0]:.2f}' for r in rows)})")
-        print(f"  mfns / OpenCV: {ours / peer:.2f} in wall time (target <= 1), {ours_cpu / peer_cpu:.2f} in CPU time")
-        print(f"  in process: detection {detect_s:.2f} s, Zhang + start {start_s:.2f} s, "
-              f"joint solve {joint_s:.2f} s (target well under 1 s)")
+        print(f"  mfns / OpenCV: {ours / peer:.2f} in median wall time ({ratio:.2f} median of the pairs' ratios), "
+              f"{ours_cpu / peer_cpu:.2f} in CPU time")
+        stages = print_breakdown(folder, max(3, args.repeat // 2))
+        if name == "paper":
+            verdicts.append((f"63 frames at or under the OpenCV pipeline's wall time: {ours / peer:.2f}x", ours <= peer))
+            joint = stages["joint solve + covariance"]
+            verdicts.append((f"joint solve well under 1 s (0.5 s of CPU): {joint[0]:.2f} s CPU, {joint[1]:.2f} s wall "
+                             "at this load", joint[0] < 0.5))
     if "paper" in medians and "paper-201" in medians:
-        (t63, n63), (t201, n201) = medians["paper"], medians["paper-201"]
-        print(f"{n201} vs {n63} frames: {t201 / t63:.2f}x the time for {n201 / n63:.2f}x the frames (target < 3x)")
+        (t63, n63, _), (t201, n201, mb201) = medians["paper"], medians["paper-201"]
+        print(f"{n201} vs {n63} frames: {t201 / t63:.2f}x the time for {n201 / n63:.2f}x the frames")
+        verdicts.append((f"{n201} frames under 3x the {n63}-frame time: {t201 / t63:.2f}x", t201 / t63 < 3.0))
+        verdicts.append((f"{n201} frames under 500 MB peak: {mb201:.0f} MB", mb201 < 500.0))
+    load_after = os.getloadavg()
+    print(f"load average at the end: {', '.join(f'{v:.1f}' for v in load_after)}")
+    print("targets (issue 15):")
+    for text, met in verdicts:
+        print(f"  {'met    ' if met else 'NOT met'}  {text}")
 
 
 if __name__ == "__main__":

@@ -365,29 +365,40 @@ class ParameterLayout:
         """J^T W² J (dense, parameters x parameters) and, given residuals ``r``, J^T W² r.
 
         ``row_weights`` W: one weight per residual (all ones by default), e.g. IRLS weights. Built
-        frame by frame from ``jacobian_blocks`` (one small dense product per frame), so its cost
-        is linear in the frames and no residuals x parameters matrix is ever formed.
+        frame by frame from ``jacobian_blocks``: the frames of a block (same columns) are stacked,
+        zero-padded to the most corners, into one batched product (F, W, 2n) @ (F, 2n, W), and the
+        F small W x W results are added into A by one bincount; so its cost is linear in the frames,
+        no residuals x parameters matrix is ever formed and no Python loop runs per frame.
         """
-        n_pix = 2 * self.n_corners
+        n_pix, size = 2 * self.n_corners, self.size
         w = np.ones(n_pix + 2 * len(self.tt_frames)) if row_weights is None else row_weights
-        A = np.zeros((self.size, self.size))
-        g = None if r is None else np.zeros(self.size)
-        wr = None if r is None else w * w * r
+        A = np.zeros(size * size)
+        g = None if r is None else np.zeros(size)
+        w_pix = w[:n_pix].reshape(-1, 2)
+        wr_pix = None if r is None else (w[:n_pix] * r[:n_pix]).reshape(-1, 2)
         for c, cols, vals in self.jacobian_blocks(x, sigma_px):
+            W = cols.shape[1]
             frame = self.corner_frame[c]
-            bounds = np.r_[0, np.flatnonzero(np.diff(frame)) + 1, len(c)]
-            rows = (2 * c[:, None] + np.arange(2)).ravel()
-            V_all = vals.reshape(-1, cols.shape[1]) * w[rows][:, None]
-            for a, b in zip(bounds[:-1], bounds[1:]):
-                V, idx = V_all[2 * a:2 * b], cols[a]
-                A[np.ix_(idx, idx)] += V.T @ V
-                if g is not None:
-                    g[idx] += vals[a:b].reshape(-1, len(idx)).T @ wr[rows[2 * a:2 * b]]
+            starts = np.r_[0, np.flatnonzero(np.diff(frame)) + 1]
+            counts = np.diff(np.r_[starts, len(c)])
+            slot = (np.repeat(np.arange(len(starts)), counts), np.arange(len(c)) - np.repeat(starts, counts))
+            V = np.zeros((len(starts), int(counts.max()), 2, W))
+            V[slot] = vals * w_pix[c][:, :, None]
+            V = V.reshape(len(starts), -1, W)                                   # (F, 2n, W), weighted
+            idx = cols[starts]                                                  # (F, W) columns per frame
+            A += np.bincount((idx[:, :, None] * size + idx[:, None, :]).ravel(),
+                             np.matmul(V.transpose(0, 2, 1), V).ravel(), minlength=size * size)
+            if g is not None:
+                R = np.zeros((len(starts), int(counts.max()), 2))
+                R[slot] = wr_pix[c]
+                g += np.bincount(idx.ravel(), np.einsum("fkw,fk->fw", V, R.reshape(len(starts), -1)).ravel(),
+                                 minlength=size)
+        A = A.reshape(size, size)
         prior = np.arange(2 * len(self.tt_frames))
         inv_sr = 1.0 / self.options.reading_sigma_arcsec
         A[self.o_readings + prior, self.o_readings + prior] += (w[n_pix + prior] * inv_sr) ** 2
         if g is not None:
-            g[self.o_readings + prior] += inv_sr * wr[n_pix + prior]
+            g[self.o_readings + prior] += inv_sr * (w * w * r)[n_pix + prior]
         return A, g
 
     def _turntable_block(self, x: Array, R: Array, J_X: Array) -> tuple[Array, Array, Array]:
