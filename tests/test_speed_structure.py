@@ -218,3 +218,43 @@ def test_prefetched_bytes_are_checked_as_the_loaders_own(rendered_capture, tmp_p
     w, h = load_dataset(folder).manifest.cameras[0].width, load_dataset(folder).manifest.cameras[0].height
     with ImagePrefetch(folder, ["../outside.png"], {"../outside.png": (w, h)}) as outside:
         assert outside.take(tmp_path / "outside.png") is None
+
+
+def _imports_inside(function) -> list[str]:  # noqa: ANN001
+    """Modules a function imports in its body (``import x`` and ``from x import y``), read from its source."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(function)))
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            out.append(node.module)
+        elif isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+    return out
+
+
+def test_the_solve_command_loads_no_service_device_or_scipy_module():
+    """What ``mfns solve`` imports (its module, then what its function imports when it runs): the
+    solver, pydantic, NumPy and OpenCV, none of the web service, the device drivers, the simulators
+    or SciPy."""
+    from cli.solve_commands import solve
+
+    modules = _imports_inside(solve.__wrapped__ if hasattr(solve, "__wrapped__") else solve)
+    assert "solver.image_prefetch" in modules and "solver.pipeline" in modules
+    loaded = _heavy_modules_after("import cli.solve_commands\n" + "\n".join(f"import {m}" for m in modules))
+    assert {"solver", "pydantic", "numpy", "cv2"} <= set(loaded)
+    assert not {"fastapi", "uvicorn", "pymodbus", "harvesters", "serial", "scipy", "service", "drivers",
+                "procedures", "simulators"} & set(loaded), loaded
+
+
+def test_the_prefetch_loads_neither_pydantic_nor_the_solver():
+    """The prefetch starts before pydantic and the solver are imported, so that their import overlaps
+    the decoding: it must not pull them in itself."""
+    loaded = _heavy_modules_after("import solver.image_prefetch")
+    assert set(loaded) == {"cv2", "numpy", "solver"}
+    code = "import solver.image_prefetch, sys\nprint('SOLVER=' + ','.join(sorted(m for m in sys.modules if m.startswith('solver'))))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    assert out.split("SOLVER=")[1].split() == ["solver,solver.image_prefetch"]
