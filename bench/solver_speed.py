@@ -293,7 +293,7 @@ def main() -> None:
         ours_cpu = statistics.median(r[0][2] for r in rows)
         peer_cpu = statistics.median(r[1][2] for r in rows)
         n_frames = len(json.loads((folder / "manifest.json").read_text())["frames"])
-        medians[name] = (ours, n_frames, ours_mb)
+        medians[name] = (ours, n_frames, ours_mb, ours_cpu)
         print(f"{name} ({n_frames} frames), whole process, median of {args.repeat} interleaved pairs:")
         print(f"  mfns solve --method joint  {ours:6.2f} s wall  {ours_cpu:6.2f} s CPU  peak {ours_mb:5.0f} MB   "
               f"(runs: {', '.join(f'{r[0][0]:.2f}' for r in rows)})")
@@ -308,9 +308,12 @@ def main() -> None:
             verdicts.append((f"joint solve well under 1 s (0.5 s of CPU): {joint[0]:.2f} s CPU, {joint[1]:.2f} s wall "
                              "at this load", joint[0] < 0.5))
     if "paper" in medians and "paper-201" in medians:
-        (t63, n63, _), (t201, n201, mb201) = medians["paper"], medians["paper-201"]
-        print(f"{n201} vs {n63} frames: {t201 / t63:.2f}x the time for {n201 / n63:.2f}x the frames")
-        verdicts.append((f"{n201} frames under 3x the {n63}-frame time: {t201 / t63:.2f}x", t201 / t63 < 3.0))
+        (t63, n63, _, c63), (t201, n201, mb201, c201) = medians["paper"], medians["paper-201"]
+        print(f"{n201} vs {n63} frames: {t201 / t63:.2f}x the wall time, {c201 / c63:.2f}x the CPU time "
+              f"for {n201 / n63:.2f}x the frames")
+        verdicts.append((f"{n201} frames under 3x the {n63}-frame time, wall (moves with the load between the two "
+                         f"stations' runs): {t201 / t63:.2f}x", t201 / t63 < 3.0))
+        verdicts.append((f"{n201} frames under 3x the {n63}-frame time, CPU: {c201 / c63:.2f}x", c201 / c63 < 3.0))
         verdicts.append((f"{n201} frames under 500 MB peak: {mb201:.0f} MB", mb201 < 500.0))
     load_after = os.getloadavg()
     print(f"load average at the end: {', '.join(f'{v:.1f}' for v in load_after)}")
