@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import os
 import threading
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import CancelledError, Future, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -119,7 +119,12 @@ class ImagePrefetch:
             if future is None:
                 self._skip.add(key)   # not started: never start it, the caller reads it now
             self._fill()
-        return None if future is None else future.result()
+        if future is None:
+            return None
+        try:
+            return future.result()
+        except (Exception, CancelledError):  # noqa: BLE001 - whatever went wrong here, the caller's own read says
+            return None
 
     def close(self) -> None:
         """Drop what was not taken and stop the threads (idempotent)."""
