@@ -10,6 +10,11 @@ those very bytes (path inside the folder, sha256, PNG header against the camera'
 exactly as it checks bytes it reads itself. A frame the prefetch skipped, failed on or has not
 reached is read and decoded by the caller as before, so the result never depends on it.
 
+The overlap pays where a core is free: at a load average of 40 on the 2 shared cores (both always
+busy with other work) it changed nothing measurable in ``mfns solve`` of the 63-frame station,
+6.58 s against 6.42 s median wall without it over 7 interleaved runs, 2.18 s CPU both, and cost
+27 MB of peak memory (167 MB against 140 MB).
+
 Only ``ahead`` frames are held at a time (each about 1.8 MB: the file and its pixels), so memory
 does not grow with the frames. This module needs only the standard library, NumPy and OpenCV.
 """
