@@ -107,6 +107,7 @@ class StationWorker:
         self._commission_task: asyncio.Task | None = None
         self._commission_stop = threading.Event()  # set when the worker stops: the check ends at the next frame
         self._commission_checks = commission_checks
+        self._commission_stopped_by: str | None = None  # why the check was abandoned (the Stop button)
 
     # --- life cycle (from the API's thread) ------------------------------------------------
 
@@ -439,6 +440,8 @@ class StationWorker:
     async def stop_table(self) -> None:
         """Stop the table now, run or no run: through the open turntable if there is one, else over
         a connection of its own (no camera or accelerometer needed, no busy state in the way)."""
+        if self._commission_task is not None:  # the check's own turntable is stopped as the check is abandoned
+            await self._abandon_commission("the Stop button ended the check (the table was stopped)")
         devices = self._devices
         if devices is not None:
             jog = self._jog
@@ -518,6 +521,19 @@ class StationWorker:
         """A commissioning check owns the devices now."""
         return self._commission_task is not None
 
+    async def _abandon_commission(self, why: str) -> None:
+        """End the running check now: its frame loops end at the next frame, its task is cancelled (a move
+        under way is stopped by the driver as it is abandoned) and its devices are closed on the way out;
+        the report ends interrupted with ``why``."""
+        task = self._commission_task
+        if task is None:
+            return
+        self._commission_stopped_by = why
+        self._commission_stop.set()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
     def _load_commission_report(self) -> dict[str, Any] | None:
         """The last report kept; one the service stopped during is ``interrupted``."""
         try:
@@ -563,6 +579,8 @@ class StationWorker:
         if options.get("write_station_file") and station_path is None:
             raise ValueError(f"the service does not know station {self.name}'s file (it was not given as a file, "
                              "or is a simulated station started in-process): camera set-up can propose, not write")
+        self._commission_stop.clear()
+        self._commission_stopped_by = None
         report = {"station": self.name, "state": "running", "requested_by": requested_by, "started": _now_iso(),
                   "finished": None, "options": dict(options), "checks": [], "verdict": None, "summary": {},
                   "camera_setup": None, "error": None}
@@ -605,7 +623,7 @@ class StationWorker:
                                                "written": written}
             outcome["state"] = "done"
         except asyncio.CancelledError:
-            outcome = {"state": "interrupted", "error": "the service stopped during the check"}
+            outcome = {"state": "interrupted", "error": self._commission_stopped_by or "the service stopped during the check"}
             raise
         except Exception as exc:  # noqa: BLE001 - said in the report, never raised into the loop
             log.exception("station %s: commissioning failed", self.name)

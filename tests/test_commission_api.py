@@ -306,3 +306,20 @@ def test_a_report_file_that_is_json_but_not_a_report_is_none(station_path, tmp_p
                                                    "started": "2026-01-02T03:04:05+00:00", "options": {}}):
         worker.commission_path.write_text(json.dumps(damaged))
         assert worker._load_commission_report() is None, damaged
+
+
+def test_a_stop_during_the_check_ends_it_interrupted_and_frees_the_table(svc, name):
+    """The Stop button during a commissioning check: the check ends (interrupted, saying so), the driver
+    stopping the table on its way out, and the table is free for the technician at once. It used to send
+    the stop over a second connection (a serial line has one owner) while the check went on moving."""
+    home(svc, name)
+    with svc.client(Role.technician) as tech, svc.client(Role.admin) as admin:
+        r = admin.post(f"/api/stations/{name}/commission", json={"frames": 2})
+        assert r.status_code == 202, r.text
+        stop = tech.post(f"/api/stations/{name}/stop")
+        assert stop.status_code == 200, stop.text
+        report = finished(admin, name)
+        assert report["state"] == "interrupted" and "Stop" in report["error"], report
+        jog = tech.post(f"/api/stations/{name}/jog", json={"main_deg": 0, "aux_deg": 0})
+        assert jog.status_code == 200 and jog.json()["reached"]["in_position"], jog.text
+    home(svc, name)
