@@ -706,6 +706,22 @@ def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
 
 # --- all of it ---------------------------------------------------------------------------------
 
+async def _opened_in_thread(open_fn: Callable[[StationFile], "tuple[str, Camera] | None"],
+                            station: StationFile) -> "tuple[str, Camera] | None":
+    """``open_fn(station)`` in a thread; if the caller is abandoned meanwhile, the camera the thread still
+    opens is closed when it returns (nobody else would)."""
+    found = asyncio.ensure_future(asyncio.to_thread(open_fn, station))
+
+    def close_unclaimed(f: asyncio.Future) -> None:
+        if not f.cancelled() and f.exception() is None and f.result() is not None:
+            f.result()[1].close()
+    try:
+        return await asyncio.shield(found)
+    except asyncio.CancelledError:
+        found.add_done_callback(close_unclaimed)
+        raise
+
+
 async def commission(station: StationFile, *, frames: int = 10, move_deg: float = 1.0, move: bool = True,
                      noise_samples: int = 20, progress: Callable[[Check], None] | None = None,
                      stop: threading.Event | None = None) -> list[Check]:
@@ -720,7 +736,7 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
             if progress is not None:
                 progress(c)
 
-    viewer_camera = await asyncio.to_thread(_camera_seeing_the_board, station) if move else None
+    viewer_camera = await _opened_in_thread(_camera_seeing_the_board, station) if move else None
     try:
         viewer = None
         if viewer_camera is not None:

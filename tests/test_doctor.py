@@ -352,3 +352,35 @@ def test_the_packet_check_claims_no_bandwidth_it_could_not_know():
     assert "39.3 MB/s" in known.detail
     # the link check counts only the cameras whose stream is known
     assert link_check({"x": unknown.values, "z": known.values}).values["per_camera"].keys() == {"z"}
+
+
+def test_a_check_abandoned_while_it_looks_for_the_board_closes_the_camera_it_opened(sf, monkeypatch):
+    """The check is abandoned (the Stop button, the service stopping) while a thread opens the camera that
+    sees the board: the camera that thread returns is closed, not left open with no owner (a GigE camera
+    held open refuses the next one to open it). A stand-in camera, so no device is needed."""
+    import threading
+
+    import procedures.commissioning as commissioning
+
+    entered, release, closed = threading.Event(), threading.Event(), threading.Event()
+
+    class Opened:
+        def close(self):
+            closed.set()
+
+    def slow_to_find(station):
+        entered.set()
+        release.wait(10)
+        return BOARD_CAMERA, Opened()
+    monkeypatch.setattr(commissioning, "_camera_seeing_the_board", slow_to_find)
+
+    async def abandon():
+        task = asyncio.create_task(commission(sf, frames=2))
+        assert await asyncio.to_thread(entered.wait, 10)  # the thread is opening the camera
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        release.set()
+        await asyncio.to_thread(closed.wait, 10)
+    asyncio.run(abandon())
+    assert closed.is_set()
