@@ -79,8 +79,14 @@ schemathesis.openapi.media_type("application/zip", capture_zips())
 def fuzzed_service(tmp_path_factory):
     with StationThread(brisk("paper", 5), 5) as st, \
             ServiceThread(tmp_path_factory.mktemp("fuzz"), [st.station_file()],
-                          worker_options={"sequence": lambda _config: []}) as svc:
+                          worker_options={"sequence": lambda _config: [], "commission_checks": no_checks}) as svc:
         yield svc
+
+
+async def no_checks(_station, **_options) -> list:
+    """The fuzzer reaches POST .../commission as an admin: the route is under test, not the doctor's
+    checks (tests/test_commission_api.py runs those), so a commissioning here checks nothing."""
+    return []
 
 
 def test_no_operation_answers_5xx_or_off_schema(fuzzed_service):
