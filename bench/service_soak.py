@@ -102,6 +102,7 @@ def main() -> None:
                     p.wait(60)
         log_text = (work / "service.log").read_text(errors="replace")
         log_lines = log_text.count("\n")
+        send_warnings = log_text.count("socket.send() raised exception")
         if args.show_log:
             print(log_text[-3000:])
     print(f"baseline: fds {figures.baseline_fds}, RSS {figures.baseline_rss_kb / 1024:.1f} MB, "
@@ -111,7 +112,8 @@ def main() -> None:
           f"{' e.g. ' + figures.errors[0] if figures.errors else ''}")
     print(f"worst after a burst: fds {100 * figures.worst('fds'):+.1f} %, RSS {100 * figures.worst('rss_kb'):+.1f} %, "
           f"threads {100 * figures.worst('threads'):+.1f} %; run {state}{' (capturing)' if still else ''}; service alive {alive}; "
-          f"service log {log_lines} lines")
+          f"service log {log_lines} lines, {send_warnings} 'socket.send() raised exception' "
+          f"({send_warnings / max(1, (args.bursts + args.warmup) * args.streams):.2f} per dropped stream)")
     met = (figures.server_errors == 0 and not figures.errors and figures.worst("fds") <= 0.10
            and figures.worst("rss_kb") <= 0.10 and alive)
     print("targets met" if met else "targets NOT met")

@@ -196,13 +196,49 @@ def _sse(event: EventRecord) -> bytes:
     return (f"id: {event.seq}\n" if event.seq else "").encode() + f"event: {event.type}\ndata: {data}\n\n".encode()
 
 
-async def _stored_events(hub: "Hub", run_id: str, after: int) -> AsyncIterator[bytes]:
-    """What the store holds after ``after``, then the end (a finished run, or one this service does not drive)."""
+def _ends_run(event: EventRecord) -> bool:
+    return event.type == "state" and event.payload.get("state") in _TERMINAL_VALUES
+
+
+_TERMINAL_VALUES = {s.value for s in TERMINAL}
+
+
+def _replay_page(hub: "Hub", run_id: str, after: int, *, stop_at_end: bool) -> tuple[bytes, int, bool]:
+    """The stored events after seq ``after`` (at most ``SSE_REPLAY_PAGE``) as one chunk of SSE
+    frames, the seq of the last one (``after`` if none) and whether it is the run's terminal
+    ``state`` event (with ``stop_at_end`` the page stops there).
+
+    Called in a worker thread: the event records live only there (a few threads at a time), and
+    a stream holds one bytes object per page. A hundred streams replaying at once held a page of
+    records each before, and the interpreter kept the arenas of that peak, which grew with the
+    run's history (issue 14: RSS +16 % after 20 bursts)."""
+    parts: list[bytes] = []
     last = after
-    while batch := await asyncio.to_thread(hub.store.events, run_id, last):
-        for e in batch:
-            last = e.seq
-            yield _sse(e)
+    for event in hub.store.events(run_id, after, SSE_REPLAY_PAGE):
+        parts.append(_sse(event))
+        last = event.seq
+        if stop_at_end and _ends_run(event):
+            return b"".join(parts), last, True
+    return b"".join(parts), last, False
+
+
+async def _gone(request: Request) -> bool:
+    """Whether the client went away; asked before every write. The question takes a turn of the
+    event loop, in which uvicorn learns of a lost connection (and drops what is sent to it
+    afterwards), so at most one write goes to a dead socket: asyncio logs "socket.send() raised
+    exception." from the fifth one on."""
+    return await request.is_disconnected()
+
+
+async def _stored_events(hub: "Hub", request: Request, run_id: str, after: int) -> AsyncIterator[bytes]:
+    """What the store holds after ``after``, page by page, then the end (a finished run, or one
+    this service does not drive)."""
+    last = after
+    while True:
+        chunk, last, _ = await asyncio.to_thread(_replay_page, hub, run_id, last, stop_at_end=False)
+        if not chunk or await _gone(request):
+            return
+        yield chunk
 
 
 @router.get("/runs/{run_id}/events/stream", summary="Live events (Server-Sent Events); resumes after Last-Event-ID",
@@ -212,7 +248,8 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
                            _: Caller = Depends(auth.viewer)) -> StreamingResponse:
     """The stream ends after the run's terminal ``state`` event; for a run already finished, after
     what follows Last-Event-ID (nothing, when the client had it all: it does not wait for more).
-    A client that goes away is noticed within ``SSE_POLL_S`` and its subscription closed."""
+    A client that goes away is noticed before the next write (within ``SSE_POLL_S`` when no event
+    comes) and its subscription closed, without a write to its dead socket."""
     hub = hub_of(request)
     record = await asyncio.to_thread(get_run, hub, run_id)
     start = after if after is not None else int(last_event_id) if (last_event_id or "").isdigit() else 0
@@ -228,32 +265,38 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
             subscription.close()
             subscription = None
     if subscription is None:
-        return StreamingResponse(_stored_events(hub, run_id, start), media_type="text/event-stream",
+        return StreamingResponse(_stored_events(hub, request, run_id, start), media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store"})
+
+    async def replay(after: int) -> AsyncIterator[tuple[bytes, int, bool]]:
+        """Pages of stored events after ``after`` until the store has no more, the run's end, or
+        the client is gone: (chunk, its last seq, whether it ends the run)."""
+        while True:
+            chunk, last, end = await asyncio.to_thread(_replay_page, hub, run_id, after, stop_at_end=True)
+            if not chunk or await _gone(request):
+                return
+            yield chunk, last, end
+            if end:
+                return
+            after = last
 
     async def stream() -> AsyncIterator[bytes]:
         loop = asyncio.get_running_loop()
         last, quiet_s, looked = start, 0.0, loop.time()
-        terminal = {s.value for s in TERMINAL}
         try:
             yield b"retry: 2000\n\n"
             # first what the store holds after ``start`` (the subscription keeps what comes meanwhile)
-            while batch := await asyncio.to_thread(hub.store.events, run_id, last, SSE_REPLAY_PAGE):
-                for n, e in enumerate(batch, start=1):
-                    last = e.seq
-                    yield _sse(e)
-                    if e.type == "state" and e.payload.get("state") in terminal:
-                        return
-                    # a client gone is noticed within ten events: writes to it only fill the log
-                    if n % 10 == 0 and await request.is_disconnected():
-                        return
-                if await request.is_disconnected():
+            async for chunk, last, end in replay(last):
+                yield chunk
+                if end:
                     return
+            if await _gone(request):
+                return
             while True:
                 # the server drops what is sent to a client gone, without an error: look, busy or not
                 if loop.time() - looked >= SSE_POLL_S:
                     looked = loop.time()
-                    if await request.is_disconnected():
+                    if await _gone(request):
                         return
                 try:
                     event = await asyncio.wait_for(subscription.__anext__(), SSE_POLL_S)
@@ -261,20 +304,22 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
                     quiet_s += SSE_POLL_S
                     if quiet_s >= SSE_KEEPALIVE_S:
                         quiet_s = 0.0
+                        if await _gone(request):
+                            return
                         yield b": keep-alive\n\n"
                     continue
                 except StopAsyncIteration:
                     return
                 if event.type == "lagged":  # the buffer overflowed: fill the gap from the store, in order
-                    while batch := await asyncio.to_thread(hub.store.events, run_id, last):
-                        for e in batch:
-                            last = e.seq
-                            yield _sse(e)
-                            if e.type == "state" and e.payload.get("state") in {s.value for s in TERMINAL}:
-                                return
+                    async for chunk, last, end in replay(last):
+                        yield chunk
+                        if end:
+                            return
                     continue
                 if event.seq <= last:
                     continue
+                if await _gone(request):
+                    return
                 last = event.seq
                 yield _sse(event)
         finally:

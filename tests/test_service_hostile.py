@@ -4,7 +4,9 @@ stream lets go of what it held; a jog during a paused run says what to do."""
 
 from __future__ import annotations
 
+import logging
 import os
+import time
 
 import httpx
 import pytest
@@ -162,3 +164,58 @@ def test_dropped_streams_let_go_of_their_subscriptions(svc):
         wait_for(lambda: len(worker.engine._subscriptions) <= before, timeout_s=30, what="the subscriptions to close")
         c.post(f"/api/runs/{run_id}/abort")
         wait_for(lambda: _state(c, run_id) == "aborted", what="the abort")
+
+
+class _Records(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+def _open_and_drop(url: str, path: str, n: int) -> list[int]:
+    """``n`` streams of ``path`` opened at once, each dropped after its first bytes; their statuses."""
+    import asyncio
+
+    async def main() -> list[int]:
+        async with httpx.AsyncClient(base_url=url, headers=headers(Role.viewer), timeout=30,
+                                     limits=httpx.Limits(max_connections=n, max_keepalive_connections=0)) as client:
+            async def one() -> int:
+                async with client.stream("GET", path) as r:
+                    async for _ in r.aiter_bytes():
+                        break
+                    return r.status_code
+
+            return await asyncio.gather(*(one() for _ in range(n)))
+
+    return asyncio.run(main())
+
+
+def test_dropped_streams_of_a_long_run_end_quietly(svc):
+    """100 streams dropped while the run waits (live), 100 after it ended (stored only), its history
+    600 events long (a capture's progress): no "socket.send() raised exception." in the log (there
+    were 2.8 to 4.8 per dropped stream while a run captured), and the stream of a client that stays
+    still brings every event, once, in order."""
+    with svc.client(Role.technician) as c:
+        run_id = c.post("/api/runs", json={"config": FAST}).json()["id"]
+        wait_for(lambda: _state(c, run_id) == "waiting_for_operator", what="the preparation prompt")
+        for i in range(600):  # what a long capture leaves in the store
+            svc.hub.store.append_event(run_id, "progress", {"step": "turntable_capture", "done": i, "total": 600,
+                                                            "message": f"frame {i} of camera a at {i * 0.6:.1f} deg"})
+        records = _Records()
+        logging.getLogger("asyncio").addHandler(records)
+        try:
+            live = _open_and_drop(svc.url, f"/api/runs/{run_id}/events/stream", 100)
+            c.post(f"/api/runs/{run_id}/abort")
+            wait_for(lambda: _state(c, run_id) == "aborted", what="the abort")
+            stored = _open_and_drop(svc.url, f"/api/runs/{run_id}/events/stream", 100)
+            time.sleep(1.0)  # what the server writes after the drops has been written
+        finally:
+            logging.getLogger("asyncio").removeHandler(records)
+        events = c.get(f"/api/runs/{run_id}/events", params={"limit": 10_000}).json()
+    assert live == [200] * 100 and stored == [200] * 100
+    assert not [m for m in records.messages if "socket.send() raised exception" in m], records.messages[:3]
+    ids = [line for line in _stream(svc, run_id) if line.startswith("id:")]
+    assert ids == [f"id: {e['seq']}" for e in events] and len(ids) > 600
