@@ -2,13 +2,15 @@
 (RLIMIT_NOFILE in preexec_fn), a run capturing at the paper station's own speed, and 20 bursts
 of 300 concurrent GETs (100 at a time, a connection each), each followed by 100 SSE streams
 opened and dropped: no 5xx, and after each burst the service's file descriptors and RSS are
-back within 10 % of their baseline (taken after two warm-up bursts). The figures are printed;
-bench/service_soak.py is the long version. Before the fix, the fourth such burst (with the
-idle pauses that let the server's worker threads be replaced) answered 277 of 400 with 500.
+back within 10 % of their baseline (taken after two warm-up bursts); the dropped streams leave
+no "socket.send() raised exception." in its log. The figures are printed; bench/service_soak.py
+is the long version. Before the fix, the fourth such burst (with the idle pauses that let the
+server's worker threads be replaced) answered 277 of 400 with 500.
 
-Not met yet: RSS. While the run captures it still creeps by about 1 MB a burst (+15.6 % after 20
-bursts in one run, +18.8 % in another; +3.6 % once the run had stopped capturing), so RSS is held
-to 25 % here, not the issue's 10 %."""
+RSS crept by about 1 MB a burst while a run captured (+16 % after 20 bursts): each of the 100
+dropped streams replayed a page of the run's history as event records at once, and the
+interpreter kept the arenas of that peak, which grew with the history. Pages are now built
+into bytes in the (few) worker threads."""
 
 from __future__ import annotations
 
@@ -64,16 +66,18 @@ def test_twenty_bursts_and_dropped_streams_while_a_run_captures_leave_nothing_be
     finally:
         service.terminate()
         service.wait(60)
+    log = (tmp_path / "service.log").read_text(errors="replace")
     print(f"soak: {len(figures.after)} bursts in {elapsed:.0f} s, {len(figures.statuses)} answers, "
           f"5xx {figures.server_errors}; baseline fds {figures.baseline_fds}, RSS "
           f"{figures.baseline_rss_kb / 1024:.1f} MB; worst fds {100 * figures.worst('fds'):+.1f} %, RSS "
-          f"{100 * figures.worst('rss_kb'):+.1f} %; the run {run['state']} with {frames} frames")
+          f"{100 * figures.worst('rss_kb'):+.1f} %; the run {run['state']} with {frames} frames; service log "
+          f"{log.count(chr(10))} lines")
     assert figures.server_errors == 0 and not figures.errors, (figures.server_errors, figures.errors[:3])
     assert set(figures.statuses) <= {200, 404}
     for row in figures.after:
         assert row["fds"] <= 1.1 * figures.baseline_fds, row
-        assert row["rss_kb"] <= 1.25 * figures.baseline_rss_kb, row  # the issue's 10 %: not met yet (docstring)
+        assert row["rss_kb"] <= 1.1 * figures.baseline_rss_kb, row
     assert run["state"] in ("running", "done"), run["message"]  # it captured all along, untroubled
     assert frames > 0
-    log = (tmp_path / "service.log").read_text(errors="replace")
     assert "Too many open files" not in log and "Traceback" not in log, log[-3000:]
+    assert "socket.send() raised exception" not in log, log[-3000:]  # 2.8 to 4.8 per dropped stream before
