@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections import Counter
 
 import httpx
 import pytest
@@ -219,3 +220,68 @@ def test_dropped_streams_of_a_long_run_end_quietly(svc):
     assert not [m for m in records.messages if "socket.send() raised exception" in m], records.messages[:3]
     ids = [line for line in _stream(svc, run_id) if line.startswith("id:")]
     assert ids == [f"id: {e['seq']}" for e in events] and len(ids) > 600
+
+
+def test_a_burst_of_posts_and_actions_on_a_capturing_run_gives_no_5xx_and_a_consistent_run(svc):
+    """300 POSTs at once, 50 at a time, while the run captures: pause and resume from many clients
+    (every 50th an abort), runs scheduled for later, and bodies that must be refused. No 5xx; the run
+    ends aborted through allowed transitions only, its events numbered without gap, no step left
+    running; the scheduled runs are queued, and aborted afterwards."""
+    import asyncio
+
+    from procedures.store import ALLOWED, RunState
+
+    with svc.client(Role.admin) as c:
+        config = {**FAST, "turntable_frames_per_camera": 40}
+        run_id = c.post("/api/runs", json={"config": config}).json()["id"]
+        wait_for(lambda: c.get(f"/api/runs/{run_id}").json()["prompt"], what="the preparation prompt")
+        assert c.post(f"/api/runs/{run_id}/confirm", json={"step": "preparation", "inputs": {}}).status_code == 200
+        wait_for(lambda: any(s["name"] == "turntable_capture" and s["state"] == "running"
+                             for s in c.get(f"/api/runs/{run_id}").json()["steps"]), what="the capture")
+
+        def request(i: int) -> tuple[str, dict | None]:
+            if i % 50 == 49:
+                return f"/api/runs/{run_id}/abort", None
+            kind = i % 5
+            if kind in (0, 1):
+                return f"/api/runs/{run_id}/{'pause' if kind == 0 else 'resume'}", None
+            if kind == 2:
+                return "/api/runs", {"config": FAST, "scheduled_for": "2999-01-01T00:00:00Z"}
+            if kind == 3:
+                return "/api/runs", {"config": {"turntable_frames_per_camera": -1}}
+            return f"/api/runs/{run_id}/redo", {"step": "no-such-step"}
+
+        async def burst() -> list[tuple[str, int, str]]:
+            sem = asyncio.Semaphore(50)
+            async with httpx.AsyncClient(base_url=svc.url, headers=headers(Role.admin), timeout=60,
+                                         limits=httpx.Limits(max_connections=50, max_keepalive_connections=0)) as a:
+                async def one(i: int) -> tuple[str, int, str]:
+                    path, body = request(i)
+                    async with sem:
+                        r = await a.post(path, json=body) if body is not None else await a.post(path)
+                    return path, r.status_code, r.text
+
+                return await asyncio.gather(*(one(i) for i in range(300)))
+
+        answers = asyncio.run(burst())
+        wait_for(lambda: _state(c, run_id) in ("aborted", "failed"), what="the abort")
+        run = c.get(f"/api/runs/{run_id}").json()
+        events = c.get(f"/api/runs/{run_id}/events", params={"limit": 10_000}).json()
+        scheduled = [r for r in c.get("/api/runs", params={"limit": 1000}).json()
+                     if r["state"] == "queued" and r["scheduled_for"]]
+        for r in scheduled:
+            assert c.post(f"/api/runs/{r['id']}/abort").status_code == 200
+    assert not [a for a in answers if a[1] >= 500], [a for a in answers if a[1] >= 500][:3]
+    assert {code for _, code, _ in answers} <= {200, 201, 409, 422}, sorted({code for _, code, _ in answers})
+    print(sorted(Counter((p.rsplit("/", 1)[-1], code) for p, code, _ in answers).items()))
+    assert {code for path, code, _ in answers if path.endswith("/redo")} <= {409, 422}
+    for action in ("pause", "resume", "abort"):  # each was carried out at least once, and refused when it could not be
+        assert 200 in {code for path, code, _ in answers if path.endswith(f"/{action}")}, action
+    assert sum(code == 201 for path, code, _ in answers if path == "/api/runs") == 60 == len(scheduled)
+    assert run["state"] == "aborted", run["message"]
+    assert [e["seq"] for e in events] == list(range(1, len(events) + 1))
+    states = [RunState(e["payload"]["state"]) for e in events if e["type"] == "state"]
+    for before, after in zip(states, states[1:]):
+        assert after in ALLOWED[before], (before, after, states)
+    assert states[-1] is RunState.aborted
+    assert not [s for s in run["steps"] if s["state"] == "running"], run["steps"]
