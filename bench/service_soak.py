@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 import tempfile
 import time
 from pathlib import Path
@@ -27,13 +28,32 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from service_helpers import free_port  # noqa: E402
-from soak_client import SOAK_TOKEN, soak, start_service, wait_up  # noqa: E402
+from soak_client import SOAK_TOKEN, post_burst, soak, start_service, wait_up  # noqa: E402
+from procedures.store import ALLOWED, RunState  # noqa: E402
 
 
 
 def capturing(client: httpx.Client, run_id: str) -> bool:
     steps = client.get(f"/api/runs/{run_id}").json()["steps"]
     return any(s["name"] == "turntable_capture" and s["state"] == "running" for s in steps)
+
+
+def post_bursts(c: httpx.Client, url: str, run_id: str, bursts: int, n: int):  # noqa: ANN201
+    """``bursts`` bursts of ``n`` POSTs on the capturing run (pause, resume), scheduled runs and
+    refused bodies; after each, the run is resumed if a pause was left."""
+    from soak_client import BurstFigures
+    total = BurstFigures()
+    mix = [(f"/api/runs/{run_id}/pause", None), (f"/api/runs/{run_id}/resume", None),
+           ("/api/runs", {"config": {"skip": ["levelling"]}, "scheduled_for": "2999-01-01T00:00:00Z"}),
+           ("/api/runs", {"config": {"turntable_frames_per_camera": -1}}),
+           (f"/api/runs/{run_id}/redo", {"step": "no-such-step"})]
+    for _ in range(bursts):
+        b = post_burst(url, [mix[i % len(mix)] for i in range(n)])
+        total.statuses += b.statuses
+        total.errors += b.errors
+        if c.get(f"/api/runs/{run_id}").json()["state"] == "paused":
+            c.post(f"/api/runs/{run_id}/resume")
+    return total
 
 
 def main() -> None:
@@ -49,6 +69,9 @@ def main() -> None:
     ap.add_argument("--nofile", type=int, default=256, help="the service's open-file limit")
     ap.add_argument("--idle", type=float, default=0.0, help="seconds of quiet after each burst (over 10: the "
                     "server's idle worker threads end and new ones serve the next burst)")
+    ap.add_argument("--post-bursts", type=int, default=0, help="then this many bursts of --requests POSTs (pause "
+                    "and resume of the capturing run from many clients, runs scheduled for later, bodies to refuse), "
+                    "50 at a time; the run's transitions are checked afterwards")
     ap.add_argument("--show-log", action="store_true", help="print the start of the service log")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -89,11 +112,24 @@ def main() -> None:
                                    f"  fds over the baseline: {row['extra_fds'] or 'none'}",
                                    flush=True))
                 elapsed = time.monotonic() - t0
+                posts = post_bursts(c, url, run_id, args.post_bursts, args.requests)
                 run = c.get(f"/api/runs/{run_id}").json()
                 state = run["state"] + (f" ({run['message']})" if run["state"] == "failed" else "")
                 still = capturing(c, run_id)
                 if state not in ("done", "failed", "aborted"):
                     c.post(f"/api/runs/{run_id}/abort")
+                if args.post_bursts:
+                    deadline = time.monotonic() + 60
+                    while c.get(f"/api/runs/{run_id}").json()["state"] not in ("done", "failed", "aborted") and \
+                            time.monotonic() < deadline:
+                        time.sleep(0.2)
+                    events = c.get(f"/api/runs/{run_id}/events", params={"limit": 10_000}).json()
+                    states = [RunState(e["payload"]["state"]) for e in events if e["type"] == "state"]
+                    wrong = [(a.value, b.value) for a, b in zip(states, states[1:]) if b not in ALLOWED[a]]
+                    gaps = [e["seq"] for e in events] != list(range(1, len(events) + 1))
+                    for r in c.get("/api/runs", params={"limit": 1000}).json():
+                        if r["state"] == "queued" and r["scheduled_for"]:
+                            c.post(f"/api/runs/{r['id']}/abort")
             alive = service.poll() is None
         finally:
             for p in (service, sim):
@@ -114,7 +150,13 @@ def main() -> None:
           f"threads {100 * figures.worst('threads'):+.1f} %; run {state}{' (capturing)' if still else ''}; service alive {alive}; "
           f"service log {log_lines} lines, {send_warnings} 'socket.send() raised exception' "
           f"({send_warnings / max(1, (args.bursts + args.warmup) * args.streams):.2f} per dropped stream)")
-    met = (figures.server_errors == 0 and not figures.errors and figures.worst("fds") <= 0.10
+    if args.post_bursts:
+        print(f"{args.post_bursts} bursts x {args.requests} POSTs: {len(posts.statuses)} answers "
+              f"{dict(sorted(Counter(posts.statuses).items()))}, 5xx {len(posts.server_errors)}, client errors "
+              f"{len(posts.errors)}; the run then {len(states)} state events, disallowed transitions {wrong or 'none'}, "
+              f"seq gaps {'yes' if gaps else 'none'}")
+    met = (figures.server_errors == 0 and (not args.post_bursts or (not posts.server_errors and not posts.errors
+                                                                   and not wrong and not gaps)) and not figures.errors and figures.worst("fds") <= 0.10
            and figures.worst("rss_kb") <= 0.10 and alive)
     print("targets met" if met else "targets NOT met")
     sys.exit(0 if met else 1)

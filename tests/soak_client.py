@@ -120,6 +120,30 @@ def burst(url: str, paths: list[str], n: int = 300, concurrency: int = 100) -> B
     return figures
 
 
+async def _post_burst(url: str, requests: list[tuple[str, dict | None]], concurrency: int,
+                      figures: BurstFigures) -> None:
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=0)
+    sem = asyncio.Semaphore(concurrency)
+    async with httpx.AsyncClient(base_url=url, headers={"Authorization": f"Bearer {SOAK_TOKEN}"}, limits=limits,
+                                 timeout=httpx.Timeout(60, connect=10)) as client:
+        async def one(path: str, body: dict | None) -> None:
+            async with sem:
+                try:
+                    r = await (client.post(path, json=body) if body is not None else client.post(path))
+                    figures.statuses.append(r.status_code)
+                except httpx.HTTPError as exc:
+                    figures.errors.append(f"{type(exc).__name__}: {exc}")
+
+        await asyncio.gather(*(one(path, body) for path, body in requests))
+
+
+def post_burst(url: str, requests: list[tuple[str, dict | None]], concurrency: int = 50) -> BurstFigures:
+    """POST each (path, JSON body or None) of ``requests``, ``concurrency`` at a time, a connection each."""
+    figures = BurstFigures()
+    asyncio.run(_post_burst(url, requests, concurrency, figures))
+    return figures
+
+
 async def _open_and_drop(url: str, path: str, n: int, figures: BurstFigures) -> None:
     limits = httpx.Limits(max_connections=n + 10, max_keepalive_connections=0)
     async with httpx.AsyncClient(base_url=url, headers={"Authorization": f"Bearer {SOAK_TOKEN}"}, limits=limits,
