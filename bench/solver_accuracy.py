@@ -9,13 +9,22 @@ the truth, and for joint the mean reported σ, the Cramér-Rao σ and the ratios
 RMS/σ, beside the paper's Table 3 "Error" column.
 
     .venv/bin/python bench/solver_accuracy.py [--seeds 20] [--scenarios paper,paper-misaligned,random]
+
+With --render the captures are rendered once into bench/out/render/<optics>/<scenario>-<seed>/
+and reused; ``--optics sharp|harsh`` sets every camera's optics (simulators.scene.OPTICS_PRESETS)
+and ``--stations N`` is the number of seeds. Then the corners' error against the truth
+projection is measured (the corner noise actually there), the Cramér-Rao bound is taken at it,
+and the pooled honesty of σ over the extrinsic components (each camera's rotation about the
+body axes and position) is printed against the issue's targets:
+
+    .venv/bin/python bench/solver_accuracy.py --render --optics harsh --stations 20 --scenarios random
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -33,7 +42,11 @@ from solver.dataset import Dataset, load_dataset  # noqa: E402
 from solver.frames import matrix_to_euler213, rotation_error_body_deg, rvec_tvec_to_pose  # noqa: E402
 from solver.intrinsics import calibrate_intrinsics  # noqa: E402
 from solver.model import FrameObservation  # noqa: E402
-from solver.pipeline import Detected, detect_dataset, nominal_euler, solve_paper_dataset  # noqa: E402
+from solver.camera import PinholeCamera  # noqa: E402
+from solver.detection import detect_many  # noqa: E402
+from solver.pipeline import Detected, nominal_euler, solve_paper_dataset  # noqa: E402
+
+RENDER_CACHE = Path(__file__).resolve().parent / "out" / "render"
 
 CAMERAS = ("x", "y", "z")
 # The paper's Table 3 "Error" column (1σ): Euler angles (deg) and positions (mm).
@@ -51,11 +64,38 @@ def synthetic(scenario_name: str, seed: int) -> tuple[Dataset, list[FrameObserva
     return Dataset(root=Path("."), manifest=manifest), observations
 
 
-def rendered(scenario_name: str, seed: int, folder: Path) -> tuple[Dataset, list[FrameObservation]]:
-    out = folder / f"{scenario_name}-{seed}"
-    write_capture(load_scenario(scenario_name, seed), out, seed=seed, workers=1)
+def rendered(scenario_name: str, seed: int, optics: str, detect_options: dict
+             ) -> tuple[Dataset, list[FrameObservation]]:
+    """The station's capture rendered with ``optics`` (cached in bench/out/render/) and its detected corners."""
+    out = RENDER_CACHE / optics / f"{scenario_name}-{seed}"
+    if not (out / "manifest.json").exists():
+        tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+        write_capture(load_scenario(scenario_name, seed).with_optics(optics), tmp, seed=seed, workers=1)
+        tmp.rename(out)
     ds = load_dataset(out)
-    return ds, detect_dataset(ds, workers=1).observations
+    detections = detect_many([(f.id, (lambda f=f: ds.load_image(f))) for f in ds.manifest.frames],
+                             ds.manifest.board, workers=1, **detect_options)
+    obs = []
+    for f in ds.manifest.frames:
+        d = detections[f.id]
+        if d.ok:
+            reading = None if f.turntable_deg is None else (f.turntable_deg.main, f.turntable_deg.aux)
+            obs.append(FrameObservation(f.id, f.camera, f.kind, reading, d.object_points, d.image_points))
+    return ds, obs
+
+
+def corner_errors(ds: Dataset, obs: list[FrameObservation]) -> np.ndarray:
+    """Detected minus true corners (N, 2) px over all frames: the truth projection of each corner."""
+    truth = ds.truth_result()
+    frames = ds.truth_frames()
+    sizes = {c.id: (c.width, c.height) for c in ds.manifest.cameras}
+    out = []
+    for f in obs:
+        cam = PinholeCamera.from_intrinsics(truth.cameras[f.camera_id].intrinsics, *sizes[f.camera_id])
+        C_k_w, r_wk_w = rvec_tvec_to_pose(frames[f.frame_id].rvec, frames[f.frame_id].tvec_mm)
+        uv, _ = cam.project_world(f.object_points, C_k_w, r_wk_w)
+        out.append(f.image_points - uv)
+    return np.vstack(out)
 
 
 def opencv_hand_eye(ds: Dataset, obs: list[FrameObservation]) -> dict:
@@ -133,19 +173,25 @@ def sigmas_of(result, bound) -> tuple[dict, dict]:
     return rep, crlb
 
 
-def one_trial(args: tuple[str, int, str | None]) -> dict:
-    scenario_name, seed, render_dir = args
-    ds, obs = rendered(scenario_name, seed, Path(render_dir)) if render_dir else synthetic(scenario_name, seed)
+def one_trial(args: tuple[str, int, str | None, dict]) -> dict:
+    scenario_name, seed, optics, detect_options = args
+    ds, obs = rendered(scenario_name, seed, optics, detect_options) if optics else synthetic(scenario_name, seed)
     truth = ds.truth_result()
     nominal = nominal_euler(ds)
     sizes = {c.id: (c.width, c.height) for c in ds.manifest.cameras}
     t0 = time.perf_counter()
     joint, solution = calibrate_joint(obs, sizes, ds.manifest.gauge, nominal_euler=nominal)
     t_joint = time.perf_counter() - t0
-    out = {"joint": errors_of(rig_of_result(joint), truth, nominal), "t_joint": t_joint}
-    out["sigma"], out["crlb"] = sigmas_of(joint, cramer_rao(ds, solution.sigma_px if render_dir else
-                                                           load_scenario(scenario_name, seed).corner_noise_px,
-                                                           observations=obs))
+    out = {"joint": errors_of(rig_of_result(joint), truth, nominal), "t_joint": t_joint,
+           "sigma_px": solution.sigma_px, "sigma_scale": float(getattr(solution, "sigma_scale", 1.0))}
+    if optics:
+        e = corner_errors(ds, obs)
+        out["corner_rms_px"] = float(np.sqrt(np.mean(e ** 2)))
+        out["corner_bias_px"] = np.mean(e, axis=0)
+        noise = out["corner_rms_px"]
+    else:
+        noise = load_scenario(scenario_name, seed).corner_noise_px
+    out["sigma"], out["crlb"] = sigmas_of(joint, cramer_rao(ds, noise, observations=obs))
     try:
         out["paper"] = errors_of(rig_of_result(solve_paper_dataset(ds, Detected(obs))), truth, nominal)
     except ValueError as exc:
@@ -207,23 +253,60 @@ def report(scenario_name: str, trials: list[dict]) -> None:
     hi = max(c[1] for c in calib)
     print(f"joint: RMS error / mean reported σ between {lo:.2f} and {hi:.2f} over the extrinsic components; target 0.8..1.25")
     print(f"joint solve time: mean {np.mean([t['t_joint'] for t in trials]):.2f} s")
+    pooled(trials)
+
+
+EXTRINSIC_KEYS = [f"{c}.{g}" for c in CAMERAS for g in ("rotation_body", "position")]
+
+
+def pooled(trials: list[dict]) -> None:
+    """Pooled σ honesty and accuracy over the extrinsic components, against the issue's targets."""
+    z = np.concatenate([np.ravel(t["joint"][k]) / np.ravel(t["sigma"][k]) for t in trials for k in EXTRINSIC_KEYS])
+    b = np.concatenate([np.ravel(t["joint"][k]) / np.ravel(t["crlb"][k]) for t in trials for k in EXTRINSIC_KEYS])
+    n = len(z)
+    rms_z, rms_b = float(np.sqrt(np.mean(z ** 2))), float(np.sqrt(np.mean(b ** 2)))
+    over2, over3 = float(np.mean(np.abs(z) > 2)), float(np.mean(np.abs(z) > 3))
+    sig = np.array([t["sigma_px"] for t in trials])
+    print(f"pooled over {len(trials)} stations, {n} extrinsic components (C_k^b about the body axes, r_bk^b):")
+    if "corner_rms_px" in trials[0]:
+        meas = np.array([t["corner_rms_px"] for t in trials])
+        bias = np.array([t["corner_bias_px"] for t in trials])
+        print(f"  corner error against the truth: RMS {np.sqrt(np.mean(meas ** 2)):.4f} px per coordinate "
+              f"(stations {meas.min():.4f}..{meas.max():.4f}), mean (bias) {np.mean(bias, axis=0).round(4).tolist()} px; "
+              f"solve's σ_px {np.sqrt(np.mean(sig ** 2)):.4f}")
+    else:
+        print(f"  solve's σ_px {np.sqrt(np.mean(sig ** 2)):.4f}")
+    scale = np.array([t["sigma_scale"] for t in trials])
+    if np.any(scale != 1.0):
+        print(f"  σ scale from the solve's systematic check: median {np.median(scale):.3f}, range {scale.min():.3f}..{scale.max():.3f}")
+    print(f"  σ honesty RMS(err/σ) {rms_z:.3f}  (target 0.85..1.15: {'met' if 0.85 <= rms_z <= 1.15 else 'NOT met'})")
+    print(f"  |err/σ| > 2: {100 * over2:.1f} % (4.6 % expected); > 3: {100 * over3:.2f} % (target <= 1 %: "
+          f"{'met' if over3 <= 0.01 else 'NOT met'}); worst {np.abs(z).max():.2f}σ")
+    print(f"  accuracy RMS(err/CRLB at the measured corner noise) {rms_b:.3f}  (target <= 1.2: "
+          f"{'met' if rms_b <= 1.2 else 'NOT met'})")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--scenarios", default="paper,paper-misaligned,random")
+    ap.add_argument("--stations", type=int, default=None, help="same as --seeds")
     ap.add_argument("--render", action="store_true", help="render and detect images instead of noisy truth corners")
+    ap.add_argument("--optics", default="sharp", choices=("sharp", "harsh"), help="every camera's optics (--render)")
+    ap.add_argument("--refine", default=None, help="corner refinement passed to detect_board (--render)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        for name in args.scenarios.split(","):
-            jobs = [(name, seed, tmp if args.render else None) for seed in range(1, args.seeds + 1)]
-            t0 = time.perf_counter()
-            with ProcessPoolExecutor(args.workers) as pool:
-                trials = list(pool.map(one_trial, jobs))
-            report(name, trials)
-            print(f"({time.perf_counter() - t0:.0f} s)")
+    seeds = args.stations or args.seeds
+    options = {} if args.refine is None else {"refine": args.refine}
+    for name in args.scenarios.split(","):
+        jobs = [(name, seed, args.optics if args.render else None, options) for seed in range(1, seeds + 1)]
+        t0 = time.perf_counter()
+        with ProcessPoolExecutor(args.workers) as pool:
+            trials = list(pool.map(one_trial, jobs))
+        if args.render:
+            print(f"\n### rendered, optics {args.optics}, refinement {args.refine or 'default'}")
+        report(name, trials)
+        print(f"({time.perf_counter() - t0:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,9 @@ Each pixel takes the exact mean of the board's (piecewise constant) reflectance 
 footprint in the board plane: a box filter, not point or supersampled samples, so rendered
 inner corners sit where the truth projection (``cv2.projectPoints``) puts them. Then a
 Gaussian blur, the exposure gain, beacons and the laser spot, read noise and quantisation.
+A camera's :class:`simulators.scene.OpticsSettings` (its ``optics``: ``sharp``, the default,
+changes nothing; ``harsh`` or explicit settings) add uneven light on the board, defocus blur,
+veiling glare (low contrast), vignetting and shot noise (:meth:`Renderer.render`).
 
 Frames and units as ../shared/design/CONVENTIONS.md: the board (world) frame w has inner
 corner (i, j) at (i·s, j·s, 0) mm (DATASET.md's physical board frame; for a ChArUco board,
@@ -33,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr
 
-from simulators.scene import BoardTruth, RenderSettings, Scenario
+from simulators.scene import BoardTruth, OpticsSettings, RenderSettings, Scenario
 from solver.camera import PinholeCamera
 from solver.frames import Mat3, Vec3
 
@@ -474,22 +477,30 @@ class Renderer:
         its projection, peak about 95 % of full scale over the background at exposure 1,
         drawn when in front of the camera and not hidden behind the board. ``laser_spot_w``
         (3,) mm: the laser's spot on the board, a Gaussian of sigma 3 px, drawn when the
-        board's front is seen. ``blur_sigma_px`` overrides the settings' blur (0: none).
+        board's front is seen. ``blur_sigma_px`` overrides the settings' and the optics' blur (0: none).
         ``board=False``: the board is taken down (nothing of it drawn, nothing hidden by it).
         Read noise (DN, from ``rng``) and quantisation last. Returns uint8, or uint16 scaled
         to 0..65535 when ``bit_depth`` is 16.
         """
         st = self.settings
-        cam = self.scenario.camera(camera_id).pinhole
+        truth = self.scenario.camera(camera_id)
+        cam, optics = truth.pinhole, truth.optics_settings
         C = np.asarray(C_k_w, dtype=float)
         r = np.asarray(r_wk_w, dtype=float).ravel()
         if board:
             X, Y, valid = corners_on_board(*self.rays(camera_id), C, r)
             image = board_image(self.grid, X, Y, valid, st.background_dn)
+            if optics.illumination_gradient > 0:
+                image = image * self._illumination(optics, X, Y, valid)
         else:
             image = np.full((cam.height, cam.width), float(st.background_dn))
-        sigma = st.blur_sigma_px if blur_sigma_px is None else blur_sigma_px
-        image = self._blur(image, sigma)
+        lens_blur = st.blur_sigma_px if optics.blur_sigma_px is None else optics.blur_sigma_px
+        image = self._blur(image, lens_blur if blur_sigma_px is None else blur_sigma_px)
+        if optics.contrast < 1:
+            mid = 0.5 * (st.black_dn + st.white_dn)
+            image = mid + optics.contrast * (image - mid)
+        if optics.vignetting > 0:
+            image = image * self._vignetting(camera_id, optics.vignetting)
         image = np.minimum(image * exposure, FULL_SCALE_DN)
         if beacons_w is not None and len(beacons_w):
             self._draw_beacons(image, cam, C, r, np.asarray(beacons_w, dtype=float).reshape(-1, 3), exposure,
@@ -497,7 +508,33 @@ class Renderer:
         if laser_spot_w is not None and board and r[2] < 0:
             self._draw_points(image, cam, C, r, np.asarray(laser_spot_w, dtype=float).reshape(1, 3),
                               LASER_SIGMA_PX, LASER_PEAK * FULL_SCALE_DN * exposure)
-        return self._digitise(np.minimum(image, FULL_SCALE_DN), rng)
+        return self._digitise(np.minimum(image, FULL_SCALE_DN), rng, optics)
+
+    def _illumination(self, optics: OpticsSettings, X: FloatImage, Y: FloatImage,
+                      valid: NDArray[np.bool_]) -> FloatImage:
+        """The light on the board at each pixel's footprint (H, W), relative: 1 ± g, linear in the board
+        plane along ``illumination_direction_deg`` from X_w, ±g at the ends of the board's margin.
+        Pixels whose footprint misses the board plane get 1."""
+        a = np.radians(optics.illumination_direction_deg)
+        d = np.array([np.cos(a), np.sin(a)])
+        board = self.scenario.board
+        m = board.border_squares * board.square_mm
+        outline = board.outline_w()[:, :2]
+        lo, hi = outline.min(axis=0) - m, outline.max(axis=0) + m
+        centre, half = 0.5 * (lo + hi), 0.5 * float(np.abs(d) @ (hi - lo))
+        cx = 0.25 * (X[:-1, :-1] + X[:-1, 1:] + X[1:, 1:] + X[1:, :-1])   # footprint centres, mm
+        cy = 0.25 * (Y[:-1, :-1] + Y[:-1, 1:] + Y[1:, 1:] + Y[1:, :-1])
+        along = np.clip(((cx - centre[0]) * d[0] + (cy - centre[1]) * d[1]) / half, -1.0, 1.0)
+        ok = valid[:-1, :-1] & valid[:-1, 1:] & valid[1:, 1:] & valid[1:, :-1]
+        return np.where(ok, 1.0 + optics.illumination_gradient * along, 1.0)
+
+    def _vignetting(self, camera_id: str, v: float) -> FloatImage:
+        """Relative brightness (H, W): 1 - v (r / r_corner)² about the principal point (cx, cy)."""
+        cam = self.scenario.camera(camera_id)
+        u = np.arange(cam.width, dtype=float) - cam.cx
+        w = np.arange(cam.height, dtype=float) - cam.cy
+        corners_sq = max(a * a + b * b for a in (u[0], u[-1]) for b in (w[0], w[-1]))
+        return 1.0 - v * (w[:, None] ** 2 + u[None, :] ** 2) / corners_sq
 
     @staticmethod
     def _blur(image: FloatImage, sigma_px: float) -> FloatImage:
@@ -524,12 +561,18 @@ class Renderer:
         for p in uv[in_front & near]:
             add_gaussian_spot(image, p, sigma_px, peak_dn)
 
-    def _digitise(self, image: FloatImage, rng: np.random.Generator) -> np.ndarray:
-        """Read noise (DN, 8-bit scale), then rounding and clipping to the bit depth."""
+    def _digitise(self, image: FloatImage, rng: np.random.Generator,
+                  optics: OpticsSettings | None = None) -> np.ndarray:
+        """Shot noise (when the optics give e-/DN), read noise (DN, 8-bit scale), then rounding and
+        clipping to the bit depth."""
         st = self.settings
         scale = 257.0 if st.bit_depth == 16 else 1.0
-        if st.read_noise_dn > 0:
-            image = image + st.read_noise_dn * rng.standard_normal(image.shape)
+        if optics is not None and optics.electrons_per_dn is not None:
+            g = optics.electrons_per_dn
+            image = rng.poisson(np.maximum(image, 0.0) * g) / g
+        read_noise = st.read_noise_dn if optics is None or optics.read_noise_dn is None else optics.read_noise_dn
+        if read_noise > 0:
+            image = image + read_noise * rng.standard_normal(image.shape)
         top = 65535 if st.bit_depth == 16 else 255
         out = np.clip(np.rint(image * scale), 0, top)
         return out.astype(np.uint16 if st.bit_depth == 16 else np.uint8)

@@ -31,6 +31,43 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class OpticsSettings(_Strict):
+    """One camera's optics and sensor beyond the scenario's RenderSettings (all neutral by default).
+
+    Applied by the renderer in this order: the board's reflectance times the light on it
+    (``illumination_gradient``: a linear ramp over the board plane, ±g at the board's ends along
+    ``illumination_direction_deg``, measured from the board's X_w towards Y_w), the lens blur
+    (``blur_sigma_px``, Gaussian σ px; None: the RenderSettings' value), veiling glare
+    (``contrast``: grey levels pulled towards the mid level (black + white) / 2 by this factor,
+    1 = none), ``vignetting`` (brightness times 1 - v (r / r_corner)², r the distance from the
+    principal point, r_corner the farthest image corner's: a fraction v lost in the corners),
+    the exposure, then shot noise (Poisson in electrons at ``electrons_per_dn`` e-/DN on the 8-bit
+    scale; None: none) and read noise (``read_noise_dn``; None: the RenderSettings' value).
+    """
+
+    blur_sigma_px: float | None = Field(default=None, ge=0.0)
+    illumination_gradient: float = Field(default=0.0, ge=0.0, lt=1.0)
+    illumination_direction_deg: float = 30.0
+    contrast: float = Field(default=1.0, gt=0.0, le=1.0)
+    vignetting: float = Field(default=0.0, ge=0.0, lt=1.0)
+    electrons_per_dn: float | None = Field(default=None, gt=0.0)
+    read_noise_dn: float | None = Field(default=None, ge=0.0)
+
+    @property
+    def neutral(self) -> bool:
+        """True when these optics change nothing the RenderSettings give (the default render)."""
+        return self == OpticsSettings()
+
+
+OPTICS_PRESETS: dict[str, OpticsSettings] = {
+    "sharp": OpticsSettings(),
+    "harsh": OpticsSettings(blur_sigma_px=1.3, illumination_gradient=0.15, contrast=0.5, vignetting=0.35,
+                            electrons_per_dn=16.0, read_noise_dn=1.5),
+}
+"""Named optics: ``sharp`` (the RenderSettings alone) and ``harsh`` (defocus blur σ 1.3 px, ±15 %
+light across the board, half the contrast, 35 % vignetting, shot noise at 16 e-/DN, 1.5 DN read noise)."""
+
+
 class CameraTruth(_Strict):
     id: str
     width: int = 1280
@@ -44,6 +81,12 @@ class CameraTruth(_Strict):
     euler_213_deg: Triple
     """C_k^b as Euler 2-1-3."""
     r_bk_b_mm: Triple
+    optics: Literal["sharp", "harsh"] | OpticsSettings = "sharp"
+    """The camera's optics: a preset name of OPTICS_PRESETS or explicit OpticsSettings."""
+
+    @property
+    def optics_settings(self) -> OpticsSettings:
+        return OPTICS_PRESETS[self.optics] if isinstance(self.optics, str) else self.optics
 
     @property
     def C_k_b(self) -> Mat3:
@@ -259,6 +302,11 @@ class Scenario(_Strict):
         cam = self.camera(camera_id)
         C_b_n = C_b_t(main_deg, 0.0, self.turntable.kinematics)
         return C_b_n @ cam.C_k_b, C_b_n @ cam.r_bk_b
+
+    def with_optics(self, optics: "str | OpticsSettings") -> "Scenario":
+        """This station with every camera's optics set to ``optics`` (a preset name or OpticsSettings)."""
+        return self.model_copy(update={"cameras": [
+            CameraTruth.model_validate({**c.model_dump(), "optics": optics}) for c in self.cameras]})
 
     def with_brisk_turntable(self) -> "Scenario":
         """This station with a turntable at 90 deg/s, 400 deg/s² that settles in 0.05 s, for tests and

@@ -277,8 +277,117 @@ def _classic_corners(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray | No
     return corners if found and corners is not None else None
 
 
+# --- corner refinement: a blurred X-junction fitted to the pixels ----------------------
+
+REFINEMENTS = ("subpix", "xfit")
+DEFAULT_REFINE = "subpix"
+XFIT_ITERATIONS = 6
+XFIT_HALF_WINDOW = 11             # px: the largest cornerSubPix window (_subpix_half_window)
+XFIT_MAX_SHIFT_PX = 1.0              # a fit that moves the corner further from cornerSubPix's is not used
+_N_LINEAR = 6
+
+
+def _xfit_model(params: np.ndarray, du: np.ndarray, dv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Model values (N, M) and transposed Jacobian (N, 11, M) of the blurred X-junction at pixel offsets (du, dv).
+
+    ``params`` (N, 11): corner (cu, cv) px relative to the window's centre pixel, the two edges'
+    normal angles φ1, φ2 rad, the blur s px (the edge profile is erf(d / (√2 s)) at signed distance d
+    from an edge line), then the linear coefficients L0..L5 of
+    I = L0 + L1 du + L2 dv + (L3 + L4 du + L5 dv) · e1 e2, e_i = erf(n_i·(p - c) / (√2 s)):
+    a mean level and a contrast, each with a linear ramp across the window (uneven light, vignetting).
+    """
+    from scipy.special import erf
+
+    cu, cv, p1, p2, sb = (params[:, k:k + 1] for k in range(5))
+    L = params[:, 5:]
+    ru, rv = du - cu, dv - cv
+    n1u, n1v, n2u, n2v = np.cos(p1), np.sin(p1), np.cos(p2), np.sin(p2)
+    d1, d2 = n1u * ru + n1v * rv, n2u * ru + n2v * rv
+    k = 1.0 / (np.sqrt(2.0) * sb)
+    e1, e2 = erf(d1 * k), erf(d2 * k)
+    g1 = (2.0 / np.sqrt(np.pi)) * k * np.exp(-(d1 * k) ** 2)      # de1/dd1
+    g2 = (2.0 / np.sqrt(np.pi)) * k * np.exp(-(d2 * k) ** 2)
+    e = e1 * e2
+    amp = L[:, 3:4] + L[:, 4:5] * du + L[:, 5:6] * dv
+    model = L[:, 0:1] + L[:, 1:2] * du + L[:, 2:3] * dv + amp * e
+    a1, a2 = amp * g1 * e2, amp * e1 * g2
+    Jt = np.empty((model.shape[0], 11, model.shape[1]))
+    Jt[:, 0] = -(a1 * n1u + a2 * n2u)
+    Jt[:, 1] = -(a1 * n1v + a2 * n2v)
+    Jt[:, 2] = a1 * (n1u * rv - n1v * ru)
+    Jt[:, 3] = a2 * (n2u * rv - n2v * ru)
+    Jt[:, 4] = -(a1 * d1 + a2 * d2) / sb
+    Jt[:, 5], Jt[:, 6], Jt[:, 7] = 1.0, du, dv
+    Jt[:, 8], Jt[:, 9], Jt[:, 10] = e, e * du, e * dv
+    return model, Jt
+
+
+def refine_corners_xfit(gray: np.ndarray, corners: np.ndarray, grid_shape: tuple[int, int],
+                        half_window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (N, 2) px refined by fitting a blurred X-junction to the raw pixels around each.
+
+    cornerSubPix's corners (``corners``, in grid order over ``grid_shape`` = (rows, cols)) start a
+    Levenberg-Marquardt fit, per corner, of :func:`_xfit_model` to the grey levels of the pixels
+    within ``half_window`` px (a disc) of the start: two straight edges crossing at the corner under
+    a Gaussian blur, with a mean level and a contrast that may vary linearly across the window.
+    The model is point-symmetric about its corner like the true image of a checkerboard corner
+    under any perspective and any symmetric blur, and the pixels are used as they are, not
+    interpolated. The start edges run to the neighbouring corners. Returns the refined corners and
+    a bool (N,) mask of those whose fit was used (converged, within XFIT_MAX_SHIFT_PX of the start,
+    a blur between 0.2 and ``half_window`` px); the others keep the start.
+    """
+    img = np.asarray(gray, dtype=np.float64)
+    h = int(half_window)
+    pts = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    rows, cols = grid_shape
+    grid = pts.reshape(rows, cols, 2)
+    di = np.gradient(grid, axis=1).reshape(-1, 2)        # along the board's i direction
+    dj = np.gradient(grid, axis=0).reshape(-1, 2)
+    # edge normals: the edge along i has its normal perpendicular to i
+    phi = np.stack([np.arctan2(di[:, 0], -di[:, 1]), np.arctan2(dj[:, 0], -dj[:, 1])], axis=1)
+    centre = np.rint(pts).astype(int)
+    ou, ov = np.meshgrid(np.arange(-h, h + 1), np.arange(-h, h + 1))
+    disc = (ou ** 2 + ov ** 2) <= (h + 0.5) ** 2
+    ou, ov = ou[disc].astype(float), ov[disc].astype(float)
+    H, W = img.shape
+    uu = np.clip(centre[:, 0:1] + ou[None].astype(int), 0, W - 1)
+    vv = np.clip(centre[:, 1:2] + ov[None].astype(int), 0, H - 1)
+    values = img[vv, uu]                                      # (N, M)
+    n = len(pts)
+    du, dv = ou[None, :], ov[None, :]
+    params = np.zeros((n, 11))
+    params[:, 0:2] = pts - centre
+    params[:, 2:4] = phi
+    params[:, 4] = 1.0
+    # linear coefficients at the start: least squares given the geometry
+    _, Jt = _xfit_model(params, du, dv)
+    Bt = Jt[:, 5:]
+    params[:, 5:] = np.linalg.solve(Bt @ Bt.transpose(0, 2, 1) + 1e-9 * np.eye(_N_LINEAR),
+                                    Bt @ values[..., None])[..., 0]
+    lam = np.full(n, 1e-3)
+    model, Jt = _xfit_model(params, du, dv)
+    cost = np.sum((values - model) ** 2, axis=1)
+    for _ in range(XFIT_ITERATIONS):
+        A = Jt @ Jt.transpose(0, 2, 1)
+        g = Jt @ (values - model)[..., None]
+        D = np.einsum("nii->ni", A)[:, :, None] * np.eye(11)[None]
+        step = np.linalg.solve(A + lam[:, None, None] * (D + 1e-9 * np.eye(11)), g)[..., 0]
+        trial = params + step
+        trial[:, 4] = np.maximum(trial[:, 4], 0.05)
+        m_new, J_new = _xfit_model(trial, du, dv)
+        c_new = np.sum((values - m_new) ** 2, axis=1)
+        better = c_new <= cost
+        params[better], model[better], Jt[better], cost[better] = trial[better], m_new[better], J_new[better], c_new[better]
+        lam = np.where(better, lam / 3.0, lam * 4.0)
+    refined = centre + params[:, 0:2]
+    ok = (np.linalg.norm(refined - pts, axis=1) <= XFIT_MAX_SHIFT_PX) & (params[:, 4] > 0.2) \
+        & (params[:, 4] < h) & np.isfinite(refined).all(axis=1)
+    return np.where(ok[:, None], refined, pts), ok
+
+
 def _find_checkerboard(gray: np.ndarray, board: CheckerboardSpec, method: str,
-                       subpix_window: int | None, subpix_eps: float) -> np.ndarray | None:
+                       subpix_window: int | None, subpix_eps: float, refine: str = DEFAULT_REFINE
+                       ) -> np.ndarray | None:
     size = (board.columns, board.rows)
     if method == "classic":
         corners = _classic_corners(gray, size)
@@ -291,7 +400,11 @@ def _find_checkerboard(gray: np.ndarray, board: CheckerboardSpec, method: str,
         half = max(1, min(half, room)) if subpix_window is None else half
         criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, float(subpix_eps))
         corners = cv2.cornerSubPix(gray, corners, (half, half), (-1, -1), criteria)
-        return corners.reshape(-1, 2).astype(np.float64)
+        points = corners.reshape(-1, 2).astype(np.float64)
+        if refine == "xfit":
+            points, _ = refine_corners_xfit(gray, points, (board.rows, board.columns),
+                                            min(half, XFIT_HALF_WINDOW))
+        return points
     found, corners = cv2.findChessboardCornersSB(gray, size, flags=_SB_FLAGS)
     if not found or corners is None:
         return None
@@ -315,8 +428,8 @@ def _checkerboard_edges(grid: np.ndarray, origin_square: str) -> tuple[np.ndarra
 
 def _detect_checkerboard(gray: np.ndarray, board: CheckerboardSpec, frame_id: str, method: str,
                          min_sharpness: float, edge_margin_px: float, subpix_window: int | None,
-                         subpix_eps: float) -> Detection:
-    points = _find_checkerboard(gray, board, method, subpix_window, subpix_eps)
+                         subpix_eps: float, refine: str = DEFAULT_REFINE) -> Detection:
+    points = _find_checkerboard(gray, board, method, subpix_window, subpix_eps, refine)
     if points is None:
         return _rejected(frame_id, "board not found or partial")
     if not np.isfinite(points).all():
@@ -422,7 +535,8 @@ def _detect_charuco(gray: np.ndarray, board: CharucoSpec, frame_id: str, min_sha
 
 def detect_board(image: np.ndarray, board: Board, frame_id: str = "", *, method: str = DEFAULT_METHOD,
                  min_sharpness: float = DEFAULT_MIN_SHARPNESS, edge_margin_px: float = DEFAULT_EDGE_MARGIN_PX,
-                 subpix_window: int | None = None, subpix_eps: float = DEFAULT_SUBPIX_EPS) -> Detection:
+                 subpix_window: int | None = None, subpix_eps: float = DEFAULT_SUBPIX_EPS,
+                 refine: str = DEFAULT_REFINE) -> Detection:
     """Detect the board in one image and label its corners in the physical board frame.
 
     ``method`` (checkerboards only): ``classic`` = findChessboardCorners + cornerSubPix, the default;
@@ -439,6 +553,8 @@ def detect_board(image: np.ndarray, board: Board, frame_id: str = "", *, method:
     """
     if method not in METHODS:
         raise ValueError(f"unknown detection method {method!r}; choose one of {', '.join(METHODS)}")
+    if refine not in REFINEMENTS:
+        raise ValueError(f"unknown corner refinement {refine!r}; choose one of {', '.join(REFINEMENTS)}")
     if isinstance(board, CheckerboardSpec):
         require_orientable(board)
     elif not isinstance(board, CharucoSpec):
@@ -446,7 +562,7 @@ def detect_board(image: np.ndarray, board: Board, frame_id: str = "", *, method:
     gray = to_gray8(image)
     if isinstance(board, CheckerboardSpec):
         return _detect_checkerboard(gray, board, frame_id, method, min_sharpness, edge_margin_px,
-                                    subpix_window, subpix_eps)
+                                    subpix_window, subpix_eps, refine)
     return _detect_charuco(gray, board, frame_id, min_sharpness, edge_margin_px)
 
 
