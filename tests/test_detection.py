@@ -18,7 +18,7 @@ import pytest
 
 from solver.dataset import CharucoSpec, CheckerboardSpec
 from solver.detection import (Detection, _colour_of_first_square, _orient_grid, charuco_board,
-                              checkerboard_orientable, detect_board, detect_many, to_gray8)
+                              checkerboard_orientable, detect_board, detect_many, refine_corners_xfit, to_gray8)
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 OPENCV_LEFT = sorted((DATA / "opencv-left").glob("left*.jpg"))
@@ -337,3 +337,41 @@ def test_opencv_left_all_detected_and_labelled_like_classic_with_black_origin():
         np.testing.assert_array_equal(nearest, np.arange(54))      # same order as OpenCV's raw corners
         np.testing.assert_allclose(got_w[name].image_points, got_b[name].image_points[::-1])
         assert 0.25 < got_b[name].sharpness < 0.5          # edges 2.5-3.5 px wide, as OpenCV estimates
+
+
+# --- corner refinement ------------------------------------------------------------------
+
+@pytest.mark.parametrize("blur,noise", [(0.7, 1.0), (1.3, 3.0)])
+def test_xfit_refinement_is_nearer_the_truth_than_cornersubpix(blur, noise):
+    """One tilted view (SXGA, 4x supersampled, blurred, noisy), corners against H: the X-junction fit
+    after cornerSubPix has a smaller RMS error, and every corner's fit was used."""
+    R, t = board_pose(25, tilt_x=30, tilt_y=-20, z=600.0)
+    img, H = render(R, t, K=K_SXGA, size=(1280, 1024), blur=blur, noise=noise, seed=3)
+    truth = apply_h(H, spec().object_points())
+    rms = {}
+    for refine in ("subpix", "xfit"):
+        d = detect_board(img, spec(), refine=refine)
+        assert d.ok, d.reason
+        rms[refine] = float(np.sqrt(np.mean((d.image_points - truth) ** 2)))
+    print(f"blur {blur}, noise {noise}: RMS per coordinate {rms}")
+    assert rms["xfit"] < 0.8 * rms["subpix"], rms
+    _, used = refine_corners_xfit(img, detect_board(img, spec()).image_points, (ROWS, COLS), 11)
+    assert used.all()
+
+
+def test_xfit_refinement_refuses_a_corner_where_there_is_none():
+    """A start point in a flat square (no X-junction) keeps its start and is flagged, never moved."""
+    R, t = board_pose(0, z=600.0)
+    img, H = render(R, t, K=K_SXGA, size=(1280, 1024), seed=4)
+    corners = apply_h(H, spec().object_points())
+    flat = corners.copy()
+    square = apply_h(H, np.array([[0.5 * S, 0.5 * S, 0.0]]))[0]   # the middle of a square
+    flat[COLS + 1] = square
+    refined, used = refine_corners_xfit(img, flat, (ROWS, COLS), 8)
+    assert not used[COLS + 1] and np.array_equal(refined[COLS + 1], square)
+    assert used.sum() == len(corners) - 1
+
+
+def test_unknown_refinement_refused():
+    with pytest.raises(ValueError, match="refinement"):
+        detect_board(np.zeros((100, 100), np.uint8), spec(), refine="magic")

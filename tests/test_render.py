@@ -14,7 +14,8 @@ import pytest
 from simulators.render import (
     BEACON_SIGMA_PX, Renderer, board_colour, board_image, corners_on_board,
 )
-from simulators.scene import Scenario, load_scenario
+from simulators.scene import OpticsSettings, Scenario, load_scenario
+from solver.detection import detect_board
 from solver.frames import Mat3, Rx, Rz, Vec3
 from solver.planning import plan_camera
 
@@ -296,3 +297,87 @@ def test_same_seed_same_image(paper: Scenario, paper_renderer: Renderer):
     assert np.array_equal(first, again)
     assert not np.array_equal(first, other)
     assert np.abs(first.astype(int) - other.astype(int)).max() <= 12  # only the read noise differs
+
+
+# --- per-camera optics: the harsh variant ---------------------------------------------------
+
+def with_camera_optics(scenario: Scenario, camera_id: str, **optics) -> Scenario:
+    """A copy of ``scenario`` whose camera ``camera_id`` has OpticsSettings(**optics), read noise 0
+    unless given (the others keep theirs)."""
+    settings = OpticsSettings(**{"read_noise_dn": 0.0, **optics})
+    cams = [c.model_copy(update={"optics": settings}) if c.id == camera_id else c for c in scenario.cameras]
+    return scenario.model_copy(update={"cameras": cams})
+
+
+def test_sharp_optics_are_the_default_render(paper: Scenario, paper_renderer: Renderer):
+    C_k_w, r_wk_w = zero_pose(paper)
+    assert paper.camera("z").optics == "sharp" and paper.camera("z").optics_settings.neutral
+    explicit = Renderer(paper.with_optics(OpticsSettings())).render("z", C_k_w, r_wk_w, np.random.default_rng(4))
+    assert np.array_equal(explicit, paper_renderer.render("z", C_k_w, r_wk_w, np.random.default_rng(4)))
+
+
+def test_harsh_optics_blur_edges_and_the_detector_still_finds_the_board(paper: Scenario):
+    """The detector's 10-90 % edge width (about 2.5 σ + 0.3 px under a Gaussian blur σ >= 1 px,
+    solver/detection.py) measures the harsh preset's defocus σ 1.3 px; corners stay within 0.2 px."""
+    harsh = paper.with_optics("harsh")
+    assert harsh.camera("z").optics_settings.blur_sigma_px == 1.3
+    C_k_w, r_wk_w = zero_pose(harsh)
+    image = Renderer(harsh).render("z", C_k_w, r_wk_w, np.random.default_rng(1))
+    d = detect_board(image, harsh.board.spec)
+    assert d.ok, d.reason
+    assert abs(d.edge_width_px - (2.5 * 1.3 + 0.3)) < 0.3, d.edge_width_px
+    sharp = detect_board(Renderer(paper).render("z", C_k_w, r_wk_w, np.random.default_rng(1)), paper.board.spec)
+    assert sharp.edge_width_px < d.edge_width_px - 1.0   # the default blur σ 0.6 px: about 2 px
+    uv, _ = harsh.camera("z").pinhole.project_world(d.object_points, C_k_w, r_wk_w)
+    assert np.abs(d.image_points - uv).max() < 0.2
+
+
+def test_shot_and_read_noise_in_a_flat_patch(paper: Scenario):
+    """Board taken down: a flat background of 90 DN; variance = level / (e-/DN) + read² + 1/12 (rounding)."""
+    scenario = with_camera_optics(paper, "z", electrons_per_dn=16.0, read_noise_dn=1.5)
+    C_k_w, r_wk_w = zero_pose(scenario)
+    image = Renderer(scenario).render("z", C_k_w, r_wk_w, np.random.default_rng(2), board=False)
+    patch = image[312:712, 440:840].astype(float)
+    level = scenario.render.background_dn
+    expected = np.sqrt(level / 16.0 + 1.5 ** 2 + 1.0 / 12.0)
+    assert abs(patch.mean() - level) < 0.1
+    assert abs(patch.std() / expected - 1.0) < 0.03, (patch.std(), expected)
+
+
+def test_vignetting_darkens_the_corners_by_its_fraction(paper: Scenario):
+    scenario = with_camera_optics(paper, "z", vignetting=0.35)
+    cam = scenario.camera("z")
+    C_k_w, r_wk_w = zero_pose(scenario)
+    image = Renderer(scenario).render("z", C_k_w, r_wk_w, np.random.default_rng(0), board=False).astype(float)
+    centre = image[int(round(cam.cy)), int(round(cam.cx))]
+    corners = {(0, 0): image[0, 0], (0, -1): image[0, -1], (-1, 0): image[-1, 0], (-1, -1): image[-1, -1]}
+    # the farthest corner from the principal point loses the whole fraction, the others a bit less
+    assert abs(min(corners.values()) / centre - 0.65) < 0.01
+    assert all(0.65 - 0.01 < v / centre < 0.75 for v in corners.values())
+
+
+def test_uneven_light_and_low_contrast_on_the_board(paper: Scenario):
+    """Against the plain render (blur and noise off): white and black pixels move to the glare's
+    levels (mid ± contrast x half range); the light ramps linearly along X_w, within ±15 %."""
+    plain_sc = with_camera_optics(paper, "z", blur_sigma_px=0.0)
+    C_k_w, r_wk_w = zero_pose(plain_sc)
+    plain = Renderer(plain_sc).render("z", C_k_w, r_wk_w, np.random.default_rng(0)).astype(float)
+    st = paper.render
+    mid = 0.5 * (st.black_dn + st.white_dn)
+    glare = Renderer(with_camera_optics(paper, "z", blur_sigma_px=0.0, contrast=0.5)).render(
+        "z", C_k_w, r_wk_w, np.random.default_rng(0)).astype(float)
+    white, black = plain == st.white_dn, plain == st.black_dn
+    assert white.sum() > 10_000 and black.sum() > 10_000
+    assert np.abs(glare[white] - (mid + 0.5 * (st.white_dn - mid))).max() <= 0.5
+    assert np.abs(glare[black] - (mid + 0.5 * (st.black_dn - mid))).max() <= 0.5
+    lit = Renderer(with_camera_optics(paper, "z", blur_sigma_px=0.0, illumination_gradient=0.15,
+                                      illumination_direction_deg=0.0)).render(
+        "z", C_k_w, r_wk_w, np.random.default_rng(0)).astype(float)
+    ratio = lit[white] / plain[white]
+    assert 0.85 - 0.005 < ratio.min() < 0.95 and 1.05 < ratio.max() < 1.15 + 0.005
+    # linear in the board's X_w: the pixels' board points, from the camera's rays
+    v, u = np.nonzero(white)
+    points = points_at_pixels(paper, "z", C_k_w, r_wk_w, np.column_stack([u, v]).astype(float), 1.0)
+    along = r_wk_w[0] + (points[:, 0] - r_wk_w[0]) * (-r_wk_w[2] / (points[:, 2] - r_wk_w[2]))
+    slope, offset = np.polyfit(along, ratio, 1)
+    assert slope > 0 and np.abs(ratio - (slope * along + offset)).max() < 0.01
