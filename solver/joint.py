@@ -4,7 +4,7 @@ Intrinsics of all cameras, C_k^b and r_bk^b, C_t^w and r_wt^w, a reading correct
 turntable frame under the turntable's accuracy prior, and a free pose per free frame
 (solver/model.py). Exact sparse Jacobian by the chain rule (``ParameterLayout.jacobian``; the
 grouped finite differences here remain for checking it), Levenberg-Marquardt on the normal
-equations with a Huber loss (as iteratively reweighted least squares), outlier corners reported, σ of the corners estimated from the residuals, 1σ of every parameter
+equations with a Huber loss (as iteratively reweighted least squares), outlier corners reported, σ of the corners estimated per camera from the residuals, 1σ of every parameter
 from the covariance at the optimum, and an observability check at the start point that
 names what the frames leave undetermined.
 """
@@ -213,6 +213,8 @@ class JointSolution:
     nfev: int
     message: str
     warnings: list[str] = field(default_factory=list)
+    sigma_px_per_camera: dict[str, float] = field(default_factory=dict)
+    """Estimated 1σ of a corner coordinate per camera, px: each camera's corners are weighed by their own."""
 
     def sigma(self) -> Array:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
@@ -255,8 +257,39 @@ def _per_frame_rms(layout: ParameterLayout, misfit_px: Array) -> dict[str, float
     return {f.frame_id: float(np.sqrt(sq[i] / max(n[i], 1) / 2.0)) for i, f in enumerate(layout.frames)}
 
 
-def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float, inlier: Array) -> Array:
-    """(J^T J)^-1 at ``x`` from the inlier corners and the reading priors, corners weighed at ``sigma_px``.
+def corner_row_scale(layout: ParameterLayout, sigma_px: float | Array) -> Array:
+    """Per residual row, 1/σ of its corner's camera (``sigma_px``: one σ, or one per camera in the
+    layout's camera order), px⁻¹; 1 for the reading priors' rows (already in units of their σ)."""
+    per_camera = np.broadcast_to(np.asarray(sigma_px, dtype=float), (len(layout.camera_ids),))
+    return np.concatenate([np.repeat(1.0 / per_camera[layout.corner_camera], 2), np.ones(2 * len(layout.tt_frames))])
+
+
+def camera_dof(layout: ParameterLayout, inlier: Array) -> Array:
+    """Degrees of freedom of each camera's inlier corner residuals (``inlier``: bool per corner).
+
+    Camera k's 2 n_k coordinates less the parameters only its frames fix: its 15 (intrinsics,
+    C_k^b, r_bk^b), 6 per free frame (a turntable frame's two reading corrections are matched by
+    their two prior rows), and a share of the turntable's own (C_t^w, r_wt^w, [ε]) in proportion to
+    its turntable-frame coordinates. The shares add up to the whole solve's 2N - P + 2T. (The exact
+    split, each camera's rows less their leverage tr(A⁻¹ A_k), differed by 0.3 % in σ on a rendered
+    station at 45 % more solve time.)
+    """
+    K = len(layout.camera_ids)
+    cam = layout.corner_camera[inlier]
+    rows = 2.0 * np.bincount(cam, minlength=K)
+    tt = np.zeros(len(layout.frames), dtype=bool)
+    tt[layout.tt_frames] = True
+    tt_rows = 2.0 * np.bincount(cam[tt[layout.corner_frame[inlier]]], minlength=K)
+    free = np.bincount([layout.camera_ids.index(layout.frames[i].camera_id) for i in layout.free_frames],
+                       minlength=K)
+    shared = layout.o_readings - layout.o_turntable
+    dof = rows - CAMERA_BLOCK - 6.0 * free - shared * tt_rows / max(tt_rows.sum(), 1.0)
+    return np.maximum(dof, 1.0)
+
+
+def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float | Array, inlier: Array) -> Array:
+    """(J^T J)^-1 at ``x`` from the inlier corners and the reading priors, corners weighed at ``sigma_px``
+    (one σ px, or one per camera in the layout's order).
 
     Built from the exact Jacobian frame by frame (``ParameterLayout.normal_equations``): only the
     small normal matrix (parameters x parameters) is dense, so memory grows with the parameters,
@@ -264,7 +297,7 @@ def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float, inlier
     norm before the inverse, so the units (px, rad, mm, arcsec) do not spoil its conditioning.
     """
     keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
-    A, _ = layout.normal_equations(x, sigma_px, keep.astype(float))
+    A, _ = layout.normal_equations(x, 1.0, keep * corner_row_scale(layout, sigma_px))
     norms = np.sqrt(np.diag(A))
     norms[norms == 0] = 1.0
     scaled = A / np.outer(norms, norms)
@@ -276,7 +309,10 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     """Fit every parameter at once from the start ``x0`` (from solver/initial.py and Zhang).
 
     Two passes: the first with corner σ ``sigma_px0``, the second with σ re-estimated from the
-    first's residuals, so the reading priors are weighed against the corners correctly.
+    first's residuals, so the reading priors are weighed against the corners correctly. σ is
+    estimated per camera (its inliers' misfits over its degrees of freedom, :func:`camera_dof`):
+    cameras with different optics or focus have different corner noise, and each camera's corners
+    are weighed, and its σ reported, by its own. ``sigma_px`` of the solution is the pooled value.
     """
     say = progress or (lambda _msg: None)
     condition = check_observability_of_normal(layout, layout.normal_equations(x0, sigma_px0)[0])
@@ -284,12 +320,16 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     if condition > 1e7:
         warnings.append(f"poorly conditioned: the scaled Jacobian's condition number is {condition:.2g}")
 
-    x, sigma_px, nfev, message = x0.copy(), sigma_px0, 0, ""
+    x, nfev, message = x0.copy(), 0, ""
+    K = len(layout.camera_ids)
+    sigma_cam = np.full(K, float(sigma_px0))
     blocks = layout.nuisance_blocks()
     structured = lambda M, b: StructuredSolver(M, layout.o_readings, blocks).solve(b)  # noqa: E731
     for pass_no in (1, 2):
-        fun = lambda p, s=sigma_px: layout.residuals(p, s)  # noqa: E731
-        normal = lambda p, w, r, s=sigma_px: layout.normal_equations(p, s, w, r)  # noqa: E731
+        scale = corner_row_scale(layout, sigma_cam)
+        fun = lambda p, sc=scale: layout.residuals(p, 1.0) * sc  # noqa: E731
+        # rows weighed by sc: J^T W² J and J^T W² r of the scaled residuals from the unit-σ ones
+        normal = lambda p, w, r, sc=scale: layout.normal_equations(p, 1.0, w * sc, r / sc)  # noqa: E731
         say(f"joint solve, pass {pass_no}: {layout.size} parameters, {2 * layout.n_corners} corner residuals")
         fit = levenberg_marquardt(fun, normal, x, damping=FIRST_DAMPING if pass_no == 1 else WARM_DAMPING,
                                   solve=structured)
@@ -298,11 +338,13 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
             warnings.append(f"joint solve pass {pass_no}: {fit.message}")
         misfit = layout.project(x) - layout.image_points
         norm = np.linalg.norm(misfit, axis=1)
-        inlier = norm < OUTLIER_SIGMA * sigma_px * np.sqrt(2.0)
-        dof = max(2 * int(inlier.sum()) - layout.size + 2 * len(layout.tt_frames), 1)
-        sigma_px = float(np.sqrt(np.sum(misfit[inlier] ** 2) / dof))
+        inlier = norm < OUTLIER_SIGMA * sigma_cam[layout.corner_camera] * np.sqrt(2.0)
+        dof = camera_dof(layout, inlier)
+        sq = np.bincount(layout.corner_camera[inlier], weights=np.sum(misfit[inlier] ** 2, axis=1), minlength=K)
+        sigma_cam = np.sqrt(sq / dof)
+    sigma_px = float(np.sqrt(sq.sum() / dof.sum()))
 
-    covariance = inlier_covariance(layout, x, sigma_px, inlier)
+    covariance = inlier_covariance(layout, x, sigma_cam, inlier)
     outliers: dict[str, int] = {}
     for c in np.nonzero(~inlier)[0]:
         fid = layout.frames[layout.corner_frame[c]].frame_id
@@ -311,7 +353,8 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         warnings.append(f"{int((~inlier).sum())} outlier corners (> {OUTLIER_SIGMA:g} σ) left out of the covariance")
     return JointSolution(layout=layout, x=x, covariance=covariance, sigma_px=sigma_px,
                          per_frame_rms_px=_per_frame_rms(layout, misfit), outliers=outliers,
-                         condition_number=condition, nfev=nfev, message=str(message), warnings=warnings)
+                         condition_number=condition, nfev=nfev, message=str(message), warnings=warnings,
+                         sigma_px_per_camera={c: float(v) for c, v in zip(layout.camera_ids, sigma_cam)})
 
 
 def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float, float]]:

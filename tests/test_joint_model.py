@@ -11,7 +11,7 @@ from simulators.scene import load_scenario
 from solver.calibrate import calibrate_joint
 from solver.dataset import Dataset, Gauge
 from solver.frames import C_b_t, Kinematics, rotation_error_body_deg
-from solver.joint import SparseJacobian, column_groups, finite_difference_steps, levenberg_marquardt
+from solver.joint import SparseJacobian, column_groups, corner_row_scale, finite_difference_steps, levenberg_marquardt
 from solver.model import ModelOptions, ParameterLayout, distort_project, rodrigues
 
 
@@ -148,7 +148,9 @@ def test_solution_is_the_one_finite_differences_give():
     Jacobians lands (the estimator before the exact Jacobian), to 1e-4 σ of every parameter."""
     _, _, solution = _solve(load_scenario("paper"))
     layout = solution.layout
-    fun = lambda p: layout.residuals(p, solution.sigma_px)  # noqa: E731
+    # corners weighed by their camera's σ, as the solve does
+    scale = corner_row_scale(layout, [solution.sigma_px_per_camera[c] for c in layout.camera_ids])
+    fun = lambda p: layout.residuals(p, 1.0) * scale  # noqa: E731
     fd = SparseJacobian(fun, layout.sparsity(), column_groups(layout), lambda p: finite_difference_steps(layout, p))
 
     def fd_normal(p, w, r):
@@ -156,11 +158,13 @@ def test_solution_is_the_one_finite_differences_give():
         return (Jw.T @ Jw).toarray(), Jw.T @ (w * r)
 
     start = solution.x + 1e-3 * solution.sigma() * np.random.default_rng(1).standard_normal(layout.size) * 100
-    exact = levenberg_marquardt(fun, lambda p, w, r: layout.normal_equations(p, solution.sigma_px, w, r), start)
+    exact = levenberg_marquardt(fun, lambda p, w, r: layout.normal_equations(p, 1.0, w * scale, r / scale), start)
     numeric = levenberg_marquardt(fun, fd_normal, start)
     assert exact.converged and numeric.converged
     assert np.max(np.abs(exact.x - numeric.x) / solution.sigma()) < 1e-4
-    assert np.max(np.abs(exact.x - solution.x) / solution.sigma()) < 1e-4
+    # the solve's second pass weighed each camera at the σ of its first pass; the reported σ is the
+    # second pass's (1-2 % apart), which moves the optimum by about 1e-4 σ
+    assert np.max(np.abs(exact.x - solution.x) / solution.sigma()) < 1e-3
 
 
 def test_batched_log_map_matches_scipy_from_zero_to_pi():
