@@ -272,6 +272,8 @@ def covariance_document(solution: Any, image_sizes: dict[str, tuple[int, int]], 
         "format": COVARIANCE_FORMAT,
         "method": "joint",
         "corner_sigma_px": float(solution.sigma_px),
+        "corner_sigma_px_per_camera": {c: float(v) for c, v in
+                                       (getattr(solution, "sigma_px_per_camera", None) or {}).items()},
         "sigma_scale": float(sigma_scale),
         "cameras": list(solution.layout.camera_ids),
         "parameters": [{"name": n, "unit": u} for n, u in zip(names, units)],

@@ -161,6 +161,12 @@ def test_mfns_solve_writes_a_covariance_that_agrees_with_result_json(solved):
     corr = X / np.sqrt(np.outer(np.diag(cov.camera_pose("x")), np.diag(cov.camera_pose("y"))))
     assert np.abs(corr).max() > 0.05
     assert cov.poses().shape == (18, 18)
+    # each camera's corners weighed by their own σ, the pooled one between them
+    doc = json.loads((solved / "covariance.json").read_text())
+    per_camera = doc["corner_sigma_px_per_camera"]
+    assert sorted(per_camera) == cov.cameras and all(v > 0 for v in per_camera.values())
+    assert min(per_camera.values()) <= doc["corner_sigma_px"] <= max(per_camera.values())
+    assert result.residuals.sigma_px == pytest.approx(doc["corner_sigma_px"], rel=1e-12)
 
 
 def test_covariance_sidecar_refuses_what_it_cannot_trust(solved, tmp_path):
