@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pickle
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -47,6 +48,11 @@ from solver.detection import detect_many  # noqa: E402
 from solver.pipeline import Detected, nominal_euler, solve_paper_dataset  # noqa: E402
 
 RENDER_CACHE = Path(__file__).resolve().parent / "out" / "render"
+GROSS_PX = 1.0
+"""A corner this far from the truth is a mis-detection, counted apart from the corner noise."""
+MIXED = {"x": "harsh", "y": "sharp", "z": "sharp"}
+"""--optics mixed: camera x's frames from the harsh capture, y's and z's from the sharp one (the
+captures of one station and seed share the plan and the truth; only the optics differ)."""
 
 CAMERAS = ("x", "y", "z")
 # The paper's Table 3 "Error" column (1σ): Euler angles (deg) and positions (mm).
@@ -67,13 +73,26 @@ def synthetic(scenario_name: str, seed: int) -> tuple[Dataset, list[FrameObserva
 def rendered(scenario_name: str, seed: int, optics: str, detect_options: dict
              ) -> tuple[Dataset, list[FrameObservation]]:
     """The station's capture rendered with ``optics`` (cached in bench/out/render/) and its detected corners."""
-    out = RENDER_CACHE / optics / f"{scenario_name}-{seed}"
-    if not (out / "manifest.json").exists():
-        tmp = out.with_name(out.name + f".tmp{os.getpid()}")
-        write_capture(load_scenario(scenario_name, seed).with_optics(optics), tmp, seed=seed, workers=1)
-        tmp.rename(out)
-    ds = load_dataset(out)
-    detections = detect_many([(f.id, (lambda f=f: ds.load_image(f))) for f in ds.manifest.frames],
+    per_camera = MIXED if optics == "mixed" else {}
+    sources = {}
+    for name in {optics} - {"mixed"} | set(per_camera.values()):
+        out = RENDER_CACHE / name / f"{scenario_name}-{seed}"
+        for _ in range(360):  # another process renders it: wait for it (bounded, 30 min)
+            if (out / "manifest.json").exists() or not any(out.parent.glob(f"{out.name}.tmp*")):
+                break
+            time.sleep(5)
+        if not (out / "manifest.json").exists():
+            tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+            write_capture(load_scenario(scenario_name, seed).with_optics(name), tmp, seed=seed, workers=1)
+            tmp.rename(out)
+        sources[name] = load_dataset(out)
+    ds = sources[per_camera.get(CAMERAS[0], optics)]
+
+    def image(f):  # noqa: ANN001, ANN202 - the frame from its camera's optics' capture (same plan, same truth)
+        src = sources[per_camera.get(f.camera, optics)]
+        return src.load_image(next(g for g in src.manifest.frames if g.id == f.id))
+
+    detections = detect_many([(f.id, (lambda f=f: image(f))) for f in ds.manifest.frames],
                              ds.manifest.board, workers=1, **detect_options)
     obs = []
     for f in ds.manifest.frames:
@@ -173,8 +192,8 @@ def sigmas_of(result, bound) -> tuple[dict, dict]:
     return rep, crlb
 
 
-def one_trial(args: tuple[str, int, str | None, dict]) -> dict:
-    scenario_name, seed, optics, detect_options = args
+def one_trial(args: tuple[str, int, str | None, dict, bool]) -> dict:
+    scenario_name, seed, optics, detect_options, joint_only = args
     ds, obs = rendered(scenario_name, seed, optics, detect_options) if optics else synthetic(scenario_name, seed)
     truth = ds.truth_result()
     nominal = nominal_euler(ds)
@@ -186,12 +205,21 @@ def one_trial(args: tuple[str, int, str | None, dict]) -> dict:
            "sigma_px": solution.sigma_px, "sigma_scale": float(getattr(solution, "sigma_scale", 1.0))}
     if optics:
         e = corner_errors(ds, obs)
+        cams = np.concatenate([[f.camera_id] * len(f.image_points) for f in obs])
+        gross = np.abs(e).max(axis=1) > GROSS_PX     # mis-detections: the solve's outliers, not noise
+        out["gross_corners"] = int(gross.sum())
+        e, cams = e[~gross], cams[~gross]
         out["corner_rms_px"] = float(np.sqrt(np.mean(e ** 2)))
         out["corner_bias_px"] = np.mean(e, axis=0)
+        out["corner_rms_cam"] = {c: float(np.sqrt(np.mean(e[cams == c] ** 2))) for c in CAMERAS}
         noise = out["corner_rms_px"]
     else:
         noise = load_scenario(scenario_name, seed).corner_noise_px
     out["sigma"], out["crlb"] = sigmas_of(joint, cramer_rao(ds, noise, observations=obs))
+    cam_sigma = getattr(solution, "sigma_px_per_camera", None) or {}
+    out["sigma_px_cam"] = {c: cam_sigma.get(c, solution.sigma_px) for c in CAMERAS}
+    if joint_only:
+        return out
     try:
         out["paper"] = errors_of(rig_of_result(solve_paper_dataset(ds, Detected(obs))), truth, nominal)
     except ValueError as exc:
@@ -273,12 +301,22 @@ def pooled(trials: list[dict]) -> None:
         bias = np.array([t["corner_bias_px"] for t in trials])
         print(f"  corner error against the truth: RMS {np.sqrt(np.mean(meas ** 2)):.4f} px per coordinate "
               f"(stations {meas.min():.4f}..{meas.max():.4f}), mean (bias) {np.mean(bias, axis=0).round(4).tolist()} px; "
-              f"solve's σ_px {np.sqrt(np.mean(sig ** 2)):.4f}")
+              f"solve's σ_px {np.sqrt(np.mean(sig ** 2)):.4f}; "
+              f"{sum(t['gross_corners'] for t in trials)} corners more than {GROSS_PX:g} px off left out of the RMS")
     else:
         print(f"  solve's σ_px {np.sqrt(np.mean(sig ** 2)):.4f}")
     scale = np.array([t["sigma_scale"] for t in trials])
     if np.any(scale != 1.0):
         print(f"  σ scale from the solve's systematic check: median {np.median(scale):.3f}, range {scale.min():.3f}..{scale.max():.3f}")
+    if "corner_rms_cam" in trials[0]:
+        cells = []
+        for c in CAMERAS:
+            m = np.sqrt(np.mean([t["corner_rms_cam"][c] ** 2 for t in trials]))
+            e = np.sqrt(np.mean([t["sigma_px_cam"][c] ** 2 for t in trials]))
+            zc = np.concatenate([np.ravel(t["joint"][k]) / np.ravel(t["sigma"][k]) for t in trials
+                                 for k in (f"{c}.rotation_body", f"{c}.position")])
+            cells.append(f"{c}: measured {m:.4f}, solve's {e:.4f} px, RMS(err/σ) {np.sqrt(np.mean(zc ** 2)):.2f}")
+        print("  per camera: " + "; ".join(cells))
     print(f"  σ honesty RMS(err/σ) {rms_z:.3f}  (target 0.85..1.15: {'met' if 0.85 <= rms_z <= 1.15 else 'NOT met'})")
     print(f"  |err/σ| > 2: {100 * over2:.1f} % (4.6 % expected); > 3: {100 * over3:.2f} % (target <= 1 %: "
           f"{'met' if over3 <= 0.01 else 'NOT met'}); worst {np.abs(z).max():.2f}σ")
@@ -292,17 +330,39 @@ def main() -> None:
     ap.add_argument("--scenarios", default="paper,paper-misaligned,random")
     ap.add_argument("--stations", type=int, default=None, help="same as --seeds")
     ap.add_argument("--render", action="store_true", help="render and detect images instead of noisy truth corners")
-    ap.add_argument("--optics", default="sharp", choices=("sharp", "harsh"), help="every camera's optics (--render)")
+    ap.add_argument("--optics", default="sharp", choices=("sharp", "harsh", "mixed"),
+                    help="every camera's optics (--render); mixed: x harsh, y and z sharp")
+    ap.add_argument("--joint-only", action="store_true", help="skip method=paper and OpenCV's hand-eye")
     ap.add_argument("--refine", default=None, help="corner refinement passed to detect_board (--render)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--log", default=None, help="append each station's result (pickle) to this file")
+    ap.add_argument("--report", default=None, help="only print the pooled figures of a --log file")
     args = ap.parse_args()
+    if args.report:
+        trials = []
+        with open(args.report, "rb") as fh:
+            while True:
+                try:
+                    trials.append(pickle.load(fh))
+                except EOFError:
+                    break
+        pooled(trials)
+        return
     seeds = args.stations or args.seeds
     options = {} if args.refine is None else {"refine": args.refine}
     for name in args.scenarios.split(","):
-        jobs = [(name, seed, args.optics if args.render else None, options) for seed in range(1, seeds + 1)]
+        jobs = [(name, seed, args.optics if args.render else None, options, args.joint_only)
+                for seed in range(1, seeds + 1)]
         t0 = time.perf_counter()
+        trials = []
+        log = Path(args.log) if args.log else None
         with ProcessPoolExecutor(args.workers) as pool:
-            trials = list(pool.map(one_trial, jobs))
+            for trial in pool.map(one_trial, jobs):
+                trials.append(trial)
+                if log:  # one line per finished station, so a long run's partial figures survive
+                    with log.open("ab") as fh:
+                        pickle.dump(trial, fh)
+                print(f"station {len(trials)}/{len(jobs)} done ({time.perf_counter() - t0:.0f} s)", flush=True)
         if args.render:
             print(f"\n### rendered, optics {args.optics}, refinement {args.refine or 'default'}")
         report(name, trials)
