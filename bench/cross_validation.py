@@ -1,10 +1,11 @@
-"""Is σ honest on real images? Seeded split-half cross-validation of Zhang's method.
+"""Is σ honest on real images? Seeded split-half and leave-one-image-out cross-validation of Zhang's method.
 
 Data (../shared/data, see its README): OpenCV's left camera set (13 images, 9x6 corners) split
 into halves of 6 and 7 images, each calibrated as ``mfns intrinsics`` does (default detector and
 flags); Zhang's own 1998 data (5 images, measured corners), whose 5 views cannot be split into
 calibratable halves, split instead by squares (each of the 64 squares' four corners go to one
-half, every view keeps about half its squares). Each half is calibrated, and per split:
+half, every view keeps about half its squares: errors shared within a view cancel, so this split
+checks the corner noise, not view-level errors). Per split:
 
 * per intrinsic fx, fy, cx, cy: z = Δ / √(σa² + σb²), Δ the difference of the halves' estimates;
   printed is RMS(z) over the splits (1 if σ is honest; target 0.8-1.3);
@@ -13,11 +14,17 @@ half, every view keeps about half its squares). Each half is calibrated, and per
   coincide), against √(σa² + σb²) of their projection uncertainties (solver/uncertainty.py,
   mean-frames reference), RMS over the grid cells inside both halves' observed area.
 
-``--sigma`` chooses how each half's σ is made: ``plain`` (today: the residuals' σ), ``inflated``
-(solver.intrinsics.calibrate_intrinsics with ``systematic_check=True``: σ scaled by the
-disagreement of its own internal split halves when beyond their σ).
+Then leave-one-image-out on all images (the check of view-level errors zhang1998 allows): z =
+(θ_(i) - θ)/√(σ_(i)² - σ²), see :func:`leave_one_image_out`. With ``--sigma inflated`` this shares
+its data with the systematic check inside the solve (which runs the same kind of test), so it is
+a consistency check, not an independent one; the split halves at seeds 10 and on are independent
+of the check's one constant (solver.intrinsics.VIEW_TEST_LEVEL, chosen on seeds 0-9).
 
-    .venv/bin/python bench/cross_validation.py [--splits 10] [--sigma plain|inflated] [--data opencv-left,zhang1998]
+``--sigma`` chooses how each calibration's σ is made: ``plain`` (the residuals' σ), ``inflated``
+(``systematic_check=True``, the ``mfns intrinsics`` default), ``sag`` (the board's sag estimated),
+``weights`` (per-view corner σ), or a mix such as ``sag+inflated``.
+
+    .venv/bin/python bench/cross_validation.py [--splits 10] [--first-seed 10] [--sigma inflated] [--data opencv-left,zhang1998]
 """
 
 from __future__ import annotations
@@ -73,8 +80,7 @@ def split(views: dict, how: str, rng: np.random.Generator) -> tuple[dict, dict]:
 def calibrate(views: dict, size: tuple[int, int], how_sigma: str):
     """A half's intrinsics, the 9x9 covariance of its intrinsics, and its projection uncertainty at
     the boards' median depth (mean-frames reference)."""
-    kwargs = {"systematic_check": True} if how_sigma == "inflated" else {}
-    r = calibrate_intrinsics(views, size, **kwargs)
+    r = calibrate_intrinsics(views, size, **kwargs_of(how_sigma))
     cov, names = intrinsics_covariance(r, views)
     d = float(np.median([r.tvecs[n][2] for n in names]))
     pu = mean_frames_projection_uncertainty(np.r_[r.fx, r.fy, r.cx, r.cy, r.dist], [r.rvecs[n] for n in names],
@@ -123,11 +129,23 @@ def projection_ratio(ra, ca, pa, rb, cb, pb) -> tuple[float, float, float]:  # n
             float(np.sqrt(np.mean(m2) / 2.0)))
 
 
-def run(name: str, splits: int, how_sigma: str) -> None:
-    views, size, how = {"opencv-left": opencv_left, "zhang1998": zhang1998}[name]()
+TARGET = (0.8, 1.3)
+
+
+def _verdict(values: list[float]) -> str:
+    ok = all(TARGET[0] <= v <= TARGET[1] for v in values)
+    return f"target {TARGET[0]}-{TARGET[1]}: {'met' if ok else 'NOT met'}"
+
+
+def kwargs_of(how_sigma: str) -> dict:
+    return {"systematic_check": "inflated" in how_sigma, "board_sag": "sag" in how_sigma,
+            "per_view_noise": "weights" in how_sigma}
+
+
+def split_halves(name: str, views: dict, size: tuple[int, int], how: str, seeds: range, how_sigma: str) -> None:
     z = {k: [] for k in KEYS}
     proj = []
-    for seed in range(splits):
+    for seed in seeds:
         a, b = split(views, how, np.random.default_rng(seed))
         (ra, ca, pa), (rb, cb, pb) = calibrate(a, size, how_sigma), calibrate(b, size, how_sigma)
         for k in KEYS:
@@ -137,21 +155,67 @@ def run(name: str, splits: int, how_sigma: str) -> None:
     rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in z.items()}
     pooled = float(np.sqrt(np.mean(np.square([v for vs in z.values() for v in vs]))))
     p = np.array(proj)
-    print(f"{name:12} ({how} split, {splits} seeds, σ {how_sigma}): RMS Δ/√(σa²+σb²) "
-          + "  ".join(f"{k} {v:.2f}" for k, v in rms.items()) + f"  pooled {pooled:.2f}")
+    ratio = float(np.sqrt(np.mean(p[:, 2] ** 2)))
+    print(f"{name:12} {how} split halves, seeds {seeds.start}-{seeds.stop - 1}, σ {how_sigma}: RMS Δ/√(σa²+σb²) "
+          + "  ".join(f"{k} {v:.2f}" for k, v in rms.items()) + f"  pooled {pooled:.2f}; {_verdict(list(rms.values()))}")
     print(f"{'':12} projection in the observed area: RMS |Δq| {np.sqrt(np.mean(p[:, 0] ** 2)):.4f} px, "
           f"its predicted RMS 1σ {np.sqrt(np.mean(p[:, 1] ** 2)):.4f} px, RMS Mahalanobis ratio "
-          f"{np.sqrt(np.mean(p[:, 2] ** 2)):.2f}")
+          f"{ratio:.2f}; {_verdict([ratio])}")
+
+
+def corner_sigma(r, views: dict) -> float:  # noqa: ANN001
+    """The corner 1σ per coordinate a calibration's formal σ is scaled by: √(Σ r² / (2N - P)), px."""
+    n = sum(len(np.asarray(views[k][1]).reshape(-1, 2)) for k in r.rvecs)
+    p = sum(v is not None for v in r.sigma.values()) + 6 * len(r.rvecs)
+    return r.rms_px * np.sqrt(n / (2 * n - p))
+
+
+def leave_one_image_out(name: str, views: dict, size: tuple[int, int], how_sigma: str) -> None:
+    """Each image left out in turn: z = (θ_(i) - θ) / √(σ_(i)² - σ²), θ from all images and θ_(i)
+    without image i, each with its own σ model, σ_(i) rescaled to the full set's corner σ (a
+    left-out noisy image lowers the residuals' σ, which is not information). Nested estimates:
+    σ_(i)² - σ² is the variance of their difference when σ is honest (Hausman), so RMS z over the
+    images is 1; it asks whether what one image moves the intrinsics by matches what σ says that
+    image contributes."""
+    full = calibrate_intrinsics(views, size, **kwargs_of(how_sigma))
+    s_full = corner_sigma(full, views)
+    z = {k: [] for k in KEYS}
+    for left_out in views:
+        subset = {n: v for n, v in views.items() if n != left_out}
+        sub = calibrate_intrinsics(subset, size, **kwargs_of(how_sigma))
+        scale = s_full / corner_sigma(sub, subset)
+        for k in KEYS:
+            var = (scale * sub.sigma[k]) ** 2 - full.sigma[k] ** 2
+            z[k].append((getattr(sub, k) - getattr(full, k)) / np.sqrt(var) if var > 0 else np.nan)
+    rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in z.items()}
+    bad = sum(int(np.isnan(v)) for vs in z.values() for v in vs)
+    print(f"{name:12} leave-one-image-out ({len(views)} images), σ {how_sigma}: RMS (θ_(i)-θ)/√(σ_(i)²-σ²) "
+          + "  ".join(f"{k} {v:.2f}" for k, v in rms.items())
+          + (f" ({bad} pairs with σ_(i) <= σ left out)" if bad else "") + f"; {_verdict(list(rms.values()))}")
+
+
+def run(name: str, seeds: range, how_sigma: str) -> None:
+    views, size, how = {"opencv-left": opencv_left, "zhang1998": zhang1998}[name]()
+    split_halves(name, views, size, how, seeds, how_sigma)
+    leave_one_image_out(name, views, size, how_sigma)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--splits", type=int, default=10)
-    ap.add_argument("--sigma", choices=("plain", "inflated"), default="plain")
+    ap.add_argument("--first-seed", type=int, default=10, help="seeds 0-9 chose VIEW_TEST_LEVEL: report others")
+    ap.add_argument("--sigma", default="inflated",
+                    help="plain, inflated (the mfns intrinsics default), sag, weights, or a '+' mix, e.g. sag+inflated")
     ap.add_argument("--data", default="opencv-left,zhang1998")
+    ap.add_argument("--view-test-level", type=float, default=None,
+                    help="override solver.intrinsics.VIEW_TEST_LEVEL (0.5: inflate whenever z > ~1)")
     args = ap.parse_args()
+    if args.view_test_level is not None:
+        import solver.intrinsics
+
+        solver.intrinsics.VIEW_TEST_LEVEL = args.view_test_level
     for name in args.data.split(","):
-        run(name, args.splits, args.sigma)
+        run(name, range(args.first_seed, args.first_seed + args.splits), args.sigma)
 
 
 if __name__ == "__main__":
