@@ -30,6 +30,7 @@ import math
 import statistics
 import threading
 import time
+from pathlib import Path
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
@@ -558,6 +559,14 @@ def packet_check(dev: str, link: LinkSettings | None, *, frame_bytes: int, measu
     stream = payload * rate
     values: dict[str, Any] = {"frame_bytes": payload, "frame_rate_hz": rate, "stream_bytes_per_s": stream,
                               "wire_bytes_per_s": stream, "packet_size_bytes": None, "packet_delay_ticks": None}
+    if rate <= 0:  # none measured (Preparation takes one frame) and none in the node map: nothing to judge it on
+        values.update(frame_rate_hz=None, stream_bytes_per_s=None, wire_bytes_per_s=None)
+        if link is not None:
+            values.update(packet_size_bytes=link.packet_size_bytes, packet_delay_ticks=link.packet_delay_ticks,
+                          nodes=dict(link.nodes))
+        size = "" if link is None else f"GevSCPSPacketSize {link.packet_size_bytes} bytes; "
+        return Check(dev, "packet size", "pass", f"{size}frame rate unknown (no AcquisitionFrameRate in the node "
+                                                 "map, none measured): the bandwidth is not judged", values=values)
     if link is None:
         return Check(dev, "packet size", "pass", f"no GigE Vision stream channel in the node map (not a GigE camera); "
                                                  f"{stream / 1e6:.1f} MB/s at {rate:.1f} frames/s", values=values)
@@ -653,6 +662,22 @@ def propose_camera_setup(sf: StationFile) -> dict:
     return {"proposals": proposals, "lines": lines, "station": sf.model_copy(update={"cameras": updated})}
 
 
+def _as_written(sf: StationFile, path) -> StationFile:  # noqa: ANN001 - a Path
+    """``sf`` with its turntable profile and accelerometer dialect as the file at ``path`` names them: a path
+    relative to the station file stays relative (load_station resolved it), so the folder can still move."""
+    import tomllib
+
+    raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    profile = (raw.get("turntable") or {}).get("profile")
+    if isinstance(profile, str) and Path(sf.turntable.profile) == (path.parent / profile).resolve():
+        sf = sf.model_copy(update={"turntable": sf.turntable.model_copy(update={"profile": profile})})
+    dialect = (raw.get("accelerometer") or {}).get("dialect")
+    if (isinstance(dialect, str) and sf.accelerometer is not None
+            and Path(sf.accelerometer.dialect) == (path.parent / dialect).resolve()):
+        sf = sf.model_copy(update={"accelerometer": sf.accelerometer.model_copy(update={"dialect": dialect})})
+    return sf
+
+
 def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
     """Propose each camera's exposure and gain (:func:`propose_camera_setup`) and write them to the station
     file at ``path`` (the previous file kept as ``path.bak``). Returns ``{"proposals": {camera: {...}},
@@ -665,13 +690,37 @@ def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
     path = Path(path)
     found = propose_camera_setup(load_station(path))
     if found["proposals"]:
+        found["station"] = _as_written(found["station"], path)
         shutil.copyfile(path, path.with_name(path.name + ".bak"))
-        path.write_text(dump_station(found["station"]), encoding="utf-8")
+        # written beside it, then renamed over it: a write that fails half way (a full disk) leaves the file
+        # as it was, never a truncated station file the next start cannot read
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            tmp.write_text(dump_station(found["station"]), encoding="utf-8")
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)
         found["lines"].append(f"wrote {path} (previous file: {path.name}.bak)")
     return found
 
 
 # --- all of it ---------------------------------------------------------------------------------
+
+async def _opened_in_thread(open_fn: Callable[[StationFile], "tuple[str, Camera] | None"],
+                            station: StationFile) -> "tuple[str, Camera] | None":
+    """``open_fn(station)`` in a thread; if the caller is abandoned meanwhile, the camera the thread still
+    opens is closed when it returns (nobody else would)."""
+    found = asyncio.ensure_future(asyncio.to_thread(open_fn, station))
+
+    def close_unclaimed(f: asyncio.Future) -> None:
+        if not f.cancelled() and f.exception() is None and f.result() is not None:
+            f.result()[1].close()
+    try:
+        return await asyncio.shield(found)
+    except asyncio.CancelledError:
+        found.add_done_callback(close_unclaimed)
+        raise
+
 
 async def commission(station: StationFile, *, frames: int = 10, move_deg: float = 1.0, move: bool = True,
                      noise_samples: int = 20, progress: Callable[[Check], None] | None = None,
@@ -687,7 +736,7 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
             if progress is not None:
                 progress(c)
 
-    viewer_camera = await asyncio.to_thread(_camera_seeing_the_board, station) if move else None
+    viewer_camera = await _opened_in_thread(_camera_seeing_the_board, station) if move else None
     try:
         viewer = None
         if viewer_camera is not None:
@@ -706,7 +755,8 @@ async def commission(station: StationFile, *, frames: int = 10, move_deg: float 
             return checks
         found = await asyncio.to_thread(check_camera, station, cid, frames=frames, stop=stop)
         add(found)
-        links.update({cid: c.values for c in found if c.check == "packet size" and "wire_bytes_per_s" in c.values})
+        links.update({cid: c.values for c in found
+                      if c.check == "packet size" and c.values.get("wire_bytes_per_s") is not None})
     if links:
         add([link_check(links)])
     return checks
@@ -776,6 +826,7 @@ def link_check(cameras: dict[str, dict[str, Any]]) -> Check:
     """The cameras together on one gigabit link: ``cameras`` maps a camera id to its packet check's values
     (``wire_bytes_per_s``: what it streams with its packets' overhead; ``packet_size_bytes``,
     ``tick_frequency_hz``). Warns above 90 % of the link, with the GevSCPD that lets them share it."""
+    cameras = {c: v for c, v in cameras.items() if v.get("wire_bytes_per_s") is not None}  # a stream known
     total = sum(v["wire_bytes_per_s"] for v in cameras.values())
     share = total / GIGABIT_WIRE_BYTES_PER_S
     per = {c: v["wire_bytes_per_s"] for c, v in cameras.items()}

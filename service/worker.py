@@ -41,6 +41,9 @@ from procedures.devices import (
 )
 from procedures.engine import Engine, Step
 from procedures.store import RunState, RunStore
+from pydantic import ValidationError
+
+from service.models import CommissionReport
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -104,6 +107,7 @@ class StationWorker:
         self._commission_task: asyncio.Task | None = None
         self._commission_stop = threading.Event()  # set when the worker stops: the check ends at the next frame
         self._commission_checks = commission_checks
+        self._commission_stopped_by: str | None = None  # why the check was abandoned (the Stop button)
 
     # --- life cycle (from the API's thread) ------------------------------------------------
 
@@ -180,7 +184,7 @@ class StationWorker:
 
     async def _scheduler(self) -> None:
         while True:
-            if self._run_task is None:
+            if self._run_task is None and not self.commissioning:  # a check owns the devices: runs stay queued
                 run_id = self._resume_id
                 self._resume_id = None
                 if run_id is None:
@@ -436,6 +440,8 @@ class StationWorker:
     async def stop_table(self) -> None:
         """Stop the table now, run or no run: through the open turntable if there is one, else over
         a connection of its own (no camera or accelerometer needed, no busy state in the way)."""
+        if self._commission_task is not None:  # the check's own turntable is stopped as the check is abandoned
+            await self._abandon_commission("the Stop button ended the check (the table was stopped)")
         devices = self._devices
         if devices is not None:
             jog = self._jog
@@ -478,6 +484,8 @@ class StationWorker:
         DeviceUnavailable with the reason when there is neither."""
         if camera_id not in self.station.cameras:
             raise KeyError(camera_id)
+        if self.commissioning:  # the check owns the cameras: neither a frame of its own nor a stale one
+            raise StationBusy(f"station {self.name} is being commissioned: preview is refused until the check ends")
         if self._run_task is None:
             try:
                 async with self._idle_action("preview") as devices:
@@ -513,6 +521,19 @@ class StationWorker:
         """A commissioning check owns the devices now."""
         return self._commission_task is not None
 
+    async def _abandon_commission(self, why: str) -> None:
+        """End the running check now: its frame loops end at the next frame, its task is cancelled (a move
+        under way is stopped by the driver as it is abandoned) and its devices are closed on the way out;
+        the report ends interrupted with ``why``."""
+        task = self._commission_task
+        if task is None:
+            return
+        self._commission_stopped_by = why
+        self._commission_stop.set()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
     def _load_commission_report(self) -> dict[str, Any] | None:
         """The last report kept; one the service stopped during is ``interrupted``."""
         try:
@@ -523,9 +544,14 @@ class StationWorker:
             log.warning("station %s: the commissioning report %s cannot be read: %s", self.name,
                         self.commission_path, exc)
             return None
-        if report.get("state") == "running":
+        if isinstance(report, dict) and report.get("state") == "running":
             report = {**report, "state": "interrupted", "finished": None,
                       "error": "the service stopped during the check; run it again"}
+        try:  # what GET answers it as: JSON that is not a report is no report (not a 500, not a failed start)
+            CommissionReport.model_validate(report)
+        except ValidationError as exc:
+            log.warning("station %s: %s is not a commissioning report: %s", self.name, self.commission_path, exc)
+            return None
         return report
 
     def _keep_commission_report(self, report: dict[str, Any]) -> None:
@@ -553,6 +579,8 @@ class StationWorker:
         if options.get("write_station_file") and station_path is None:
             raise ValueError(f"the service does not know station {self.name}'s file (it was not given as a file, "
                              "or is a simulated station started in-process): camera set-up can propose, not write")
+        self._commission_stop.clear()
+        self._commission_stopped_by = None
         report = {"station": self.name, "state": "running", "requested_by": requested_by, "started": _now_iso(),
                   "finished": None, "options": dict(options), "checks": [], "verdict": None, "summary": {},
                   "camera_setup": None, "error": None}
@@ -595,7 +623,7 @@ class StationWorker:
                                                "written": written}
             outcome["state"] = "done"
         except asyncio.CancelledError:
-            outcome = {"state": "interrupted", "error": "the service stopped during the check"}
+            outcome = {"state": "interrupted", "error": self._commission_stopped_by or "the service stopped during the check"}
             raise
         except Exception as exc:  # noqa: BLE001 - said in the report, never raised into the loop
             log.exception("station %s: commissioning failed", self.name)

@@ -113,8 +113,27 @@ def test_the_healthy_station_passes_check_by_check_and_the_report_survives_a_res
         assert again.status_code == 409 and "being commissioned already" in again.json()["message"]
         jog = tech.post(f"/api/stations/{name}/jog", json={"main_deg": 1, "aux_deg": 0})
         assert jog.status_code == 409 and "commissioned" in jog.json()["message"]
+        # a preview too (it used to take the check's StationBusy for a run starting: a stale frame or a 503
+        # about "run None")
+        preview = tech.get(f"/api/stations/{name}/cameras/{BOARD_CAMERA}/preview.jpg")
+        assert preview.status_code == 409 and "commissioned" in preview.json()["message"], preview.text[:200]
+        # a run created meanwhile waits in the queue, queued (it used to be started at once and sit "running"
+        # with no step, waiting for the devices), and starts when the check has ended
+        run = tech.post("/api/runs", json={"station": name, "config": {"skip": ["levelling"]}}).json()
         seen: list[dict] = []
-        report = finished(admin, name, seen)
+        try:
+            def ended() -> dict | None:
+                state = tech.get(f"/api/runs/{run['id']}").json()["state"]
+                report = admin.get(f"/api/stations/{name}/commission").json()
+                if report["state"] == "running":  # so it was running when the run's state was read
+                    assert state == "queued", state
+                    seen.append(report)
+                    return None
+                return report
+            report = wait_for(ended, 300, "the commissioning check to end")
+        finally:
+            tech.post(f"/api/runs/{run['id']}/abort")
+            wait_for(lambda: tech.get(f"/api/runs/{run['id']}").json()["state"] == "aborted", 120, "the abort")
     assert report["state"] == "done" and report["verdict"] == "warn", report  # x and y do not see the board
     assert report["started"] == started["started"] and report["finished"]
     # the checks arrived one by one, in the order they completed, the turntable first
@@ -271,3 +290,36 @@ def test_a_report_the_service_stopped_during_is_kept_as_interrupted(station_path
     assert CommissionReport.model_validate(report).state == "interrupted"  # as GET answers it
     worker.commission_path.write_text("{not json")
     assert worker._load_commission_report() is None  # a damaged file is no report (and said in the log)
+
+
+def test_a_report_file_that_is_json_but_not_a_report_is_none(station_path, tmp_path):
+    """A report file that parses as JSON but is not a report (a list, one missing its fields, a wrong state)
+    is no report: the worker still starts (a list used to raise AttributeError out of start()) and GET
+    answers 404, not a 500 from the response model."""
+    import json
+
+    from service.worker import StationWorker
+
+    worker = StationWorker(load_station(station_path), None, tmp_path / "runs")  # never started
+    worker.commission_path.parent.mkdir(parents=True)
+    for damaged in ([], "done", {"state": "done"}, {"station": "s", "state": "exploded", "requested_by": "a",
+                                                   "started": "2026-01-02T03:04:05+00:00", "options": {}}):
+        worker.commission_path.write_text(json.dumps(damaged))
+        assert worker._load_commission_report() is None, damaged
+
+
+def test_a_stop_during_the_check_ends_it_interrupted_and_frees_the_table(svc, name):
+    """The Stop button during a commissioning check: the check ends (interrupted, saying so), the driver
+    stopping the table on its way out, and the table is free for the technician at once. It used to send
+    the stop over a second connection (a serial line has one owner) while the check went on moving."""
+    home(svc, name)
+    with svc.client(Role.technician) as tech, svc.client(Role.admin) as admin:
+        r = admin.post(f"/api/stations/{name}/commission", json={"frames": 2})
+        assert r.status_code == 202, r.text
+        stop = tech.post(f"/api/stations/{name}/stop")
+        assert stop.status_code == 200, stop.text
+        report = finished(admin, name)
+        assert report["state"] == "interrupted" and "Stop" in report["error"], report
+        jog = tech.post(f"/api/stations/{name}/jog", json={"main_deg": 0, "aux_deg": 0})
+        assert jog.status_code == 200 and jog.json()["reached"]["in_position"], jog.text
+    home(svc, name)

@@ -275,3 +275,112 @@ def test_the_fast_subset_on_a_runs_open_devices_names_a_saturated_board(sf, sim)
     assert {clean[(f"camera {c}", "packet size")].values["packet_size_bytes"] for c in sf.cameras} == {1500}
     assert bright[(f"camera {BOARD_CAMERA}", "histogram")].status == "fail"
     assert "saturated" in bright[(f"camera {BOARD_CAMERA}", "histogram")].detail
+
+
+def test_a_station_file_write_that_fails_half_way_leaves_the_file_as_it_was(station_path, tmp_path, monkeypatch):
+    """Camera set-up rewrites the station file: a write that fails half way (a full disk) must leave the
+    file the station was started from readable and unchanged, never a truncated TOML. The proposal is
+    canned (no camera is needed to test the write)."""
+    import procedures.commissioning as commissioning
+
+    path = tmp_path / "station.toml"
+    path.write_text(station_path.read_text())
+    original = path.read_text()
+    sf = load_station(path)
+    cameras = {**sf.cameras, BOARD_CAMERA: sf.cameras[BOARD_CAMERA].model_copy(update={"exposure_us": 1234.5})}
+    monkeypatch.setattr(commissioning, "propose_camera_setup", lambda s: {
+        "proposals": {BOARD_CAMERA: {"exposure_us": 1234.5, "gain_db": 0.0}}, "lines": [],
+        "station": s.model_copy(update={"cameras": cameras})})
+    real_write = Path.write_text
+
+    def half_then_full_disk(self, text, *args, **kwargs):
+        real_write(self, text[: len(text) // 2], *args, **kwargs)
+        raise OSError(28, "No space left on device")
+    with monkeypatch.context() as disk_full:
+        disk_full.setattr(Path, "write_text", half_then_full_disk)
+        with pytest.raises(OSError):
+            setup_cameras_in_file(path)
+    assert path.read_text() == original and load_station(path).cameras[BOARD_CAMERA].exposure_us != 1234.5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["station.toml", "station.toml.bak"]  # no partial file left
+    # and when the disk has room, the proposal is written
+    setup_cameras_in_file(path)
+    assert load_station(path).cameras[BOARD_CAMERA].exposure_us == 1234.5
+
+
+def test_camera_setup_keeps_the_station_files_relative_profile_path(station_path, tmp_path, monkeypatch):
+    """A station file names its turntable profile relative to itself (so the folder can move): camera set-up's
+    rewrite keeps it relative, instead of the absolute path load_station resolved it to."""
+    import shutil
+
+    import procedures.commissioning as commissioning
+
+    folder = tmp_path / "lab"
+    folder.mkdir()
+    shutil.copyfile(ROOT / "drivers" / "profiles" / "mfns.toml", folder / "our-table.toml")
+    text = station_path.read_text()
+    assert text.count('profile = "mfns"') == 1  # the turntable's (the accelerometer's is its dialect)
+    path = folder / "station.toml"
+    path.write_text(text.replace('profile = "mfns"', 'profile = "our-table.toml"'))
+    assert load_station(path).turntable.profile == str((folder / "our-table.toml").resolve())
+    monkeypatch.setattr(commissioning, "propose_camera_setup", lambda s: {
+        "proposals": {BOARD_CAMERA: {"exposure_us": 1234.5, "gain_db": 0.0}}, "lines": [], "station": s})
+    setup_cameras_in_file(path)
+    import tomllib
+
+    assert tomllib.loads(path.read_text())["turntable"]["profile"] == "our-table.toml"
+    moved = shutil.move(folder, tmp_path / "lab-moved")  # the folder moves: its station file still loads
+    assert load_station(Path(moved) / "station.toml").turntable.profile.endswith("lab-moved/our-table.toml")
+
+
+def test_the_packet_check_claims_no_bandwidth_it_could_not_know():
+    """Preparation's packet check measures no frame rate (one frame per camera): for a camera whose node map
+    has no AcquisitionFrameRate it said "0.0 MB/s at 0.0 frames/s" and passed, a figure nobody measured. It
+    now says the bandwidth is not judged; with the node map's rate it is judged (a 1.3 MB frame at 30
+    frames/s is 39.3 MB/s: jumbo frames wanted)."""
+    from drivers.cameras.base import LinkSettings
+    from procedures.commissioning import link_check, packet_check
+
+    unknown = packet_check("camera x", LinkSettings(packet_size_bytes=1500), frame_bytes=1280 * 1024,
+                           measured_rate_hz=0.0)
+    assert "MB/s" not in unknown.detail and "frame rate unknown" in unknown.detail, unknown.detail
+    assert unknown.values["stream_bytes_per_s"] is None and unknown.values["wire_bytes_per_s"] is None
+    no_gige = packet_check("camera x", None, frame_bytes=1280 * 1024, measured_rate_hz=0.0)
+    assert "MB/s" not in no_gige.detail and no_gige.values["stream_bytes_per_s"] is None
+    known = packet_check("camera x", LinkSettings(packet_size_bytes=1500, frame_rate_hz=30.0), frame_bytes=1280 * 1024,
+                         measured_rate_hz=0.0)
+    assert known.status == "warn" and known.values["stream_bytes_per_s"] == 1280 * 1024 * 30.0
+    assert "39.3 MB/s" in known.detail
+    # the link check counts only the cameras whose stream is known
+    assert link_check({"x": unknown.values, "z": known.values}).values["per_camera"].keys() == {"z"}
+
+
+def test_a_check_abandoned_while_it_looks_for_the_board_closes_the_camera_it_opened(sf, monkeypatch):
+    """The check is abandoned (the Stop button, the service stopping) while a thread opens the camera that
+    sees the board: the camera that thread returns is closed, not left open with no owner (a GigE camera
+    held open refuses the next one to open it). A stand-in camera, so no device is needed."""
+    import threading
+
+    import procedures.commissioning as commissioning
+
+    entered, release, closed = threading.Event(), threading.Event(), threading.Event()
+
+    class Opened:
+        def close(self):
+            closed.set()
+
+    def slow_to_find(station):
+        entered.set()
+        release.wait(10)
+        return BOARD_CAMERA, Opened()
+    monkeypatch.setattr(commissioning, "_camera_seeing_the_board", slow_to_find)
+
+    async def abandon():
+        task = asyncio.create_task(commission(sf, frames=2))
+        assert await asyncio.to_thread(entered.wait, 10)  # the thread is opening the camera
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        release.set()
+        await asyncio.to_thread(closed.wait, 10)
+    asyncio.run(abandon())
+    assert closed.is_set()
