@@ -443,11 +443,20 @@ def occluded_by_board(board: BoardTruth, points_w: NDArray[np.float64], r_wk_w: 
 
 # --- the renderer -------------------------------------------------------------------------
 
+def _scene_key(*inputs: object) -> tuple:
+    """Exact identity of a scene's inputs (numbers and arrays by their bytes): equal keys, equal light."""
+    arrays = [None if i is None else np.asarray(i, dtype=float) for i in inputs]
+    return tuple(None if a is None else (a.shape, a.tobytes()) for a in arrays)
+
+
 class Renderer:
     """Renders camera images of a :class:`~simulators.scene.Scenario`'s board, beacons and laser.
 
     The undistorted pixel-corner rays of each camera are computed once (about 0.1-0.2 s
-    for 1280 x 1024) on first use and reused for every frame.
+    for 1280 x 1024) on first use and reused for every frame. The light reaching each camera's
+    sensor (everything before read noise) is kept for the last scene it saw, so a camera
+    grabbing a still scene again only draws fresh noise: a still scene's frames are as
+    independent as before, at a fraction of the cost (a live view, a stillness check).
     """
 
     def __init__(self, scenario: Scenario) -> None:
@@ -455,6 +464,7 @@ class Renderer:
         self.settings: RenderSettings = scenario.render
         self.grid = colour_grid(scenario.board, scenario.render)
         self._rays: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._last_scene: dict[str, tuple[tuple, FloatImage]] = {}
 
     def rays(self, camera_id: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Cached undistorted pixel-corner rays of camera ``camera_id``: x/z and y/z, each (H+1, W+1)."""
@@ -479,6 +489,20 @@ class Renderer:
         Read noise (DN, from ``rng``) and quantisation last. Returns uint8, or uint16 scaled
         to 0..65535 when ``bit_depth`` is 16.
         """
+        key = _scene_key(C_k_w, r_wk_w, exposure, laser_spot_w, beacons_w, blur_sigma_px, board)
+        last = self._last_scene.get(camera_id)
+        if last is not None and last[0] == key:
+            return self._digitise(last[1], rng)
+        image = self._scene(camera_id, C_k_w, r_wk_w, exposure=exposure, laser_spot_w=laser_spot_w,
+                            beacons_w=beacons_w, blur_sigma_px=blur_sigma_px, board=board)
+        image.flags.writeable = False  # shared by the grabs of this scene: never changed in place
+        self._last_scene[camera_id] = (key, image)
+        return self._digitise(image, rng)
+
+    def _scene(self, camera_id: str, C_k_w: np.ndarray, r_wk_w: np.ndarray, *, exposure: float,
+               laser_spot_w: np.ndarray | None, beacons_w: np.ndarray | None, blur_sigma_px: float | None,
+               board: bool) -> FloatImage:
+        """The light on camera ``camera_id``'s sensor (DN, 8-bit scale, float), before read noise."""
         st = self.settings
         cam = self.scenario.camera(camera_id).pinhole
         C = np.asarray(C_k_w, dtype=float)
@@ -497,7 +521,7 @@ class Renderer:
         if laser_spot_w is not None and board and r[2] < 0:
             self._draw_points(image, cam, C, r, np.asarray(laser_spot_w, dtype=float).reshape(1, 3),
                               LASER_SIGMA_PX, LASER_PEAK * FULL_SCALE_DN * exposure)
-        return self._digitise(np.minimum(image, FULL_SCALE_DN), rng)
+        return np.minimum(image, FULL_SCALE_DN)
 
     @staticmethod
     def _blur(image: FloatImage, sigma_px: float) -> FloatImage:
