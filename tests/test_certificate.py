@@ -1,9 +1,8 @@
-"""The certificate (solver/certificate.py) of a whole simulated run, checked against result.json and
+"""The certificate (solver/certificate.py) of a whole simulated run (the shared one of conftest.py), checked against result.json and
 covariance.json. The run's report.html is copied to tests/artifacts/certificate/ for a human to look at."""
 
 from __future__ import annotations
 
-import asyncio
 import json
 import re
 import shutil
@@ -13,11 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cli.run_commands import run_sequence
-from simulators.scene import load_scenario
-from simulators.station import StationThread
-from simulators.technician import SimulatedTechnician
-from procedures.store import SqliteRunStore
 from solver.certificate import certificate_html
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,21 +60,14 @@ def _value(text: str) -> float | None:
 
 
 @pytest.fixture(scope="module")
-def run_folder(tmp_path_factory):
-    root = tmp_path_factory.mktemp("certificate-run")
-    with StationThread(load_scenario("paper").with_brisk_turntable(), 5) as station:
-        store = SqliteRunStore(root / "runs.sqlite")
-        sf = station.station_file()
-        run_id = store.create_run({"station": sf.name}, station=sf.name, requested_by="operator-test")
-        tech = lambda confirm: SimulatedTechnician(station.control_url, station.scenario, confirm, seed=5)  # noqa: E731
-        state = asyncio.run(asyncio.wait_for(run_sequence(sf, store, root, run_id, tech), 900))
-        assert state == "done", store.get_run(run_id).message
-        outputs = store.step_outputs(run_id)
-    folder = root / run_id
+def run_folder(finished_run):
+    """The shared whole run (tests/conftest.py): its certificate, copied for a human to look at."""
+    assert finished_run["state"] == "done", finished_run["message"]
+    folder = finished_run["folder"]
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     for name in ("report.html", "result.json", "covariance.json"):
         shutil.copy(folder / name, ARTIFACTS / name)
-    return folder, run_id, outputs
+    return folder, finished_run["run_id"], finished_run["outputs"]
 
 
 def test_the_runs_certificate_carries_result_json_and_its_uncertainty(run_folder):

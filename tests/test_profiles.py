@@ -222,36 +222,24 @@ def test_mfns_sim_serves_a_foreign_profile_and_its_station_file_names_it(tmp_pat
     assert unknown.returncode == 2 and "no profile 'acme'" in unknown.stderr
 
 
-def test_a_whole_cpc_run_on_a_foreign_profile_and_dialect_agrees_with_the_truth(tmp_path):
+def test_a_whole_cpc_run_on_a_foreign_profile_and_dialect_agrees_with_the_truth(finished_run):
     """float-coils (float32 low word first, coil commands) and inclino-g (g, CRLF, turned axes): the
-    whole sequence, levelling to report, with the simulated technician, through the drivers only."""
+    whole sequence, levelling to report, with the simulated technician, through the drivers only
+    (the shared run of tests/conftest.py)."""
     import numpy as np
 
-    from cli.run_commands import run_sequence
-    from procedures.store import SqliteRunStore
-    from simulators.scene import load_scenario
-    from simulators.station import StationThread
-    from simulators.technician import SimulatedTechnician
     from solver.dataset import load_dataset, load_result
     from solver.frames import rotation_error_body_deg
 
-    with StationThread(load_scenario("paper").with_brisk_turntable(), 4, turntable_profile="float-coils",
-                       accelerometer_dialect="inclino-g") as st:
-        sf = st.station_file()
-        assert (sf.turntable.profile, sf.accelerometer.dialect) == ("float-coils", "inclino-g")
-        store = SqliteRunStore(tmp_path / "runs.sqlite")
-        run_id = store.create_run({"station": sf.name, "turntable_frames_per_camera": 6}, station=sf.name,
-                                  requested_by="test")
-        tech = lambda confirm: SimulatedTechnician(st.control_url, st.scenario, confirm, seed=4)  # noqa: E731
-        state = asyncio.run(asyncio.wait_for(run_sequence(sf, store, tmp_path, run_id, tech), 900))
-        assert state == "done", store.get_run(run_id).message
-        log = st.turntable_server.log()
-        assert st.turntable_server.profile.name == "float-coils" and len(log["move_requests"]) >= 3 * 6
-        assert (1, True) in [tuple(c) for c in log["commands"]]  # moves accepted, given on the move coil
-        assert {"ID", "RD"} <= set(st.accelerometer.received)  # the foreign dialect on the wire
-    outputs = store.step_outputs(run_id)
+    assert finished_run["state"] == "done", finished_run["message"]
+    wire = finished_run["wire"]
+    assert wire["station_file"] == ["float-coils", "inclino-g"] and wire["profile"] == "float-coils"
+    assert len(wire["turntable"]["move_requests"]) >= 3 * finished_run["frames_per_camera"]
+    assert [1, True] in wire["turntable"]["commands"]  # moves accepted, given on the move coil
+    assert {"ID", "RD"} <= set(wire["accelerometer_received"])  # the foreign dialect on the wire
+    outputs = finished_run["outputs"]
     assert outputs["levelling"]["within_tolerance"] and outputs["laser_alignment"]["within_tolerance"]
-    folder = tmp_path / run_id
+    folder = finished_run["folder"]
     truth, result = load_dataset(folder / "dataset").truth_result(), load_result(folder / "result.json")
     for cid, cam in result.cameras.items():
         t = truth.cameras[cid]
