@@ -1,10 +1,11 @@
 """The technician's UI in a real browser: Playwright driving Debian's Chromium against `mfns serve`.
 
-A person's whole calibration of the simulated `paper-misaligned` station from the UI alone: log
-in, start a run, answer every operator step (the Simulator panel is the technician's hands),
-watch the capture, read the results with their plots. A screenshot of each step is kept in
-tests/artifacts/screenshots/. Also: a viewer token sees no start or jog button, and a wrong
-token shows the server's own message.
+The device panel, an abort, a viewer who sees no start or jog button, a wrong token that shows the
+server's own message, a scheduler's queue. A screenshot of each step is kept in
+tests/artifacts/screenshots/. The helpers here drive a whole calibration from the UI alone (log in,
+start a run, answer every operator step with the Simulator panel as the technician's hands, watch
+the capture, read the results with their plots); tests/test_browser_dirty.py runs that whole
+calibration once, from a station left dirty, so the suite pays for one UI calibration, not two.
 
 Timeouts are safety nets for a hung service, never assertions about speed.
 """
@@ -12,7 +13,6 @@ Timeouts are safety nets for a hung service, never assertions about speed.
 from __future__ import annotations
 
 import re
-import time
 from pathlib import Path
 
 import pytest
@@ -105,66 +105,6 @@ def settled_box(page, selector: str, tries: int = 50):
     return None
 
 
-def free_frames(page, shots) -> None:
-    hold = page.locator("#sim-hold")
-    camera = re.search(r"camera (\S+)", hold.inner_text()).group(1)
-    shot_taken = False
-    while True:
-        count = page.locator(f'#free-count[data-camera="{camera}"]')
-        expect(count).to_have_count(1)
-        if count.get_attribute("data-done") == "true":
-            break
-        frames = int(count.get_attribute("data-frames") or 0)
-        if frames >= 3 and not shot_taken:
-            expect(page.locator("svg.coverage .mark").first).to_be_visible()
-            expect(page.locator(f'figure.camera[data-camera="{camera}"][data-loaded="true"]')).to_have_count(1)
-            expect(page.locator("#coverage-legend")).to_be_visible()
-            expect(page.locator("#free-target")).to_contain_text("Target")
-            page.evaluate("window.scrollTo(0, 0)")
-            for what in ("#free-count", "#coverage-view svg"):  # count and coverage above the fold at 1366 x 768
-                box = settled_box(page, what)
-                assert box and box["y"] >= 0 and box["y"] + box["height"] <= VIEWPORT["height"], (what, box)
-            shots(page, f"free-frames-{camera}")
-            shot_taken = True
-        hold.click()  # a new pose; the station takes a frame when the board is still and new
-        try:  # a pose that gives no frame (not new enough) is replaced by another, as a person would
-            page.wait_for_function(
-                """([cam, n]) => { const e = document.querySelector('#free-count');
-                     return e && e.dataset.camera === cam && (Number(e.dataset.frames) > n || e.dataset.done === 'true'); }""",
-                arg=[camera, frames], timeout=5000)
-        except PlaywrightTimeout:
-            pass
-    expect(page.locator("#free-frames-table tbody tr").first).to_be_visible()
-    sim_then_confirm(page, "#sim-put-down")
-
-
-def answer(page, step: str, shots) -> None:
-    prompt = page.locator("#prompt-text").inner_text()
-    if step == "preparation":
-        expect(page.locator('figure.camera[data-loaded="true"]')).to_have_count(3)  # the live views came in
-        shots(page, "preparation")
-        page.click("#confirm")
-    elif step == "levelling" and "mounting surface" in prompt:
-        shots(page, "levelling-accelerometer-on-turntable")
-        sim_then_confirm(page, "#sim-accel-turntable")
-    elif step == "levelling" and "back of the board" in prompt:
-        sim_then_confirm(page, "#sim-accel-board")
-    elif step == "levelling":
-        expect(page.locator("svg.level .mark")).to_have_count(1)
-        expect(page.locator("#tilt-table")).to_contain_text("Tilt about X")
-        shots(page, "levelling-bubble")
-        sim_then_confirm(page, "#sim-turn-board")
-    elif step == "laser_alignment":
-        expect(page.locator("svg.laser .mark.spot").first).to_be_visible()
-        expect(page.locator("#turn-direction")).to_contain_text("about Z")
-        shots(page, "laser-alignment-trace")
-        sim_then_confirm(page, "#sim-turn-board")
-    elif step == "free_frames":
-        free_frames(page, shots)
-    else:
-        page.click("#confirm")
-
-
 def watch(page, step: str, shots, seen: set) -> None:
     """Screenshots of the steps that need no answer, while they run."""
     if step == "turntable_capture" and step not in seen:
@@ -193,45 +133,11 @@ def watch(page, step: str, shots, seen: set) -> None:
         seen.add(step)
 
 
-def drive(page, shots) -> str:
-    deadline = time.monotonic() + RUN_SAFETY_S
-    seen: set[str] = set()
-    while time.monotonic() < deadline:
-        state = page.locator("#run-state .badge").inner_text().strip()
-        if state in ("done", "failed", "aborted"):
-            return state
-        step = page.locator(".screen-inner").get_attribute("data-step")
-        prompt = page.locator(f'.prompt[data-step="{step}"]')
-        if state == "waiting for operator" and prompt.count():
-            seq = prompt.get_attribute("data-seq")
-            answer(page, step, shots)
-            page.wait_for_selector(f'.prompt[data-seq="{seq}"]', state="detached")
-        else:
-            watch(page, step, shots, seen)
-            page.wait_for_timeout(200)
-    raise AssertionError(f"the run did not end within {RUN_SAFETY_S} s (a hung service?)")
-
-
 # --- the tests ---------------------------------------------------------------------------------------
 
-def test_calibrate_the_simulated_station_from_the_ui(page, service):
-    shots = Shots("calibration")
-    log_in(page, TOKENS["technician"])
-    expect(page.locator("#who-name")).to_have_text("tech (technician)")
-    expect(page.locator("table.runs")).to_be_visible()
-    shots(page, "runs")
-
-    page.click("#new-run-link")
-    page.fill("#frames", "8")
-    page.fill("#note", "browser test: the whole CPC sequence from the UI")
-    shots(page, "new-run")
-    page.click("#start-run")
-    expect(page).to_have_url(re.compile(r"#/run/"))
-    expect(page.locator("#pause")).to_be_visible()  # pause and abort at hand from the start
-    expect(page.locator("#abort")).to_be_visible()
-
-    state = drive(page, shots)
-    assert state == "done", page.locator("#state-message").inner_text()
+def check_the_finished_run_screens(page, shots) -> None:
+    """After a whole run ended done: the report, every step's screen, the results with their plots,
+    the schedule and the device panel, each as the technician reads it."""
     expect(page.locator("#report-table tbody tr")).to_have_count(3)
     for cid in ("x", "y", "z"):  # every export, the OpenCV files included
         expect(page.locator(f'#downloads li[data-file="camera-{cid}.yml"] button')).to_be_visible()
@@ -292,13 +198,11 @@ def test_calibrate_the_simulated_station_from_the_ui(page, service):
     expect(page.locator("#status-table")).to_contain_text("Main axis")
     expect(page.locator("#jog")).to_be_visible()
     shots(page, "devices")
-    assert not page.errors, page.errors
 
 
 def test_the_device_panel_says_what_it_did(page, service):
     """Home says "Homing…" at once and "Homed: …" with where the table ended; Stop during a slow jog
-    says so at once and Move is offered again right after (no run is executing: the calibration
-    above has ended)."""
+    says so at once and Move is offered again right after (no run is executing on this service)."""
     shots = Shots("devices")
     log_in(page, TOKENS["technician"])
     page.click('#nav a[data-nav="devices"]')

@@ -8,6 +8,10 @@ run ends with the simulator's true C_t^w within 0.05° of the identity about eve
 levelled and aligned) and the levelling recorded at the zero pose. A screenshot of every step is
 kept in tests/artifacts/screenshots/dirty-station/.
 
+It is also the suite's one whole calibration from the UI: pause and resume during the capture,
+the coverage view of the free frames, every step's screen after the run, the results with their
+plots, the schedule and the device panel (test_browser.py's helpers).
+
 Timeouts are safety nets for a hung service, never assertions about speed.
 """
 
@@ -26,7 +30,8 @@ from scipy.spatial.transform import Rotation
 
 import playwright.sync_api as playwright_sync
 from browser_helpers import CHROMIUM, CHROMIUM_ARGS, TOKENS, running_service
-from test_browser import SAFETY_MS, VIEWPORT, Shots, log_in
+from test_browser import (SAFETY_MS, VIEWPORT, Shots, check_the_finished_run_screens, log_in, settled_box,
+                          sim_then_confirm, watch)
 
 expect = playwright_sync.expect
 PlaywrightTimeout = playwright_sync.TimeoutError
@@ -86,17 +91,12 @@ class Traps:
         self.accelerometer_left = False  # not moved at the first board placement
         self.accelerometer_told: str | None = None
         self.early_confirm_seen: dict | None = None
+        self.coverage_seen: set[str] = set()  # cameras whose coverage view was checked
 
 
 def prompt_of(page):
     card = page.locator(".prompt[data-seq]")
     return card.get_attribute("data-step"), card.get_attribute("data-kind"), card.get_attribute("data-seq")
-
-
-def confirm_after(page, sim_button: str) -> None:
-    page.click(sim_button)
-    expect(page.locator("#sim-done")).to_contain_text("Done")
-    page.click("#confirm")
 
 
 def free_frames(page, service, run_id: str, shots, traps: Traps) -> None:
@@ -120,18 +120,30 @@ def free_frames(page, service, run_id: str, shots, traps: Traps) -> None:
             page.evaluate("window.scrollTo(0, 0)")
             shots(page, f"free-frames-{camera}-early-confirm-refused")
             expect(page.locator(f'#free-count[data-camera="{camera}"]')).to_have_attribute("data-frames", "3")  # nothing lost
-        hold.click()
-        try:
+        if frames >= 3 and camera not in traps.coverage_seen:
+            expect(page.locator("svg.coverage .mark").first).to_be_visible()
+            expect(page.locator(f'figure.camera[data-camera="{camera}"][data-loaded="true"]')).to_have_count(1)
+            expect(page.locator("#coverage-legend")).to_be_visible()
+            expect(page.locator("#free-target")).to_contain_text("Target")
+            page.evaluate("window.scrollTo(0, 0)")
+            for what in ("#free-count", "#coverage-view svg"):  # count and coverage above the fold at 1366 x 768
+                box = settled_box(page, what)
+                assert box and box["y"] >= 0 and box["y"] + box["height"] <= VIEWPORT["height"], (what, box)
+            shots(page, f"free-frames-{camera}-coverage")
+            traps.coverage_seen.add(camera)
+        hold.click()  # a new pose; the station takes a frame when the board is still and new
+        try:  # a pose that gives no frame (not new enough) is replaced by another, as a person would
             page.wait_for_function(
                 """([cam, n]) => { const e = document.querySelector('#free-count');
                      return e && e.dataset.camera === cam && (Number(e.dataset.frames) > n || e.dataset.done === 'true'); }""",
                 arg=[camera, frames], timeout=5000)
         except PlaywrightTimeout:
             pass
+    expect(page.locator("#free-frames-table tbody tr").first).to_be_visible()
     expect(page.locator("#confirm")).to_be_enabled()  # the target reached: the confirm is offered
     page.evaluate("window.scrollTo(0, 0)")
     shots(page, f"free-frames-{camera}")
-    confirm_after(page, "#sim-put-down")
+    sim_then_confirm(page, "#sim-put-down")
 
 
 def answer(page, service, run_id: str, shots, traps: Traps) -> None:
@@ -145,7 +157,7 @@ def answer(page, service, run_id: str, shots, traps: Traps) -> None:
         page.click("#confirm")
     elif kind == "place_accelerometer_turntable":
         shots(page, "levelling-accelerometer-on-turntable")
-        confirm_after(page, "#sim-accel-turntable")
+        sim_then_confirm(page, "#sim-accel-turntable")
     elif kind == "place_accelerometer_board" and not traps.accelerometer_left:
         traps.accelerometer_left = True  # the trap: confirmed with the accelerometer still on the turntable
         shots(page, "levelling-accelerometer-not-moved")
@@ -153,16 +165,18 @@ def answer(page, service, run_id: str, shots, traps: Traps) -> None:
     elif kind == "place_accelerometer_board":
         traps.accelerometer_told = text  # the UI's own guidance: it was not moved; place it on the board
         shots(page, "levelling-asked-again")
-        confirm_after(page, "#sim-accel-board")
+        sim_then_confirm(page, "#sim-accel-board")
     elif step == "levelling":
         expect(page.locator("svg.level .mark")).to_have_count(1)
+        expect(page.locator("#tilt-table")).to_contain_text("Tilt about X")
         shots(page, "levelling-bubble")
-        confirm_after(page, "#sim-turn-board")
+        sim_then_confirm(page, "#sim-turn-board")
     elif step == "laser_alignment":
         expect(page.locator("svg.laser .mark.spot").first).to_be_visible()
         expect(page.locator("#laser-caption")).to_be_visible()
+        expect(page.locator("#turn-direction")).to_contain_text("about Z")
         shots(page, "laser-alignment-trace")
-        confirm_after(page, "#sim-turn-board")
+        sim_then_confirm(page, "#sim-turn-board")
     elif step == "free_frames":
         free_frames(page, service, run_id, shots, traps)
     else:
@@ -186,14 +200,8 @@ def drive(page, service, run_id: str, shots, traps: Traps) -> str:
             shots(page, f"{step}-redo-offered")  # a step that failed for want of data: redo it
             page.click("#redo")
             page.wait_for_selector("#redo", state="detached")
-        else:
-            if step not in seen and step in ("turntable_capture", "solve", "verify"):
-                expect(page.locator(f'.step[data-step="{step}"]')).to_have_attribute("data-state", re.compile("running|done"))
-                if step == "turntable_capture":  # once some frames are in: the dials, the count, the time left
-                    expect(page.locator("#progress-text")).to_contain_text(re.compile(r"^([3-9]|\d\d) of \d+"))
-                page.evaluate("window.scrollTo(0, 0)")
-                shots(page, step)
-                seen.add(step)
+        else:  # the capture's dials, count and time left, pause and resume; solve and verify as they run
+            watch(page, step, shots, seen)
             page.wait_for_timeout(200)
     raise AssertionError(f"the run did not end within {RUN_SAFETY_S} s (a hung service?)")
 
@@ -209,7 +217,7 @@ def run_truth(service, run_id: str) -> dict:
 
 def test_a_calibration_from_a_dirty_station_through_the_ui(page, service):
     shots = Shots("dirty-station")
-    station = make_dirty(service)
+    make_dirty(service)
     log_in(page, TOKENS["technician"])
     expect(page.locator("#who-name")).to_have_text("tech (technician)")
     page.click('#nav a[data-nav="devices"]')
@@ -224,10 +232,12 @@ def test_a_calibration_from_a_dirty_station_through_the_ui(page, service):
     page.click("#start-run")
     expect(page).to_have_url(re.compile(r"#/run/"))
     run_id = page.url.rsplit("/", 1)[-1]
+    expect(page.locator("#pause")).to_be_visible()  # pause and abort at hand from the start
+    expect(page.locator("#abort")).to_be_visible()
     traps = Traps()
     state = drive(page, service, run_id, shots, traps)
     assert state == "done", page.locator("#state-message").inner_text()
-    shots(page, "report")
+    check_the_finished_run_screens(page, shots)  # the report, every step's screen, the results, schedule, devices
 
     # each trap was met and the UI's own words led out of it
     assert traps.accelerometer_left and traps.accelerometer_told, traps.__dict__
@@ -248,9 +258,6 @@ def test_a_calibration_from_a_dirty_station_through_the_ui(page, service):
     about = np.degrees(Rotation.from_matrix(C).as_rotvec())
     assert np.all(np.abs(about) <= IDENTITY_TOLERANCE_DEG), about
 
-    page.click("#results-link")
-    expect(page.locator("#result-table tbody tr")).to_have_count(3)
-    shots(page, "results", full_page=True)
     assert not page.errors, page.errors
 
 
