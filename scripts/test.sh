@@ -8,4 +8,5 @@ cd "$(dirname "$0")/.."
 # chromium: the browser the UI tests drive through playwright.
 MFNS_DEBS="${MFNS_DEBS:-socat mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config gobject-introspection gcc python3-dev chromium}" \
     scripts/setup-venv.sh test,aravis
-exec .venv/bin/python -m pytest -n 2 "$@"
+# --dist loadgroup: a module marked xdist_group runs on one worker, so its service, station or browser starts once.
+exec .venv/bin/python -m pytest -n 2 --dist loadgroup "$@"

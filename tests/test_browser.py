@@ -20,6 +20,8 @@ import pytest
 import playwright.sync_api as playwright_sync
 from browser_helpers import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS, TOKENS, running_service
 
+pytestmark = pytest.mark.xdist_group("test_browser")  # one service and one Chromium for the module, with --dist loadgroup
+
 expect = playwright_sync.expect
 PlaywrightTimeout = playwright_sync.TimeoutError
 

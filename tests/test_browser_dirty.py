@@ -33,6 +33,8 @@ from browser_helpers import CHROMIUM, CHROMIUM_ARGS, TOKENS, running_service
 from test_browser import (SAFETY_MS, VIEWPORT, Shots, check_the_finished_run_screens, log_in, settled_box,
                           sim_then_confirm, watch)
 
+pytestmark = pytest.mark.xdist_group("test_browser_dirty")  # one service and one Chromium for the module, with --dist loadgroup
+
 expect = playwright_sync.expect
 PlaywrightTimeout = playwright_sync.TimeoutError
 

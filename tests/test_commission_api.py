@@ -15,6 +15,8 @@ from service.settings import Role
 from service_helpers import ServiceThread, brisk, wait_for
 from simulators.station import StationThread
 
+pytestmark = pytest.mark.xdist_group("test_commission_api")  # one station and service for the module, with --dist loadgroup
+
 BOARD_CAMERA = "z"  # the camera that sees the board at the table's zero pose on the paper station
 
 

@@ -37,6 +37,8 @@ from drivers.cameras import camera_from_url
 from simulators.scene import load_scenario
 from simulators.station import StationThread
 
+pytestmark = pytest.mark.xdist_group("test_doctor")  # one simulated station for the module, with --dist loadgroup
+
 ROOT = Path(__file__).resolve().parents[1]
 BOARD_CAMERA = "z"  # the camera that sees the board at the table's zero pose on the paper station
 
