@@ -208,8 +208,10 @@ class Preparation(Step):
             "hand-held board out of the cameras' views and put the accelerometer on the turntable's mounting "
             f"surface; check that the station file '{station.name}' names these devices. Confirm when ready.",
             kind="prepare_station")
-        checks = await commissioning_warnings(ctx)  # the doctor's fast subset (procedures/commissioning.py)
+        # Home first: the fast checks then judge each camera's view at the pose the capture starts from,
+        # not wherever the last run left the table (a board cut by the image edge costs a search seconds).
         status = await guarded("turntable", go_home(ctx.devices))
+        checks = await commissioning_warnings(ctx)  # the doctor's fast subset (procedures/commissioning.py)
         return {"identities": ctx.devices.identities, "homed": bool(status.homed),
                 "pose_deg": [status.main_deg, status.aux_deg], "lab_reset": found, "checks": checks}
 

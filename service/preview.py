@@ -10,8 +10,10 @@ from solver.detection import detect_board, to_gray8
 
 def preview_jpeg(image: np.ndarray, board=None, width: int = 640, quality: int = 80) -> tuple[bytes, int]:  # noqa: ANN001
     """JPEG bytes of ``image`` scaled to ``width`` px, and how many corners were found (0 unless
-    ``board`` is given). Corners are found on the full-resolution frame, drawn on the scaled one:
-    green when the board was accepted, red with the reason otherwise."""
+    ``board`` is given). Corners are found on the full-resolution frame (detection's ``quick`` method:
+    on a large frame a board too small for the half-scale search is not looked for, so a live view
+    never costs seconds), drawn on the scaled one: green when the board was accepted, red with the
+    reason otherwise."""
     gray = to_gray8(image)
     found = 0
     scale = min(1.0, width / gray.shape[1])
@@ -20,7 +22,7 @@ def preview_jpeg(image: np.ndarray, board=None, width: int = 640, quality: int =
         view = cv2.resize(view, (round(gray.shape[1] * scale), round(gray.shape[0] * scale)),
                           interpolation=cv2.INTER_AREA)
     if board is not None:
-        det = detect_board(gray, board, "preview")
+        det = detect_board(gray, board, "preview", method="quick")  # bounded: no full-resolution fallback
         if det.image_points is not None:
             found = len(det.image_points)
             colour = (0, 200, 0) if det.ok else (0, 0, 255)

@@ -184,16 +184,47 @@ async def preview(station: str, camera: str, request: Request, corners: bool = F
     w = worker_of(hub_of(request), station)
     if camera not in w.station.cameras:
         raise ApiError(404, "not_found", f"station {station} has no camera {camera!r}; it has {list(w.station.cameras)}")
-    frame, source = await _on_worker(request, w, lambda: w.preview(camera), f"camera {camera}")
-    try:
-        jpeg, found = await asyncio.to_thread(preview_jpeg, frame.image, w.station.board if corners else None, width)
-    except (ValueError, TypeError, cv2.error) as exc:  # a frame that cannot be shown: said, never a 500
-        raise ApiError(503, "unavailable", f"camera {camera}: the frame cannot be shown ({type(exc).__name__}: "
-                       f"{exc}); ask again") from None
+
+    async def make() -> tuple:
+        frame, source = await _on_worker(request, w, lambda: w.preview(camera), f"camera {camera}")
+        try:
+            jpeg, found = await asyncio.to_thread(preview_jpeg, frame.image, w.station.board if corners else None, width)
+        except (ValueError, TypeError, cv2.error) as exc:  # a frame that cannot be shown: said, never a 500
+            raise ApiError(503, "unavailable", f"camera {camera}: the frame cannot be shown ({type(exc).__name__}: "
+                           f"{exc}); ask again") from None
+        return frame, source, jpeg, found
+
+    frame, source, jpeg, found = await _one_at_a_time(request, (station, camera, corners, width), make)
     headers = {"Cache-Control": "no-store", "X-Frame-Counter": str(frame.frame_counter), "X-Preview-Source": source}
     if corners:
         headers["X-Corners-Found"] = str(found)
     return Response(jpeg, media_type="image/jpeg", headers=headers)
+
+
+async def _one_at_a_time(request: Request, key: tuple, make):  # noqa: ANN001, ANN202
+    """``make()``'s outcome, made once for every request of ``key`` that arrives while it is being made.
+
+    A live view asks again when a frame is late (the UI gives up after 10 s); without this, each
+    request it gave up on still took a frame and ran a board search in the service's thread pool,
+    so on a loaded machine they piled up and starved every other action (a simulator action waited
+    over 120 s behind them in the browser tests). Now the work of a key is bounded to one at a time,
+    and a client that leaves does not cancel it for the others (``shield``)."""
+    state = request.app.state
+    if not hasattr(state, "preview_tasks"):
+        state.preview_tasks = {}
+    tasks: dict[tuple, asyncio.Task] = state.preview_tasks
+    task = tasks.get(key)
+    if task is None:
+        task = tasks[key] = asyncio.ensure_future(make())
+
+        def done(t: asyncio.Task) -> None:
+            if tasks.get(key) is t:
+                del tasks[key]
+            if not t.cancelled():
+                t.exception()  # retrieved, so an outcome nobody waits for any more is not logged as lost
+
+        task.add_done_callback(done)
+    return await asyncio.shield(task)
 
 
 @router.get("/stations/{station}/queue", response_model=list[RunOut], tags=["stations"],

@@ -49,7 +49,7 @@ from solver.dataset import CharucoSpec, CheckerboardSpec
 
 Board = CheckerboardSpec | CharucoSpec
 
-METHODS = ("classic", "sb")
+METHODS = ("classic", "sb", "quick")
 DEFAULT_METHOD = "classic"
 DEFAULT_MIN_SHARPNESS = 0.15        # 1/px: edges wider than ~6.7 px (Gaussian σ ≳ 2 px) are "blurred"
 DEFAULT_EDGE_MARGIN_PX = 5.0        # corners nearer the image border than this are rejected
@@ -257,7 +257,7 @@ def _orient_grid(gray_f: np.ndarray, grid: np.ndarray, origin_square: str) -> tu
     return np.ascontiguousarray(grid), ""
 
 
-def _classic_corners(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray | None:
+def _classic_corners(gray: np.ndarray, size: tuple[int, int], full_scale_fallback: bool = True) -> np.ndarray | None:
     """findChessboardCorners' corners (N, 1, 2) px at full resolution, or None.
 
     On images of HALF_SCALE_MIN_SIDE px or more the search runs on a 2x area-downscaled copy
@@ -266,6 +266,7 @@ def _classic_corners(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray | No
     found there (small or distant boards). Measured on the rendered paper capture (63 frames,
     1280 x 1024): the search costs 0.22 s of CPU instead of 0.74 s and the refined corners
     differ from a full-resolution search by at most 1.2e-4 px (cornerSubPix's stopping step).
+    ``full_scale_fallback=False``: no fallback (the ``quick`` method of live views).
     """
     h, w = gray.shape[:2]
     if min(h, w) >= HALF_SCALE_MIN_SIDE:
@@ -273,6 +274,8 @@ def _classic_corners(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray | No
         found, corners = cv2.findChessboardCorners(small, size, flags=_CLASSIC_FLAGS)
         if found and corners is not None:
             return corners * 2.0 + 0.5          # pixel centres: small pixel i covers full pixels 2i, 2i + 1
+        if not full_scale_fallback:
+            return None
     found, corners = cv2.findChessboardCorners(gray, size, flags=_CLASSIC_FLAGS)
     return corners if found and corners is not None else None
 
@@ -389,8 +392,8 @@ def _find_checkerboard(gray: np.ndarray, board: CheckerboardSpec, method: str,
                        subpix_window: int | None, subpix_eps: float, refine: str = DEFAULT_REFINE
                        ) -> np.ndarray | None:
     size = (board.columns, board.rows)
-    if method == "classic":
-        corners = _classic_corners(gray, size)
+    if method in ("classic", "quick"):
+        corners = _classic_corners(gray, size, full_scale_fallback=method == "classic")
         if corners is None:
             return None
         corners = corners.reshape(-1, 1, 2).astype(np.float32)
@@ -545,7 +548,10 @@ def detect_board(image: np.ndarray, board: Board, frame_id: str = "", *, method:
     0.029 px RMS per coordinate, unbiased, 23 ms a frame; SB 0.015 px with a 0.003-0.006 px bias,
     358 ms a frame. SB is the more accurate on clean renders, but at 15x the time it would break the
     station's 10 s detection-plus-solve budget and it misses one of opencv-left's 13 real frames,
-    so classic is the default and SB is there when asked.
+    so classic is the default and SB is there when asked. ``quick``: classic without its full-resolution
+    fallback on large images (a small or distant board is missed), for live views: the fallback's
+    search can take seconds on a board cut by the image edge (7.3 s of CPU on paper-misaligned's
+    camera z at main 30°, aux 10°, against 0.22 s at half scale).
     ``subpix_window``: cornerSubPix half window in px (default: 0.4 of the smallest corner spacing,
     2..11) and ``subpix_eps`` its stopping step, px; OpenCV's ``left_intrinsics.yml`` was made with
     11 and 0.1 (a window that large drifts on foreshortened views: left02). Raises ValueError for a checkerboard that cannot be
