@@ -29,6 +29,52 @@ TOKENS = {"technician": "tech-token-0123456789", "admin": "admin-token-012345678
 NAMES = {"technician": "tech", "admin": "boss", "viewer": "viewer"}
 
 
+VIEWPORT = {"width": 1366, "height": 768}
+SAFETY_MS = 120_000
+"""ms, for one wait: only a hung service takes this long (a safety net, never an assertion about speed)."""
+
+
+@contextlib.contextmanager
+def chromium():  # noqa: ANN201 - a playwright Browser
+    """Debian's Chromium driven by Playwright (the browser tests never `playwright install`)."""
+    import playwright.sync_api as playwright_sync
+    import pytest
+
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: the browser tests use Debian's chromium (apt-get install chromium); "
+                    "never `playwright install`")
+    with playwright_sync.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+@contextlib.contextmanager
+def new_page(browser, base_url: str, *, safety_ms: int = SAFETY_MS):  # noqa: ANN001, ANN201 - a playwright Page
+    """A page in a context of its own that reaches nothing but 127.0.0.1, with every wait bounded by
+    ``safety_ms``; ``page.errors`` collects the page's errors and console errors."""
+    import re
+
+    import playwright.sync_api as playwright_sync
+
+    context = browser.new_context(viewport=VIEWPORT, base_url=base_url)
+    context.route(re.compile(r"^(?!https?://127\.0\.0\.1[:/]).*"), lambda route: route.abort())
+    page = context.new_page()
+    page.set_default_timeout(safety_ms)
+    playwright_sync.expect.set_options(timeout=safety_ms)
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" and "Failed to load resource" not in m.text
+            else None)
+    page.errors = errors
+    try:
+        yield page
+    finally:
+        context.close()
+
+
 @dataclass
 class Service:
     url: str

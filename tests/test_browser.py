@@ -13,21 +13,18 @@ Timeouts are safety nets for a hung service, never assertions about speed.
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
 
 import playwright.sync_api as playwright_sync
-from browser_helpers import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS, TOKENS, running_service
+from browser_helpers import SCREENSHOTS, TOKENS, chromium, new_page, running_service
 
 pytestmark = pytest.mark.xdist_group("test_browser")  # one service and one Chromium for the module, with --dist loadgroup
 
 expect = playwright_sync.expect
 PlaywrightTimeout = playwright_sync.TimeoutError
 
-SAFETY_MS = 120_000  # for one wait: only a hung service takes this long
 RUN_SAFETY_S = 600
-VIEWPORT = {"width": 1366, "height": 768}
 
 
 @pytest.fixture(scope="module")
@@ -38,30 +35,14 @@ def service(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: the browser tests use Debian's chromium (apt-get install chromium); "
-                    "never `playwright install`")
-    with playwright_sync.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture
 def page(browser, service):
-    context = browser.new_context(viewport=VIEWPORT, base_url=service.url)
-    # nothing leaves 127.0.0.1
-    context.route(re.compile(r"^(?!https?://127\.0\.0\.1[:/]).*"), lambda route: route.abort())
-    pg = context.new_page()
-    pg.set_default_timeout(SAFETY_MS)
-    expect.set_options(timeout=SAFETY_MS)
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.on("console", lambda m: errors.append(m.text) if m.type == "error" and "Failed to load resource" not in m.text
-          else None)
-    pg.errors = errors
-    yield pg
-    context.close()
+    with new_page(browser, service.url) as pg:
+        yield pg
 
 
 class Shots:

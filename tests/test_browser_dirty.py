@@ -29,9 +29,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import playwright.sync_api as playwright_sync
-from browser_helpers import CHROMIUM, CHROMIUM_ARGS, TOKENS, running_service
-from test_browser import (SAFETY_MS, VIEWPORT, Shots, check_the_finished_run_screens, log_in, settled_box,
-                          sim_then_confirm, watch)
+from browser_helpers import TOKENS, VIEWPORT, chromium, new_page, running_service
+from test_browser import Shots, check_the_finished_run_screens, log_in, settled_box, sim_then_confirm, watch
 
 pytestmark = pytest.mark.xdist_group("test_browser_dirty")  # one service and one Chromium for the module, with --dist loadgroup
 
@@ -51,24 +50,8 @@ def service(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(service):
-    from pathlib import Path
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: the browser tests use Debian's chromium; never `playwright install`")
-    with playwright_sync.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        context = browser.new_context(viewport=VIEWPORT, base_url=service.url)
-        context.route(re.compile(r"^(?!https?://127\.0\.0\.1[:/]).*"), lambda route: route.abort())
-        pg = context.new_page()
-        pg.set_default_timeout(SAFETY_MS)
-        expect.set_options(timeout=SAFETY_MS)
-        errors: list[str] = []
-        pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.on("console", lambda m: errors.append(m.text) if m.type == "error" and "Failed to load resource" not in m.text
-              else None)
-        pg.errors = errors
+    with chromium() as browser, new_page(browser, service.url) as pg:
         yield pg
-        context.close()
-        browser.close()
 
 
 def make_dirty(service) -> str:

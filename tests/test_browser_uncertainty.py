@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 
 import playwright.sync_api as playwright_sync
-from browser_helpers import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS
+from browser_helpers import SCREENSHOTS, chromium, new_page
 from service.residuals import CACHE, run_residuals
 from service.settings import Role
 from service_helpers import TOKENS, ServiceThread
@@ -44,7 +44,6 @@ expect = playwright_sync.expect
 pytestmark = pytest.mark.xdist_group("browser-uncertainty")  # one service and browser, with --dist loadgroup
 ROOT = Path(__file__).resolve().parents[1]
 SAFETY_MS = 60_000
-VIEWPORT = {"width": 1366, "height": 768}
 NEVER = datetime(2999, 1, 1, tzinfo=timezone.utc)  # a queued run the worker must not start
 
 # The predicted_sigma events of a real hands-free run of the simulated paper station (frame id,
@@ -155,28 +154,14 @@ def finished_run(store, station: str, folder: Path) -> str:
 
 @pytest.fixture(scope="module")
 def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: the browser tests use Debian's chromium; never `playwright install`")
-    with playwright_sync.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture
 def page(browser, service):
-    context = browser.new_context(viewport=VIEWPORT, base_url=service.url)
-    context.route(re.compile(r"^(?!https?://127\.0\.0\.1[:/]).*"), lambda route: route.abort())
-    pg = context.new_page()
-    pg.set_default_timeout(SAFETY_MS)
-    expect.set_options(timeout=SAFETY_MS)
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.on("console", lambda m: errors.append(m.text) if m.type == "error" and "Failed to load resource" not in m.text
-          else None)
-    pg.errors = errors
-    yield pg
-    context.close()
+    with new_page(browser, service.url, safety_ms=SAFETY_MS) as pg:
+        yield pg
 
 
 def log_in(page, role: Role, hash_: str) -> None:

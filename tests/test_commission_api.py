@@ -216,57 +216,46 @@ def test_the_commission_page_shows_each_devices_checks_and_the_verdict(svc, name
     import re
 
     import playwright.sync_api as playwright_sync
-    from browser_helpers import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS
+    from browser_helpers import SCREENSHOTS, chromium, new_page
     from service_helpers import TOKENS
 
     expect = playwright_sync.expect
     home(svc, name)
     shots = SCREENSHOTS / "commission"
     shots.mkdir(parents=True, exist_ok=True)
-    with playwright_sync.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        try:
-            context = browser.new_context(viewport={"width": 1366, "height": 768}, base_url=svc.url)
-            context.route(re.compile(r"^(?!https?://127\.0\.0\.1[:/]).*"), lambda route: route.abort())
-            page = context.new_page()
-            page.set_default_timeout(120_000)
-            expect.set_options(timeout=120_000)
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            # a technician has no Commission entry, and the page says who may
-            page.goto("/")
-            page.fill("#token", TOKENS[Role.technician].token)
-            page.click("#login")
-            expect(page.locator("#who-name")).to_contain_text("technician")
-            expect(page.locator('#nav a[data-nav="commission"]')).to_be_hidden()
-            page.goto("/#/commission")
-            expect(page.locator("#commission-refused")).to_contain_text("needs the admin role")
-            page.click("#logout")
-            # an admin sees the last report's date, starts the check and watches the checks arrive
-            page.fill("#token", TOKENS[Role.admin].token)
-            page.click("#login")
-            page.click('#nav a[data-nav="commission"]')
-            # the last report's date, or that there is none (when this test runs first on its own service)
-            expect(page.locator("#commission-last")).to_contain_text(re.compile("Last report:|not been commissioned"))
-            page.fill("#commission-frames", "2")
-            page.uncheck("#commission-move")
-            page.click("#commission-start")
-            expect(page.locator("#commission-verdict-badge")).to_have_text("WARN")
-            expect(page.locator("#commission-last")).to_contain_text("Last report:")
-            expect(page.locator("#commission-start")).to_be_enabled()
-            page.screenshot(path=str(shots / "01-report.png"), full_page=True)
-            sections = page.locator("section.commission-device")
-            devices = [sections.nth(i).get_attribute("data-device") for i in range(sections.count())]
-            assert devices == ["turntable", "accelerometer", "camera x", "camera y", "camera z", "cameras"]
-            z = page.locator('section[data-device="camera z"]')
-            expect(z.locator('tr[data-check="histogram"] .badge')).to_have_text("pass")
-            expect(z.locator('tr[data-check="packet size"]')).to_contain_text("GevSCPSPacketSize 1500 bytes")
-            x = page.locator('section[data-device="camera x"]')
-            expect(x.locator('tr[data-check="histogram"][data-status="warn"] .advice')).to_contain_text(
-                "put the board in this camera's view")
-            assert not errors, errors
-        finally:
-            browser.close()
+    with chromium() as browser, new_page(browser, svc.url) as page:
+        # a technician has no Commission entry, and the page says who may
+        page.goto("/")
+        page.fill("#token", TOKENS[Role.technician].token)
+        page.click("#login")
+        expect(page.locator("#who-name")).to_contain_text("technician")
+        expect(page.locator('#nav a[data-nav="commission"]')).to_be_hidden()
+        page.goto("/#/commission")
+        expect(page.locator("#commission-refused")).to_contain_text("needs the admin role")
+        page.click("#logout")
+        # an admin sees the last report's date, starts the check and watches the checks arrive
+        page.fill("#token", TOKENS[Role.admin].token)
+        page.click("#login")
+        page.click('#nav a[data-nav="commission"]')
+        # the last report's date, or that there is none (when this test runs first on its own service)
+        expect(page.locator("#commission-last")).to_contain_text(re.compile("Last report:|not been commissioned"))
+        page.fill("#commission-frames", "2")
+        page.uncheck("#commission-move")
+        page.click("#commission-start")
+        expect(page.locator("#commission-verdict-badge")).to_have_text("WARN")
+        expect(page.locator("#commission-last")).to_contain_text("Last report:")
+        expect(page.locator("#commission-start")).to_be_enabled()
+        page.screenshot(path=str(shots / "01-report.png"), full_page=True)
+        sections = page.locator("section.commission-device")
+        devices = [sections.nth(i).get_attribute("data-device") for i in range(sections.count())]
+        assert devices == ["turntable", "accelerometer", "camera x", "camera y", "camera z", "cameras"]
+        z = page.locator('section[data-device="camera z"]')
+        expect(z.locator('tr[data-check="histogram"] .badge')).to_have_text("pass")
+        expect(z.locator('tr[data-check="packet size"]')).to_contain_text("GevSCPSPacketSize 1500 bytes")
+        x = page.locator('section[data-device="camera x"]')
+        expect(x.locator('tr[data-check="histogram"][data-status="warn"] .advice')).to_contain_text(
+            "put the board in this camera's view")
+        assert not page.errors, page.errors
     report = svc.hub.workers[name].commission_report
     assert report["state"] == "done" and report["options"]["move"] is False and report["verdict"] == "warn"
 

@@ -89,6 +89,19 @@ class LinkSettings:
     payload_bytes: int | None = None
     nodes: dict[str, str] = field(default_factory=dict)
 
+    @classmethod
+    def from_nodes(cls, found: dict[str, tuple[str, Any]]) -> "LinkSettings | None":
+        """From the nodes a backend read, ``{quantity: (node name, value)}`` (quantities: packet_size,
+        packet_delay, tick_frequency, frame_rate, payload); None without a packet size (not GigE Vision)."""
+        if "packet_size" not in found:
+            return None
+
+        def value(key: str, kind: type) -> Any:
+            return kind(found[key][1]) if key in found else None
+        return cls(packet_size_bytes=value("packet_size", int), packet_delay_ticks=value("packet_delay", int),
+                   tick_frequency_hz=value("tick_frequency", float), frame_rate_hz=value("frame_rate", float),
+                   payload_bytes=value("payload", int), nodes={k: n for k, (n, _) in found.items()})
+
     @property
     def packet_delay_s(self) -> float | None:
         """GevSCPD in seconds, where the tick frequency is known (a delay of 0 is 0 s either way)."""

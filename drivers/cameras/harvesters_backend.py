@@ -413,14 +413,7 @@ class HarvestersCamera(Camera):
                 if value is not None:
                     found[key] = (name, value)
                     break
-        if "packet_size" not in found:
-            return None
-
-        def value(key: str, kind: type) -> Any:
-            return kind(found[key][1]) if key in found else None
-        return LinkSettings(packet_size_bytes=value("packet_size", int), packet_delay_ticks=value("packet_delay", int),
-                            tick_frequency_hz=value("tick_frequency", float), frame_rate_hz=value("frame_rate", float),
-                            payload_bytes=value("payload", int), nodes={k: n for k, (n, _) in found.items()})
+        return LinkSettings.from_nodes(found)
 
     # --- capture ---------------------------------------------------------------------------------
 
