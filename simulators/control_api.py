@@ -116,6 +116,18 @@ def create_app(station: "SimulatedStation") -> FastAPI:
         current.update({k: (float(v) if k == "AcquisitionFrameRate" else int(v)) for k, v in nodes.items()})
         return dict(current)
 
+    next_frame_at: dict[str, float] = {}
+
+    async def frame_slot(camera_id: str) -> None:
+        """Wait for the camera's next frame slot: like a real camera it delivers at most its
+        AcquisitionFrameRate, however fast its frames are rendered (a still scene costs little)."""
+        rate = station.camera_nodes[camera_id].get("AcquisitionFrameRate") or 0.0
+        now = asyncio.get_running_loop().time()
+        slot = max(now, next_frame_at.get(camera_id, now))
+        next_frame_at[camera_id] = slot + (1.0 / rate if rate > 0 else 0.0)
+        if slot > now:
+            await asyncio.sleep(slot - now)
+
     @app.post("/cameras/{camera_id}/capture")
     async def capture(camera_id: str, request: CaptureRequest) -> Response:
         camera_or_404(camera_id)
@@ -125,6 +137,7 @@ def create_app(station: "SimulatedStation") -> FastAPI:
         if outcome == "stall":
             await asyncio.sleep(request.timeout_s)
             raise HTTPException(504, f"camera {camera_id}: no frame within {request.timeout_s} s")
+        await frame_slot(camera_id)
         shot = await asyncio.to_thread(station.capture, camera_id, request.exposure_us, request.gain_db)
         return Response(shot.png, media_type="image/png", headers={
             "X-Frame-Counter": str(shot.counter), "X-Timestamp": f"{shot.timestamp_s:.6f}",
