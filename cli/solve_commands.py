@@ -8,6 +8,7 @@ of its start-up) while those threads decode on the other core.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -18,16 +19,6 @@ from cli.errors import one_line_errors
 
 if TYPE_CHECKING:
     from solver.dataset import ResultDocument
-
-
-class _Nothing:
-    """A stand-in for an ImagePrefetch that could not start (``with`` gives None)."""
-
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None
 
 
 def _detection_progress(done: int, total: int) -> None:
@@ -77,7 +68,7 @@ def solve(
     """Calibrate a capture folder: result.json, one OpenCV YAML per camera, and a Kalibr camchain."""
     from solver.image_prefetch import ImagePrefetch
 
-    with ImagePrefetch.for_folder(dataset) or _Nothing() as prefetch:   # decoding starts now
+    with ImagePrefetch.for_folder(dataset) or contextlib.nullcontext() as prefetch:   # decoding starts now
         from solver.dataset import DatasetError, load_dataset, to_json, write_atomic
         from solver.exports import kalibr_camchain, opencv_yaml
         from solver.initial import ObservabilityError

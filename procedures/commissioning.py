@@ -683,7 +683,6 @@ def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
     file at ``path`` (the previous file kept as ``path.bak``). Returns ``{"proposals": {camera: {...}},
     "lines": [what was done, one line per camera], "station": the station file written}``."""
     import shutil
-    from pathlib import Path
 
     from drivers.station_file import dump_station, load_station
 
@@ -791,14 +790,12 @@ async def preparation_checks(devices, *, readings: int = 5) -> list[Check]:  # n
         except DeviceError as exc:
             out.append(Check(f"camera {cid}", "frames", "fail", exc.text, "check the camera's link"))
             continue
-        blocking = getattr(devices, "_blocking", None)  # one driver call at a time per camera
-        if blocking is not None and hasattr(camera, "link"):
-            try:
-                link = await blocking(f"camera {cid}", camera.link)
-            except DeviceError as exc:
-                log.warning("camera %s: the stream channel could not be read: %s", cid, exc)
-            else:
-                out.append(packet_check(f"camera {cid}", link, frame_bytes=frame.image.nbytes, measured_rate_hz=0.0))
+        try:
+            link = await devices.link(cid)  # one driver call at a time per camera
+        except DeviceError as exc:
+            log.warning("camera %s: the stream channel could not be read: %s", cid, exc)
+        else:
+            out.append(packet_check(f"camera {cid}", link, frame_bytes=frame.image.nbytes, measured_rate_hz=0.0))
         seen = await asyncio.to_thread(analyse_board_image, frame, station.board)
         if seen.seen or seen.saturated_fraction > 0.05:
             out += [c for c in _board_checks(f"camera {cid}", seen, station.cameras[cid].exposure_us)

@@ -29,7 +29,7 @@ import numpy as np
 from drivers.accelerometer import SpecificForce, tilt
 from drivers.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, LimitError, ProtocolError
 from drivers.station_file import StationFile
-from procedures.commissioning import commissioning_warnings
+from procedures.commissioning import commissioning_warnings, plain
 from procedures.devices import HOME_POSE_DEG, StationDevices, check_pose, go_home, go_to_pose
 from procedures.engine import PauseRequested, RedoOffered, Step, StepContext, StepFailed
 from procedures.guidance import (
@@ -618,14 +618,13 @@ class TurntableCapture(Step):
         out = {"frames": len(planned), "retaken": retaken, "plan": capture_plan_summary(ctx, planned)}
         if bound is not None:  # hands-free: the planner's bound for the captured plan, for the report
             plan = info_plan(station)
-            finite = lambda d: {k: (v if np.isfinite(v) else None) for k, v in d.items()}  # noqa: E731
-            out["predicted"] = {"sigma": finite(plan.prediction.extrinsics()),
-                                "projection_px": finite(plan.prediction.projection_px),
-                                "worst_ratio": bound[-1][0] if bound else None, "met": plan.met,
-                                "shortfall": plan.shortfall,
-                                "target": finite(plan.target_extrinsics()),
-                                "projection_target_px": finite(plan.targets.projection_px),
-                                "worst": bound[-1][1] if bound else None}
+            out["predicted"] = plain({"sigma": plan.prediction.extrinsics(),  # non-finite values as None
+                                      "projection_px": plan.prediction.projection_px,
+                                      "worst_ratio": bound[-1][0] if bound else None, "met": plan.met,
+                                      "shortfall": plan.shortfall,
+                                      "target": plan.target_extrinsics(),
+                                      "projection_target_px": plan.targets.projection_px,
+                                      "worst": bound[-1][1] if bound else None})
         return out
 
 

@@ -21,7 +21,7 @@ from typing import AsyncIterator, Callable, TypeVar
 
 from drivers.accelerometer import Accelerometer, SpecificForce
 from drivers.cameras import camera_from_url
-from drivers.cameras.base import Camera, Frame
+from drivers.cameras.base import Camera, Frame, LinkSettings
 from drivers.errors import ConnectionLost, DeviceError, DeviceFault, IdentityError
 from drivers.sim_lab import SimulatedLab
 from drivers.station_file import StationFile
@@ -70,6 +70,10 @@ class StationDevices:
         frame = await self._blocking(f"camera {camera_id}", self.cameras[camera_id].capture, timeout_s)
         self.last_frames[camera_id] = frame
         return frame
+
+    async def link(self, camera_id: str) -> LinkSettings | None:
+        """Camera ``camera_id``'s GigE stream channel from its node map (drivers.cameras.base.Camera.link)."""
+        return await self._blocking(f"camera {camera_id}", self.cameras[camera_id].link)
 
     async def measure(self) -> SpecificForce:
         if self.accelerometer is None:

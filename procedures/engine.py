@@ -44,7 +44,7 @@ from .store import ALLOWED, TERMINAL, EventRecord, RunRecord, RunState, RunStore
 log = logging.getLogger(__name__)
 
 __all__ = ["Aborted", "StepFailed", "PauseRequested", "RedoOffered", "ConfirmRefused", "Step", "StepContext", "Engine",
-           "Subscription"]
+           "Subscription", "ends_run"]
 
 
 class Aborted(Exception):
@@ -331,7 +331,7 @@ class Subscription(AsyncIterator[EventRecord]):
                     self._loop = asyncio.get_running_loop()
                     self._waiter = waiter = self._loop.create_future()
             if event is not None:
-                if self.run_id is not None and event.type == "state" and event.payload.get("state") in _TERMINAL_VALUES:
+                if self.run_id is not None and ends_run(event):
                     self._ended = True
                     self.close()
                 return event
@@ -370,6 +370,11 @@ class Subscription(AsyncIterator[EventRecord]):
 
 
 _TERMINAL_VALUES = {s.value for s in TERMINAL}
+
+
+def ends_run(event: EventRecord) -> bool:
+    """Whether ``event`` is its run's terminal ``state`` event (the last a run emits)."""
+    return event.type == "state" and event.payload.get("state") in _TERMINAL_VALUES
 
 
 # --- the engine ----------------------------------------------------------------------------

@@ -173,6 +173,7 @@ def create_app(settings: ServiceSettings, stations: list[StationFile], tokens: l
                               "Send `Authorization: Bearer <token>`; roles: viewer < technician < scheduler < admin.",
                   lifespan=lifespan)
     app.state.hub = hub
+    app.state.preview_tasks = {}  # live views being made, by (station, camera, corners, width): routes_stations
     app.state.tokens = hub.tokens
     app.state.solve_slot = asyncio.Semaphore(1)  # uploads are solved one at a time
     errors.install(app)

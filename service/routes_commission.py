@@ -51,9 +51,7 @@ async def start_commission(station: str, request: Request, body: CommissionReque
     path = await asyncio.to_thread(_station_path, request, station) if options["write_station_file"] else None
     try:
         report = await w.call(lambda: w.start_commission(options, caller.name, path), 10.0)
-    except StationBusy as exc:
-        raise ApiError(409, "conflict", str(exc)) from None
-    except ValueError as exc:
+    except (StationBusy, ValueError) as exc:
         raise ApiError(409, "conflict", str(exc)) from None
     return CommissionReport.model_validate(report)
 

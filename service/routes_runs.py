@@ -22,7 +22,7 @@ from service.auth import Caller
 from service.errors import ERROR_RESPONSES, ApiError
 from procedures.navigation_step import DEFAULT_HEADINGS
 from service.residuals import run_residuals
-from procedures.engine import ConfirmRefused
+from procedures.engine import ConfirmRefused, ends_run
 from service.models import Accepted, ConfirmRequest, PromptOut, RedoRequest, RunCreate, RunDetail, RunOut
 from service.settings import Role
 
@@ -196,13 +196,6 @@ def _sse(event: EventRecord) -> bytes:
     return (f"id: {event.seq}\n" if event.seq else "").encode() + f"event: {event.type}\ndata: {data}\n\n".encode()
 
 
-def _ends_run(event: EventRecord) -> bool:
-    return event.type == "state" and event.payload.get("state") in _TERMINAL_VALUES
-
-
-_TERMINAL_VALUES = {s.value for s in TERMINAL}
-
-
 def _replay_page(hub: "Hub", run_id: str, after: int, *, stop_at_end: bool) -> tuple[bytes, int, bool]:
     """The stored events after seq ``after`` (at most ``SSE_REPLAY_PAGE``) as one chunk of SSE
     frames, the seq of the last one (``after`` if none) and whether it is the run's terminal
@@ -217,7 +210,7 @@ def _replay_page(hub: "Hub", run_id: str, after: int, *, stop_at_end: bool) -> t
     for event in hub.store.events(run_id, after, SSE_REPLAY_PAGE):
         parts.append(_sse(event))
         last = event.seq
-        if stop_at_end and _ends_run(event):
+        if stop_at_end and ends_run(event):
             return b"".join(parts), last, True
     return b"".join(parts), last, False
 
@@ -230,14 +223,24 @@ async def _gone(request: Request) -> bool:
     return await request.is_disconnected()
 
 
+async def _replay(hub: "Hub", request: Request, run_id: str, after: int, *,
+                  stop_at_end: bool) -> AsyncIterator[tuple[bytes, int, bool]]:
+    """Pages of stored events after ``after`` until the store has no more, the client is gone or
+    (with ``stop_at_end``) the run's end: (chunk, its last seq, whether it ends the run)."""
+    while True:
+        chunk, last, end = await asyncio.to_thread(_replay_page, hub, run_id, after, stop_at_end=stop_at_end)
+        if not chunk or await _gone(request):
+            return
+        yield chunk, last, end
+        if end:
+            return
+        after = last
+
+
 async def _stored_events(hub: "Hub", request: Request, run_id: str, after: int) -> AsyncIterator[bytes]:
     """What the store holds after ``after``, page by page, then the end (a finished run, or one
     this service does not drive)."""
-    last = after
-    while True:
-        chunk, last, _ = await asyncio.to_thread(_replay_page, hub, run_id, last, stop_at_end=False)
-        if not chunk or await _gone(request):
-            return
+    async for chunk, _last, _end in _replay(hub, request, run_id, after, stop_at_end=False):
         yield chunk
 
 
@@ -268,25 +271,13 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
         return StreamingResponse(_stored_events(hub, request, run_id, start), media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store"})
 
-    async def replay(after: int) -> AsyncIterator[tuple[bytes, int, bool]]:
-        """Pages of stored events after ``after`` until the store has no more, the run's end, or
-        the client is gone: (chunk, its last seq, whether it ends the run)."""
-        while True:
-            chunk, last, end = await asyncio.to_thread(_replay_page, hub, run_id, after, stop_at_end=True)
-            if not chunk or await _gone(request):
-                return
-            yield chunk, last, end
-            if end:
-                return
-            after = last
-
     async def stream() -> AsyncIterator[bytes]:
         loop = asyncio.get_running_loop()
         last, quiet_s, looked = start, 0.0, loop.time()
         try:
             yield b"retry: 2000\n\n"
             # first what the store holds after ``start`` (the subscription keeps what comes meanwhile)
-            async for chunk, last, end in replay(last):
+            async for chunk, last, end in _replay(hub, request, run_id, last, stop_at_end=True):
                 yield chunk
                 if end:
                     return
@@ -311,7 +302,7 @@ async def run_event_stream(run_id: str, request: Request, after: int | None = Qu
                 except StopAsyncIteration:
                     return
                 if event.type == "lagged":  # the buffer overflowed: fill the gap from the store, in order
-                    async for chunk, last, end in replay(last):
+                    async for chunk, last, end in _replay(hub, request, run_id, last, stop_at_end=True):
                         yield chunk
                         if end:
                             return

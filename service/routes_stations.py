@@ -209,10 +209,7 @@ async def _one_at_a_time(request: Request, key: tuple, make):  # noqa: ANN001, A
     so on a loaded machine they piled up and starved every other action (a simulator action waited
     over 120 s behind them in the browser tests). Now the work of a key is bounded to one at a time,
     and a client that leaves does not cancel it for the others (``shield``)."""
-    state = request.app.state
-    if not hasattr(state, "preview_tasks"):
-        state.preview_tasks = {}
-    tasks: dict[tuple, asyncio.Task] = state.preview_tasks
+    tasks: dict[tuple, asyncio.Task] = request.app.state.preview_tasks
     task = tasks.get(key)
     if task is None:
         task = tasks[key] = asyncio.ensure_future(make())

@@ -398,7 +398,7 @@ class Dataset:
             for frame in self.manifest.frames_of(camera.id):
                 try:
                     with open(self.image_path(frame), "rb") as fh:
-                        header = png_header(fh.read(_PNG_HEADER_BYTES))
+                        header = png_header(fh.read(PNG_HEADER_BYTES))
                 except OSError:
                     return  # unreadable images are rejected one by one, with the reason
                 if header is None:
@@ -422,7 +422,6 @@ class Dataset:
         return ResultDocument.model_validate({k: v for k, v in truth.items() if k != "frames"})
 
 
-_PNG_HEADER_BYTES = PNG_HEADER_BYTES
 _PNG_CHANNELS = {2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels once decoded
 
 

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from solver.dataset import Gauge
-from solver.frames import matrix_to_rotvec, rotvec_to_matrix, rvec_tvec_to_pose
+from solver.frames import matrix_to_rotvec, rotvec_to_matrix
 from solver.joint import SparseJacobian, column_groups, finite_difference_steps
 from solver.model import CAMERA_BLOCK, INTRINSIC_NAMES, FrameObservation, ModelOptions, ParameterLayout
 from solver.planning import StationGeometry, board_view, order_for_travel, plan_camera, possible_views
@@ -619,11 +619,8 @@ def greedy_plan(rig: RigModel, candidates: list[Candidate], infos: list[FrameInf
             if not complete:  # before the solver would accept the capture, frames it needs count too
                 need = np.array([_needed(candidates[i], chosen, rig.camera_ids) for i in ids[live]])
                 gain = gain + need * max(f_now, 1.0)
-            into = motion.move_times_s(T, reading[ids[live]])                # (tour, n): from tour[p] to the candidate
-            out_of = np.vstack([motion.move_times_s(reading[ids[live]], T[1:]).T, np.zeros((1, int(live.sum())))])
-            extra = into + out_of - legs[:, None]                             # inserted after tour[p]
-            pos = np.argmin(extra, axis=0)
-            dt = extra[pos, np.arange(len(pos))] + motion.capture_s
+            extra, pos = _insertion_times(motion, T, reading[ids[live]])      # inserted after tour[pos]
+            dt = extra + motion.capture_s
             score = gain / dt ** time_exponent
             if time_budget_s is not None:
                 score = np.where(spent + dt - motion.capture_s > time_budget_s, -np.inf, score)

@@ -22,9 +22,6 @@ from browser_helpers import SCREENSHOTS, TOKENS, chromium, new_page, running_ser
 pytestmark = pytest.mark.xdist_group("test_browser")  # one service and one Chromium for the module, with --dist loadgroup
 
 expect = playwright_sync.expect
-PlaywrightTimeout = playwright_sync.TimeoutError
-
-RUN_SAFETY_S = 600
 
 
 @pytest.fixture(scope="module")

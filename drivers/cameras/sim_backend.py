@@ -175,22 +175,17 @@ class SimCamera(Camera):
     def _link(self) -> LinkSettings | None:
         status, _, body = self._request("GET", self._url, self.control_timeout_s)
         nodes = self._json(status, body, f"GET {self._url}").get("nodes")
-        if not isinstance(nodes, dict) or "GevSCPSPacketSize" not in nodes:
+        if not isinstance(nodes, dict):
             return None
 
-        def value(name: str, kind: type) -> Any:
-            v = nodes.get(name)
-            if v is None:
-                return None
+        def checked(name: str) -> float:
+            v = nodes[name]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ProtocolError(self.device, f"node {name} = {v!r} is not a number")
-            return kind(v)
+            return v
         names = {"packet_size": "GevSCPSPacketSize", "packet_delay": "GevSCPD", "tick_frequency": "GevTimestampTickFrequency",
                  "frame_rate": "AcquisitionFrameRate", "payload": "PayloadSize"}
-        return LinkSettings(packet_size_bytes=value("GevSCPSPacketSize", int), packet_delay_ticks=value("GevSCPD", int),
-                            tick_frequency_hz=value("GevTimestampTickFrequency", float),
-                            frame_rate_hz=value("AcquisitionFrameRate", float), payload_bytes=value("PayloadSize", int),
-                            nodes={k: n for k, n in names.items() if n in nodes})
+        return LinkSettings.from_nodes({k: (n, checked(n)) for k, n in names.items() if nodes.get(n) is not None})
 
     def _capture(self, timeout_s: float) -> Frame:
         deadline = Deadline(timeout_s)

@@ -178,10 +178,9 @@ export async function runPage(el, runId) {
   function currentProgress() {
     const name = st.live;
     if (!name || TERMINAL.has(st.state)) return null;
-    const elapsed0 = st.stepStarted[name] !== undefined ? (st.clock.at() - st.stepStarted[name]) / 1000 : 0;
-    if (["failed", "aborted"].includes(status(name))) return { name, fraction: 0, leftS: null, elapsedS: elapsed0 };  // to be redone
-    const p = st.progress, s0 = st.progressStart;
     const elapsedS = st.stepStarted[name] !== undefined ? (st.clock.at() - st.stepStarted[name]) / 1000 : 0;
+    if (["failed", "aborted"].includes(status(name))) return { name, fraction: 0, leftS: null, elapsedS };  // to be redone
+    const p = st.progress, s0 = st.progressStart;
     let leftS = null, fraction = null;
     if (p && p.total) {
       fraction = Math.min(1, p.done / p.total);
