@@ -9,9 +9,10 @@ intrinsics from OpenCV's ``calibrateCameraExtended`` (residual-scaled covariance
 Skew is fixed at 0: OpenCV's model has none (``fix_skew=False`` is refused).
 
 Options: ``board_sag`` / ``per_view_noise`` re-solve with the board's sag and per-view corner σ
-(solver/board_shape.py); ``systematic_check`` tests the formal σ of fx, fy, cx, cy against the
-views' disagreement (:func:`leave_one_view_out`, :func:`view_test_scales`) and inflates where the
-test rejects it.
+(solver/board_shape.py); ``systematic_check`` tests the formal σ of every estimated intrinsic
+against the views' disagreement (the view-clustered sandwich, :func:`view_cluster_ratios`,
+:func:`cluster_test_scales`) and inflates where the test rejects it; the older leave-one-view-out
+check (:func:`leave_one_view_out`) is still run beside it and reported, no longer applied.
 """
 
 from __future__ import annotations
@@ -49,9 +50,11 @@ class IntrinsicsResult:
     image_size: tuple[int, int]          # (width, height)
     sigma: dict[str, float | None] | None  # 1σ of fx, fy, cx, cy, k1, k2, p1, p2, k3 (None for a fixed term)
     flags: int = 0                       # the OpenCV flags used
-    sigma_scales: dict[str, float] | None = None  # per parameter, factor applied to ``sigma`` by the systematic check
+    sigma_scales: dict[str, float] | None = None  # per estimated intrinsic, factor applied to ``sigma`` by the systematic check
     jackknife_ratios: dict[str, float] | None = None  # leave-one-view-out spread / formal σ of fx, fy, cx, cy, if checked
     view_test_z: dict[str, float] | None = None  # view-level RMS z of fx, fy, cx, cy (leave_one_view_out), if checked
+    view_cluster_ratios: dict[str, float] | None = None  # view-clustered sandwich σ / formal σ per estimated intrinsic, if checked
+    view_cluster_dof: dict[str, float] | None = None  # their degrees of freedom (Bell-McCaffrey), if checked
     board_sag_mm: tuple[float, float] | None = None        # s_x, s_y (solver/board_shape.py) when estimated, mm
     board_sag_sigma_mm: tuple[float, float] | None = None  # their 1σ, mm
     view_sigma_px: dict[str, float] | None = None  # per view corner 1σ per coordinate (per_view_noise), px
@@ -202,13 +205,14 @@ def calibrate_intrinsics(views: Mapping[str, tuple[np.ndarray, np.ndarray]], ima
                        zero_tangent=zero_tangent, aspect_ratio=aspect_ratio, board_sag=board_sag,
                        per_view_noise=per_view_noise)
         check = leave_one_view_out(result, views, options)
-        if check is not None:
+        if check is not None:                         # kept beside the sandwich for comparison
             result.jackknife_ratios, result.view_test_z = check
-            result.sigma_scales = view_test_scales(result.view_test_z, len(views))
-            if any(f > 1.0 for f in result.sigma_scales.values()):
-                cov, _ = intrinsics_covariance(result, views)
-                scaled = np.sqrt(np.diag(cov)[:9])
-                result.sigma = {k: (None if v is None else float(scaled[n])) for n, (k, v) in enumerate(sigma.items())}
+        result.view_cluster_ratios, result.view_cluster_dof = view_cluster_ratios(result, views)
+        result.sigma_scales = cluster_test_scales(result.view_cluster_ratios, result.view_cluster_dof)
+        if any(f > 1.0 for f in result.sigma_scales.values()):
+            cov, _ = intrinsics_covariance(result, views)
+            scaled = np.sqrt(np.diag(cov)[:9])
+            result.sigma = {k: (None if v is None else float(scaled[n])) for n, (k, v) in enumerate(sigma.items())}
     return result
 
 
@@ -242,11 +246,35 @@ def _refine(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.n
 
 JACKKNIFE_KEYS = ("fx", "fy", "cx", "cy")
 VIEW_TEST_LEVEL = 0.01
-"""The view-level test's false-alarm rate: σ of a parameter is inflated only when the views'
-disagreement on it has a chance below this under the formal σ (χ² test, :func:`view_test_scales`).
+"""The leave-one-view-out test's false-alarm rate (:func:`view_test_scales`; the test is reported
+beside the clustered one, which replaced it in ``systematic_check``): σ of a parameter was inflated
+only when the views' disagreement on it has a chance below this under the formal σ.
 Chosen on bench/cross_validation.py's opencv-left seeds 0-9 (0.2 and 0.05 left fx at 0.70 and 0.71,
 0.01 brought fx, fy, cx, cy to 0.81-1.18); reported on seeds 10-29 and on zhang1998's
 leave-one-image-out, which it was not chosen on."""
+
+
+CLUSTER_TEST_LEVEL = 0.10
+"""The systematic check's false-alarm rate per parameter (:func:`cluster_test_scales`). Chosen on
+bench/cross_validation.py's opencv-left split halves at seeds 0-9 and 50-99 and on its synthetic
+independent-noise views (``--data synthetic``, seeds 0-99), every estimated intrinsic tested: 0.05
+left fy at 1.27 (seeds 0-9) and the projection ratio at 1.31 (50-99); 0.10 brought every ratio to
+0.87-1.24 with RMS(err/σ) 0.94-0.96 on independent noise; 0.20 and 0.50 gave 0.80-1.24 and 0.79-1.24
+with 0.93-0.94 and 0.91-0.92, inflating more often. Reported on seeds 10-49 and 100-199, which it
+was not chosen on."""
+
+
+def cluster_test_scales(ratios: dict[str, float], dof: dict[str, float],
+                        level: float | None = None) -> dict[str, float]:
+    """Per parameter the factor on σ: its view-clustered ratio (:func:`view_cluster_ratios`) where
+    ν·ratio², about χ²_ν (ν = ``dof``, Bell and McCaffrey's) when σ is honest, exceeds its
+    1 - ``level`` quantile, else 1: σ is inflated where the views disagree beyond chance, and then
+    by the estimated factor itself (no tuned multiplier)."""
+    from scipy.special import chdtri    # χ² quantile from its upper tail; scipy.stats takes seconds to import
+
+    lv = CLUSTER_TEST_LEVEL if level is None else level
+    return {k: (float(v) if v * v > float(chdtri(max(dof[k], 0.5), lv)) / max(dof[k], 0.5) else 1.0)
+            for k, v in ratios.items()}
 
 
 def view_test_scales(view_test_z: dict[str, float], n_views: int, level: float | None = None) -> dict[str, float]:
@@ -294,6 +322,96 @@ def leave_one_view_out(result: IntrinsicsResult, views: Mapping[str, tuple[np.nd
     z_rms = np.sqrt(np.mean(np.square(zs), axis=0))
     return ({k: float(v) for k, v in zip(JACKKNIFE_KEYS, np.sqrt(var_jack) / formal)},
             {k: float(v) for k, v in zip(JACKKNIFE_KEYS, z_rms)})
+
+
+def view_cluster_ratios(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]]
+                        ) -> tuple[dict[str, float], dict[str, float]]:
+    """Per estimated intrinsic (fx, fy, cx, cy, k1, ...; with a fixed aspect ratio fx as fy)
+    σ from the view-clustered sandwich over the formal σ, and its degrees of freedom: see
+    :func:`view_clustered_covariance`."""
+    names, C, formal, dof = view_clustered_covariance(result, views)
+    ratio = np.sqrt(np.diag(C) / np.diag(formal))
+    out = {k: (float(ratio[i]), float(dof[i])) for i, k in enumerate(names) if k in SIGMA_NAMES}
+    if "fx" not in out:
+        out = {"fx": out["fy"], **out}
+    return {k: v[0] for k, v in out.items()}, {k: v[1] for k, v in out.items()}
+
+
+def view_clustered_covariance(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]]
+                              ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """(parameter names, view-clustered sandwich covariance, formal covariance at the residuals'
+    corner σ, per parameter the sandwich variance's degrees of freedom) of the shared parameters
+    (the estimated intrinsics, fy standing for fx with a fixed aspect ratio, then the board's sag
+    when estimated), each view's pose profiled out. The ratio of the two variances is 1 in
+    expectation when corner errors are independent, above 1 when errors shared within a view (a
+    board's flex at that pose, the detector's bias at that blur and angle) move the intrinsics more
+    than the corners' scatter says.
+
+    The sandwich takes the views as the independent units: C = S⁻¹ (Σ_v g_v g_vᵀ) S⁻¹, S the
+    intrinsics' normal matrix with each view's pose profiled out (the Schur complement of the
+    block-arrow normal matrix, as :func:`_focal_centre_variances`), g_v = J̃_vᵀ r̃_v view v's share
+    of the gradient, J̃_v its intrinsics Jacobian with its pose's directions removed. Fitted
+    residuals are smaller than the errors, the more so for a view of high leverage (in a half of 6
+    views each view carries a sixth of the fit), hence r̃_v = (I - H_vv)^(-1/2) r_v, H_vv =
+    J̃_v S⁻¹ J̃_vᵀ (Bell and McCaffrey's CR2): unbiased for independent corner errors. Degrees of
+    freedom: Bell and McCaffrey's, ν = (Σλ)²/Σλ² over the eigenvalues λ of the ratio² as a
+    quadratic form in the corner errors, so ν·ratio² is about χ²_ν when σ is honest (ν ≤ views - 1;
+    fewer when a few views carry a parameter). No calibration is repeated. Corners are weighted by
+    their view's σ (``per_view_noise``); the board's sag, when estimated, is a shared parameter."""
+    shared = [i for i in range(9) if result.sigma[SIGMA_NAMES[i]] is not None or i < 4]
+    fixed_aspect = bool(result.flags & cv2.CALIB_FIX_ASPECT_RATIO)
+    blocks = []
+    for name in result.rvecs:
+        if name not in views:
+            continue
+        flat = np.asarray(views[name][0], np.float64).reshape(-1, 3)
+        proj, jac = cv2.projectPoints(_board_points(result, flat), result.rvecs[name], result.tvecs[name],
+                                      result.K, result.dist)
+        r = (np.asarray(views[name][1], np.float64).reshape(-1, 2) - proj.reshape(-1, 2)).ravel()
+        Ji = np.hstack([jac[:, 6:10], jac[:, 10:15]])[:, shared]
+        if fixed_aspect:                                  # fx = a·fy: one focal parameter, fy
+            Ji[:, 1] += Ji[:, 0] * result.fx / result.fy
+        if result.board_sag_mm is not None:               # d pixel / d board Z (along the board's +Z) · basis
+            from solver.board_shape import BoardExtent
+
+            dq_dz = jac[:, 3:6] @ cv2.Rodrigues(result.rvecs[name])[0][:, 2]
+            basis = BoardExtent(*result.board_extent).basis(flat)
+            Ji = np.hstack([Ji, dq_dz[:, None] * np.repeat(basis, 2, axis=0)])
+        if fixed_aspect:
+            Ji = Ji[:, 1:]
+        w = 1.0 / result.view_sigma_px[name] if result.view_sigma_px else 1.0
+        Jp = jac[:, 0:6]
+        blocks.append(((Ji - Jp @ np.linalg.solve(Jp.T @ Jp, Jp.T @ Ji)) * w, r * w))
+    S = sum(Jt.T @ Jt for Jt, _ in blocks)
+    norms = np.sqrt(np.diag(S))
+    S_inv = np.linalg.inv(S / np.outer(norms, norms)) / np.outer(norms, norms)
+    S_inv = 0.5 * (S_inv + S_inv.T)
+    L = np.linalg.cholesky(S_inv)
+    P = S.shape[0]
+    meat = np.zeros_like(S)
+    W, B = [], []                                     # per view: w_v = A_v J̃_v S⁻¹ e_k and J̃_vᵀ w_v, all k
+    for Jt, r in blocks:
+        U, d, _ = np.linalg.svd(Jt @ L, full_matrices=False)    # H_vv = U diag(d²) Uᵀ
+        h = np.clip(d * d, 0.0, 1.0 - 1e-9)
+        a = 1.0 / np.sqrt(1.0 - h) - 1.0                       # A_v = (I - H_vv)^(-1/2) = I + U diag(a) Uᵀ
+        g = Jt.T @ (r + U @ (a * (U.T @ r)))
+        meat += np.outer(g, g)
+        M = Jt @ S_inv
+        Wv = M + U @ (a[:, None] * (U.T @ M))
+        W.append(np.sum(Wv * Wv, axis=0))
+        B.append(Jt.T @ Wv)
+    n_res = sum(len(r) for _, r in blocks)
+    s2 = sum(float(r @ r) for _, r in blocks) / max(n_res - P - 6 * len(blocks), 1)
+    W, B = np.array(W), np.array(B)                   # (views, P), (views, P, P)
+    dof = np.empty(P)
+    for k in range(P):                                # the ratio² = eᵀ (I-H) Σ_v w_v w_vᵀ (I-H) e / (σ² e_kᵀ S⁻¹ e_k)
+        G = np.diag(W[:, k]) - B[:, :, k] @ S_inv @ B[:, :, k].T
+        lam = np.linalg.eigvalsh(0.5 * (G + G.T))
+        dof[k] = float(lam.sum() ** 2 / max(np.sum(lam * lam), 1e-300))
+    names = [SIGMA_NAMES[i] for i in shared][1 if fixed_aspect else 0:]
+    if result.board_sag_mm is not None:
+        names += ["sag_x", "sag_y"]
+    return names, S_inv @ meat @ S_inv, s2 * S_inv, dof
 
 
 def _focal_centre_variances(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]],
