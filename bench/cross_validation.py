@@ -15,16 +15,24 @@ checks the corner noise, not view-level errors). Per split:
   mean-frames reference), RMS over the grid cells inside both halves' observed area.
 
 Then leave-one-image-out on all images (the check of view-level errors zhang1998 allows): z =
-(θ_(i) - θ)/√(σ_(i)² - σ²), see :func:`leave_one_image_out`. With ``--sigma inflated`` this shares
-its data with the systematic check inside the solve (which runs the same kind of test), so it is
-a consistency check, not an independent one; the split halves at seeds 10 and on are independent
-of the check's one constant (solver.intrinsics.VIEW_TEST_LEVEL, chosen on seeds 0-9).
+(θ_(i) - θ)/√(σ_(i)² - σ²), see :func:`leave_one_image_out`. With ``--sigma inflated`` each of
+θ_(i) and θ carries its own data-dependent inflation, so σ_(i)² - σ² is no longer the information
+image i added (pairs where it is not positive are left out and counted): a consistency check, not
+an independent one. The split halves at seeds 10-49 are independent of the check's one constant
+(solver.intrinsics.CLUSTER_TEST_LEVEL, chosen on seeds 0-9 and 50-99).
+
+``--data synthetic``: known truth and independent corner noise (:func:`synthetic_views`, opencv-left's
+geometry made up), where the formal σ is right by construction and the check should stay quiet:
+RMS((θ - truth)/σ) of the 13-view calibrations and of their 6/7 halves, and how often σ was
+inflated (seeds 0-99 chose the constant: report from 100). ``--sag-mm 0.5`` bends each view's
+board its own way (errors shared within a view, calibrated flat): there the check must inflate.
 
 ``--sigma`` chooses how each calibration's σ is made: ``plain`` (the residuals' σ), ``inflated``
 (``systematic_check=True``, the ``mfns intrinsics`` default), ``sag`` (the board's sag estimated),
 ``weights`` (per-view corner σ), or a mix such as ``sag+inflated``.
 
     .venv/bin/python bench/cross_validation.py [--splits 10] [--first-seed 10] [--sigma inflated] [--data opencv-left,zhang1998]
+    .venv/bin/python bench/cross_validation.py --data synthetic --splits 100 --first-seed 100 [--sag-mm 0.5]
 """
 
 from __future__ import annotations
@@ -176,25 +184,105 @@ def leave_one_image_out(name: str, views: dict, size: tuple[int, int], how_sigma
     left-out noisy image lowers the residuals' σ, which is not information). Nested estimates:
     σ_(i)² - σ² is the variance of their difference when σ is honest (Hausman), so RMS z over the
     images is 1; it asks whether what one image moves the intrinsics by matches what σ says that
-    image contributes."""
-    full = calibrate_intrinsics(views, size, **kwargs_of(how_sigma))
+    image contributes.
+
+    With the systematic check each σ is inflated by its own data's factors, and with few views a
+    subset's test (fewer degrees of freedom) fires where the full set's did not or the reverse, so
+    σ_(i)² - σ² mixes two variance models. Printed beside it: the same z with both σ formal and
+    their difference scaled by the full set's factors (``sigma_scales``: one variance model for the
+    data, estimated on all of it), i.e. z = (θ_(i) - θ) / (f √(σ_(i)² - σ²)) at formal σ."""
+    kwargs = kwargs_of(how_sigma)
+    full = calibrate_intrinsics(views, size, **kwargs)
+    plain_kwargs = {**kwargs, "systematic_check": False}
+    full_plain = calibrate_intrinsics(views, size, **plain_kwargs) if kwargs["systematic_check"] else full
+    factors = full.sigma_scales or {}
     s_full = corner_sigma(full, views)
     z = {k: [] for k in KEYS}
+    z_fixed = {k: [] for k in KEYS}
     for left_out in views:
         subset = {n: v for n, v in views.items() if n != left_out}
-        sub = calibrate_intrinsics(subset, size, **kwargs_of(how_sigma))
+        sub = calibrate_intrinsics(subset, size, **kwargs)
+        sub_plain = calibrate_intrinsics(subset, size, **plain_kwargs) if kwargs["systematic_check"] else sub
         scale = s_full / corner_sigma(sub, subset)
         for k in KEYS:
             var = (scale * sub.sigma[k]) ** 2 - full.sigma[k] ** 2
             z[k].append((getattr(sub, k) - getattr(full, k)) / np.sqrt(var) if var > 0 else np.nan)
-    rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in z.items()}
-    bad = sum(int(np.isnan(v)) for vs in z.values() for v in vs)
-    print(f"{name:12} leave-one-image-out ({len(views)} images), σ {how_sigma}: RMS (θ_(i)-θ)/√(σ_(i)²-σ²) "
-          + "  ".join(f"{k} {v:.2f}" for k, v in rms.items())
-          + (f" ({bad} pairs with σ_(i) <= σ left out)" if bad else "") + f"; {_verdict(list(rms.values()))}")
+            var = ((scale * sub_plain.sigma[k]) ** 2 - full_plain.sigma[k] ** 2) * factors.get(k, 1.0) ** 2
+            z_fixed[k].append((getattr(sub, k) - getattr(full, k)) / np.sqrt(var) if var > 0 else np.nan)
+    for label, zs in (("own σ", z), ("formal σ x the full set's factors", z_fixed)):
+        if label != "own σ" and not kwargs["systematic_check"]:
+            break
+        rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in zs.items()}
+        bad = sum(int(np.isnan(v)) for vs in zs.values() for v in vs)
+        print(f"{name:12} leave-one-image-out ({len(views)} images), σ {how_sigma}, {label}: RMS (θ_(i)-θ)/√(σ_(i)²-σ²) "
+              + "  ".join(f"{k} {v:.2f}" for k, v in rms.items())
+              + (f" ({bad} pairs with σ_(i) <= σ left out)" if bad else "") + f"; {_verdict(list(rms.values()))}")
 
 
-def run(name: str, seeds: range, how_sigma: str) -> None:
+SYNTHETIC_K = np.array([[533.0, 0.0, 342.0], [0.0, 533.2, 235.0], [0.0, 0.0, 1.0]])
+SYNTHETIC_DIST = np.array([-0.28, 0.1, 0.001, -0.0005, 0.0])
+
+
+def synthetic_views(seed: int, noise_px: float = 0.1, n_views: int = 13, sag_mm: float = 0.0) -> dict:
+    """opencv-left's geometry made up: 13 views of a 9 x 6, 25 mm board at 330-480 mm, tilted up to
+    ±0.6 rad, all corners inside 640 x 480, a camera like its (fx 533, k1 -0.28), and independent
+    Gaussian corner noise of ``noise_px`` per coordinate: what the formal σ assumes. ``sag_mm``:
+    each view's board bent by its own random sag (solver/board_shape.py's, 1σ ``sag_mm`` at the
+    centre) and calibrated flat, an error all corners of a view share."""
+    from solver.board_shape import BoardExtent, warp
+
+    rng = np.random.default_rng(seed)
+    obj = CheckerboardSpec(inner_corners=(9, 6), square_mm=25.0).object_points()
+    extent = BoardExtent.of([obj])
+    out = {}
+    while len(out) < n_views:
+        rvec = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3)])
+        R = cv2.Rodrigues(rvec)[0]
+        t = -R @ np.array([100.0, 62.5, 0]) + np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(330, 480)])
+        bent = warp(obj, rng.normal(0.0, sag_mm, 2), extent) if sag_mm else obj
+        img = cv2.projectPoints(bent, rvec, t, SYNTHETIC_K, SYNTHETIC_DIST)[0].reshape(-1, 2)
+        if img.min() < 5 or img[:, 0].max() > 635 or img[:, 1].max() > 475:
+            continue
+        out[f"v{len(out)}"] = (obj, img + rng.normal(0, noise_px, img.shape))
+    return out
+
+
+def synthetic(seeds: range, how_sigma: str, sag_mm: float = 0.0) -> None:
+    """Known truth, independent corner noise: per seed the 13 views and a random split of them into
+    6 and 7, each calibrated; RMS((θ - truth)/σ) per fx, fy, cx, cy (1 if σ is honest) and how
+    often the systematic check inflated a σ (a false alarm here: nothing is correlated)."""
+    truth = np.array([SYNTHETIC_K[0, 0], SYNTHETIC_K[1, 1], SYNTHETIC_K[0, 2], SYNTHETIC_K[1, 2]])
+    rows = {"13 views": [], "halves": []}
+    fired = {"13 views": [0, 0, 0], "halves": [0, 0, 0]}      # calibrations with any σ inflated, parameters inflated, tested
+    for seed in seeds:
+        views = synthetic_views(seed, sag_mm=sag_mm)
+        names = list(views)
+        order = np.random.default_rng(seed + 1000).permutation(len(names))
+        for tag, sub in (("13 views", names), ("halves", [names[i] for i in order[:6]]),
+                         ("halves", [names[i] for i in order[6:]])):
+            r = calibrate_intrinsics({n: views[n] for n in sub}, (640, 480), **kwargs_of(how_sigma))
+            est = np.array([getattr(r, k) for k in KEYS])
+            rows[tag].append((est - truth) / np.array([r.sigma[k] for k in KEYS]))
+            scales = list((r.sigma_scales or {}).values())
+            fired[tag][0] += any(f > 1.0 for f in scales)
+            fired[tag][1] += sum(f > 1.0 for f in scales)
+            fired[tag][2] += len(scales)
+    for tag, z in rows.items():
+        z = np.array(z)
+        rms = np.sqrt(np.mean(z ** 2, axis=0))
+        any_, n_par, n_tested = fired[tag]
+        what = f"each view's own sag 1σ {sag_mm:g} mm, noise 0.1 px" if sag_mm else "independent noise 0.1 px"
+        print(f"{'synthetic':12} {tag}, {what}, seeds {seeds.start}-{seeds.stop - 1}, σ {how_sigma}: "
+              "RMS (θ-truth)/σ " + "  ".join(f"{k} {v:.2f}" for k, v in zip(KEYS, rms))
+              + f"  pooled {np.sqrt(np.mean(z ** 2)):.2f}, |z| > 2 {100 * np.mean(np.abs(z) > 2):.1f} %; "
+              f"σ inflated in {100 * any_ / len(z):.0f} % of {len(z)} calibrations, "
+              f"{100 * n_par / max(n_tested, 1):.1f} % of {n_tested} parameters tested")
+
+
+def run(name: str, seeds: range, how_sigma: str, sag_mm: float = 0.0) -> None:
+    if name == "synthetic":
+        synthetic(seeds, how_sigma, sag_mm)
+        return
     views, size, how = {"opencv-left": opencv_left, "zhang1998": zhang1998}[name]()
     split_halves(name, views, size, how, seeds, how_sigma)
     leave_one_image_out(name, views, size, how_sigma)
@@ -203,19 +291,22 @@ def run(name: str, seeds: range, how_sigma: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--splits", type=int, default=10)
-    ap.add_argument("--first-seed", type=int, default=10, help="seeds 0-9 chose VIEW_TEST_LEVEL: report others")
+    ap.add_argument("--first-seed", type=int, default=10,
+                    help="seeds 0-9 and 50-99 (synthetic: 0-99) chose CLUSTER_TEST_LEVEL: report others")
     ap.add_argument("--sigma", default="inflated",
                     help="plain, inflated (the mfns intrinsics default), sag, weights, or a '+' mix, e.g. sag+inflated")
-    ap.add_argument("--data", default="opencv-left,zhang1998")
-    ap.add_argument("--view-test-level", type=float, default=None,
-                    help="override solver.intrinsics.VIEW_TEST_LEVEL (0.5: inflate whenever z > ~1)")
+    ap.add_argument("--data", default="opencv-left,zhang1998", help="opencv-left, zhang1998, synthetic, comma-separated")
+    ap.add_argument("--sag-mm", type=float, default=0.0,
+                    help="synthetic: each view's board bent by its own random sag of this 1σ (errors shared within a view)")
+    ap.add_argument("--test-level", type=float, default=None,
+                    help="override solver.intrinsics.CLUSTER_TEST_LEVEL (0.5: inflate whenever the ratio > ~1)")
     args = ap.parse_args()
-    if args.view_test_level is not None:
+    if args.test_level is not None:
         import solver.intrinsics
 
-        solver.intrinsics.VIEW_TEST_LEVEL = args.view_test_level
+        solver.intrinsics.CLUSTER_TEST_LEVEL = args.test_level
     for name in args.data.split(","):
-        run(name, range(args.first_seed, args.first_seed + args.splits), args.sigma)
+        run(name, range(args.first_seed, args.first_seed + args.splits), args.sigma, args.sag_mm)
 
 
 if __name__ == "__main__":
