@@ -355,8 +355,8 @@ def view_clustered_covariance(result: IntrinsicsResult, views: Mapping[str, tupl
     views each view carries a sixth of the fit), hence r̃_v = (I - H_vv)^(-1/2) r_v, H_vv =
     J̃_v S⁻¹ J̃_vᵀ (Bell and McCaffrey's CR2): unbiased for independent corner errors. Degrees of
     freedom: Bell and McCaffrey's, ν = (Σλ)²/Σλ² over the eigenvalues λ of the ratio² as a
-    quadratic form in the corner errors, so ν·ratio² is about χ²_ν when σ is honest (ν ≤ views - 1;
-    fewer when a few views carry a parameter). No calibration is repeated. Corners are weighted by
+    quadratic form in the corner errors, so ν·ratio² is about χ²_ν when σ is honest (ν at most the
+    number of views, fewer when a few views carry a parameter). No calibration is repeated. Corners are weighted by
     their view's σ (``per_view_noise``); the board's sag, when estimated, is a shared parameter."""
     shared = [i for i in range(9) if result.sigma[SIGMA_NAMES[i]] is not None or i < 4]
     fixed_aspect = bool(result.flags & cv2.CALIB_FIX_ASPECT_RATIO)

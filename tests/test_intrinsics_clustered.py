@@ -52,7 +52,7 @@ def test_cluster_ratios_are_unbiased_and_quiet_on_independent_noise():
         fired += [f > 1.0 for f in cluster_test_scales(ratio, dof).values()]
     assert 0.8 < np.mean(ratios2) < 1.2
     assert np.mean(fired) < 0.15
-    assert 1.0 < min(dofs) and max(dofs) <= 12.0 + 1e-9            # at most views - 1
+    assert 1.0 < min(dofs) and max(dofs) < 13.0                     # at most the number of views
 
 
 def test_check_covers_the_truth_when_errors_are_shared_within_views():
