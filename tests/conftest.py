@@ -93,3 +93,24 @@ def _whole_foreign_run(root: Path) -> dict:
         run = store.get_run(run_id)
         return {"run_id": run_id, "frames_per_camera": FINISHED_RUN_FRAMES, "state": state, "message": run.message, "requested_by": run.requested_by,
                 "outputs": store.step_outputs(run_id), "wire": wire}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):  # noqa: ANN001, ANN201
+    """When a browser test fails, say what the person would have seen: the page's address and text,
+    its errors, and the end of the service's log (a timeout alone names only the element it waited for)."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.when != "call" or not report.failed:
+        return
+    page = item.funcargs.get("page")
+    service = item.funcargs.get("service")
+    if page is not None:
+        try:
+            text = page.evaluate("() => (document.querySelector('main') || document.body).innerText")
+            report.sections.append(("page at the failure", f"{page.url}\n{text[-4000:]}\nerrors: {getattr(page, 'errors', [])}"))
+        except Exception as exc:  # noqa: BLE001 - the page itself may be what broke
+            report.sections.append(("page at the failure", f"could not be read: {exc}"))
+    log = getattr(service, "log", None)
+    if isinstance(log, Path) and log.exists():
+        report.sections.append(("end of the service's log", "\n".join(log.read_text(errors="replace").splitlines()[-60:])))

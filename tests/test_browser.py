@@ -237,6 +237,32 @@ def test_an_abort_shows_as_aborted(page, service):
     assert not page.errors, page.errors
 
 
+def test_a_quick_click_is_not_undone_by_the_page_before_it(page, service):
+    """Devices, then Start a run before the Devices page has arrived (its script held back 2 s, as on a
+    slow link): the run form stays on the screen when the late page arrives, and it works."""
+    import threading
+
+    released = threading.Event()
+
+    def hold_devices(route):  # noqa: ANN001 - a playwright Route
+        threading.Timer(2.0, released.set).start()
+        released.wait(10)
+        route.continue_()
+
+    log_in(page, TOKENS["technician"])
+    expect(page.locator("table.runs")).to_be_visible()
+    page.route("**/js/devices.js*", hold_devices)
+    page.click('#nav a[data-nav="devices"]')
+    page.click('#nav a[data-nav="new"]')
+    expect(page.locator("#note")).to_be_visible()
+    released.wait(10)
+    page.wait_for_timeout(1000)  # the held script has arrived and its route has ended by now
+    expect(page.locator("#note")).to_be_visible()
+    expect(page.locator("#status-table")).to_have_count(0)
+    expect(page.locator("#nav a[aria-current=page]")).to_have_attribute("data-nav", "new")
+    assert not page.errors, page.errors
+
+
 def test_a_viewer_sees_no_start_or_jog_buttons(page, service):
     shots = Shots("viewer")
     log_in(page, TOKENS["viewer"])

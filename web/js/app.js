@@ -80,8 +80,12 @@ const pages = {
   commission: () => import("./commission.js").then((m) => m.commissionPage),
 };
 
+let routing = 0;
+/** Show the page the address names. A click that comes while an earlier page is still loading
+ * wins: the earlier one, when its module or data arrive, leaves the screen alone. */
 export async function route() {
   if (!session.role) return;
+  const mine = ++routing;
   leave();
   const [, name = "runs", ...args] = (location.hash || "#/runs").split("/");
   for (const a of document.querySelectorAll("#nav a")) {
@@ -91,12 +95,13 @@ export async function route() {
   const box = messageBox();
   try {
     const page = await load();
+    if (mine !== routing) return;
     const el = h("div", { class: "page" });
     clear(main, el);
     await page(el, ...args.map(decodeURIComponent));
-    main.focus({ preventScroll: true });
+    if (mine === routing) main.focus({ preventScroll: true });
   } catch (e) {
-    if (e instanceof ApiError && e.status === 401) return;
+    if (mine !== routing || (e instanceof ApiError && e.status === 401)) return;
     clear(main, h("div", { class: "page" }, h("h2", {}, "This page could not be shown"), box));
     box.error(e);
   }
