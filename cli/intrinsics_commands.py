@@ -19,7 +19,7 @@ import typer
 from solver.dataset import CheckerboardSpec
 from solver.detection import DEFAULT_MIN_SHARPNESS, detect_many, require_orientable
 from solver.intrinsics import (
-    SIGMA_NAMES, VIEW_TEST_LEVEL, CalibrationError, calibrate_intrinsics, intrinsics_covariance,
+    CLUSTER_TEST_LEVEL, SIGMA_NAMES, CalibrationError, calibrate_intrinsics, intrinsics_covariance,
 )
 from solver.uncertainty import DEFAULT_THRESHOLD_PX, ProjectionUncertainty, mean_frames_projection_uncertainty
 
@@ -91,7 +91,7 @@ def intrinsics(
     valid_threshold: float = typer.Option(DEFAULT_THRESHOLD_PX, "--valid-threshold",
                                           help="valid-intrinsics region: projection 1σ at most this, px"),
     systematic_check: bool = typer.Option(True, "--systematic-check/--no-systematic-check",
-                                          help="leave-one-view-out check that inflates a σ the views disagree beyond"),
+                                          help="view-clustered check that inflates a σ the views disagree beyond"),
     board_sag: bool = typer.Option(False, "--board-sag", help="estimate the board's sag (two-parameter paraboloid, mm)"),
     per_view_noise: bool = typer.Option(False, "--per-view-noise", help="weight each view by its own corner σ"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
@@ -166,15 +166,16 @@ def intrinsics(
             "image_size": [width, height], "sigma": result.sigma,
             "covariance": covariance, "projection_uncertainty": projection.to_json() if projection else None,
             "systematic_check": {"jackknife_ratios": result.jackknife_ratios, "view_test_z": result.view_test_z,
-                                 "sigma_scales": result.sigma_scales},
+                                 "view_cluster_ratios": result.view_cluster_ratios,
+                                 "view_cluster_dof": result.view_cluster_dof, "sigma_scales": result.sigma_scales},
             "board_sag_mm": _sag_json(result), "view_sigma_px": result.view_sigma_px,
         }, allow_nan=False))
         return
     typer.echo(_summary(result, spec, method.value, len(images), rejected))
     inflated = {k: f for k, f in (result.sigma_scales or {}).items() if f > 1.0}
     if inflated:
-        typer.echo("σ inflated by the leave-one-view-out check (the views disagree beyond the corners' scatter, "
-                   f"χ² test at {100 * VIEW_TEST_LEVEL:g} %): " + ", ".join(f"{k} x{f:.2f}" for k, f in inflated.items()))
+        typer.echo("σ inflated by the view-clustered check (the views disagree beyond the corners' scatter, "
+                   f"χ² test at {100 * CLUSTER_TEST_LEVEL:g} %): " + ", ".join(f"{k} x{f:.2f}" for k, f in inflated.items()))
     if result.board_sag_mm is not None:
         (sx, sy), (ux, uy) = result.board_sag_mm, result.board_sag_sigma_mm
         typer.echo(f"board sag at the centre (mm, along the board's +Z): s_x {sx:+.3f} ± {ux:.3f}, "

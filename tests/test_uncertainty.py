@@ -190,13 +190,13 @@ def test_covariance_sidecar_refuses_what_it_cannot_trust(solved, tmp_path):
 
 def test_systematic_check_inflates_only_what_the_views_disagree_on(left_views):
     """Real images: OpenCV's left views disagree on cx beyond the corners' scatter (jackknife ratio
-    2.5; view-level RMS z 2.6, beyond the χ² test's 1 % limit), so cx's σ is inflated and the covariance with it (what moves with cx moves along, so the
+    2.5; view-clustered sandwich σ 2.5x the formal one, beyond the χ² test's 10 % limit), so cx's σ is inflated and the covariance with it (what moves with cx moves along, so the
     projection uncertainty where the boards were stays put); synthetic views with independent
     corner noise only are left alone."""
     plain = calibrate_intrinsics(left_views, (640, 480))
     checked = calibrate_intrinsics(left_views, (640, 480), systematic_check=True)
     assert checked.fx == plain.fx and checked.cx == plain.cx              # estimates unchanged
-    assert checked.jackknife_ratios["cx"] > 2.0 and checked.sigma_scales["cx"] == checked.view_test_z["cx"] > 2.0
+    assert checked.jackknife_ratios["cx"] > 2.0 and checked.sigma_scales["cx"] == checked.view_cluster_ratios["cx"] > 2.0
     assert checked.sigma["cx"] == pytest.approx(plain.sigma["cx"] * checked.sigma_scales["cx"], rel=1e-3)
     assert checked.sigma_scales["fx"] == 1.0 and checked.sigma["fx"] == pytest.approx(plain.sigma["fx"], rel=0.1)
     cov, names = intrinsics_covariance(checked, left_views)
@@ -252,10 +252,11 @@ def test_cli_intrinsics_says_what_the_systematic_check_did():
     base = ["intrinsics", *map(str, OPENCV_LEFT), "--board", "9x6", "--square", "25"]
     checked = CliRunner().invoke(app, base)
     assert checked.exit_code == 0, checked.output
-    assert "σ inflated by the leave-one-view-out check" in checked.stdout and "cx x2." in checked.stdout
+    assert "σ inflated by the view-clustered check" in checked.stdout and "cx x2." in checked.stdout
     assert "projection 1σ at" in checked.stdout and "valid-intrinsics region" in checked.stdout
     plain = CliRunner().invoke(app, [*base, "--no-systematic-check", "--json"])
     out = json.loads(plain.stdout)
-    assert out["systematic_check"] == {"jackknife_ratios": None, "view_test_z": None, "sigma_scales": None}
+    assert out["systematic_check"] == {"jackknife_ratios": None, "view_test_z": None, "view_cluster_ratios": None,
+                                      "view_cluster_dof": None, "sigma_scales": None}
     checked_json = json.loads(CliRunner().invoke(app, [*base, "--json"]).stdout)
     assert checked_json["sigma"]["cx"] > 2 * out["sigma"]["cx"] and checked_json["cx"] == out["cx"]
