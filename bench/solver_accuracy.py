@@ -23,6 +23,7 @@ body axes and position) is printed against the issue's targets:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import pickle
 import sys
@@ -37,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from simulators.capture import simulated_corners, write_capture  # noqa: E402
 from simulators.scene import load_scenario  # noqa: E402
-from solver.calibrate import calibrate_joint  # noqa: E402
+from solver.calibrate import calibrate_joint, joint_result  # noqa: E402
 from solver.crlb import cramer_rao  # noqa: E402
 from solver.dataset import Dataset, load_dataset  # noqa: E402
 from solver.frames import matrix_to_euler213, rotation_error_body_deg, rvec_tvec_to_pose  # noqa: E402
@@ -201,8 +202,10 @@ def one_trial(args: tuple[str, int, str | None, dict, bool]) -> dict:
     t0 = time.perf_counter()
     joint, solution = calibrate_joint(obs, sizes, ds.manifest.gauge, nominal_euler=nominal)
     t_joint = time.perf_counter() - t0
+    check = getattr(solution, "systematic", None)
     out = {"joint": errors_of(rig_of_result(joint), truth, nominal), "t_joint": t_joint,
-           "sigma_px": solution.sigma_px, "sigma_scale": float(getattr(solution, "sigma_scale", 1.0))}
+           "sigma_px": solution.sigma_px, "systematic_factor": dict(check.factor) if check else {},
+           "systematic_ratio": dict(check.ratio) if check else {}}
     if optics:
         e = corner_errors(ds, obs)
         cams = np.concatenate([[f.camera_id] * len(f.image_points) for f in obs])
@@ -215,7 +218,11 @@ def one_trial(args: tuple[str, int, str | None, dict, bool]) -> dict:
         noise = out["corner_rms_px"]
     else:
         noise = load_scenario(scenario_name, seed).corner_noise_px
-    out["sigma"], out["crlb"] = sigmas_of(joint, cramer_rao(ds, noise, observations=obs))
+    bound = cramer_rao(ds, noise, observations=obs)
+    out["sigma"], out["crlb"] = sigmas_of(joint, bound)
+    if check is not None:   # σ before the systematic check's inflation, for comparison
+        formal = dataclasses.replace(solution, covariance=solution.covariance_formal, systematic=None)
+        out["sigma_formal"], _ = sigmas_of(joint_result(formal, nominal), bound)
     cam_sigma = getattr(solution, "sigma_px_per_camera", None) or {}
     out["sigma_px_cam"] = {c: cam_sigma.get(c, solution.sigma_px) for c in CAMERAS}
     if joint_only:
@@ -287,6 +294,12 @@ def report(scenario_name: str, trials: list[dict]) -> None:
 EXTRINSIC_KEYS = [f"{c}.{g}" for c in CAMERAS for g in ("rotation_body", "position")]
 
 
+def honesty(trials: list[dict], sigma: str = "sigma", keys: list[str] = EXTRINSIC_KEYS) -> tuple[float, float, float, float]:
+    """RMS(err/σ), the fractions beyond 2σ and 3σ, and the worst |err/σ| over ``keys`` of every trial."""
+    z = np.concatenate([np.ravel(t["joint"][k]) / np.ravel(t[sigma][k]) for t in trials for k in keys])
+    return float(np.sqrt(np.mean(z ** 2))), float(np.mean(np.abs(z) > 2)), float(np.mean(np.abs(z) > 3)), float(np.abs(z).max())
+
+
 def pooled(trials: list[dict]) -> None:
     """Pooled σ honesty and accuracy over the extrinsic components, against the issue's targets."""
     z = np.concatenate([np.ravel(t["joint"][k]) / np.ravel(t["sigma"][k]) for t in trials for k in EXTRINSIC_KEYS])
@@ -305,9 +318,21 @@ def pooled(trials: list[dict]) -> None:
               f"{sum(t['gross_corners'] for t in trials)} corners more than {GROSS_PX:g} px off left out of the RMS")
     else:
         print(f"  solve's σ_px {np.sqrt(np.mean(sig ** 2)):.4f}")
-    scale = np.array([t["sigma_scale"] for t in trials])
-    if np.any(scale != 1.0):
-        print(f"  σ scale from the solve's systematic check: median {np.median(scale):.3f}, range {scale.min():.3f}..{scale.max():.3f}")
+    factors = np.array([max(f) for t in trials for f in t.get("systematic_factor", {}).values()])
+    if factors.size:
+        ratios = np.array([f for t in trials for f in t["systematic_ratio"].values()])
+        print(f"  systematic check (leave-one-frame-out, C_k^b rotation): frame-level ratio median {np.median(ratios):.3f} "
+              f"(range {ratios.min():.3f}..{ratios.max():.3f}); σ inflated on {int(np.sum(factors > 1.0))} of "
+              f"{factors.size} cameras, largest factor each {np.round(np.sort(factors[factors > 1.0]), 2).tolist()}")
+    if all("sigma_formal" in t for t in trials):
+        for label, keys in (("all", EXTRINSIC_KEYS), ("rotations", [k for k in EXTRINSIC_KEYS if "rotation" in k]),
+                            ("positions", [k for k in EXTRINSIC_KEYS if "position" in k])):
+            cells = []
+            for sigma in ("sigma_formal", "sigma"):
+                r, o2, o3, w = honesty(trials, sigma, keys)
+                cells.append(f"{'formal' if sigma == 'sigma_formal' else 'reported'} RMS {r:.3f}, >2σ {100 * o2:.1f} %, "
+                             f">3σ {100 * o3:.2f} %, worst {w:.2f}σ")
+            print(f"  {label:9}: " + "; ".join(cells))
     if "corner_rms_cam" in trials[0]:
         cells = []
         for c in CAMERAS:

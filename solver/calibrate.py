@@ -84,10 +84,28 @@ def _matrix(C: np.ndarray) -> tuple:
     return tuple(_tuple3(row) for row in C)
 
 
+def _camera_sigma(cov: np.ndarray, o: int, C: np.ndarray, euler: np.ndarray) -> CameraSigma:
+    """A camera's σ from the joint covariance ``cov``, its block at offset ``o``."""
+    sig = np.sqrt(np.clip(np.diag(cov)[o:o + 15], 0.0, None))
+    return CameraSigma(
+        fx=sig[0], fy=sig[1], cx=sig[2], cy=sig[3], dist=tuple(sig[4:9]),
+        euler_213_deg=_tuple3(euler213_sigma_deg(C, cov[o + 9:o + 12, o + 9:o + 12], euler)),
+        rotation_body_deg=_tuple3(np.degrees(sig[9:12])),
+        position_in_body_mm=_tuple3(sig[12:15]),
+    )
+
+
 def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] | None = None) -> ResultDocument:
-    """The result document of a joint solution, σ from its covariance."""
+    """The result document of a joint solution, σ from its covariance.
+
+    When the solve ran its systematic check (solver.joint.systematic_check), each camera also
+    carries ``sigma_formal`` (σ from the formal covariance, independent corner errors assumed;
+    ``sigma`` is after the check's inflation) and the document ``systematic_check`` (per camera
+    the frame-level ratio, the test's degrees of freedom and the factor applied; docs/FORMATS.md).
+    """
     lay, x, cov = solution.layout, solution.x, solution.covariance
     sig = solution.sigma()
+    check = solution.systematic
     nominal_euler = nominal_euler or {}
     cameras = {}
     for k, c in enumerate(lay.camera_ids):
@@ -96,20 +114,18 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
         C = lay.C_k_b(x, k)
         nominal = nominal_euler.get(c)
         euler = matrix_to_euler213(C, nominal)
-        rot_cov = cov[o + 9:o + 12, o + 9:o + 12]
         cam_frames = [f.frame_id for f in lay.frames if f.camera_id == c]
         rms = np.sqrt(np.mean([solution.per_frame_rms_px[f] ** 2 for f in cam_frames]))  # per coordinate
+        extra = {}
+        if check is not None and solution.covariance_formal is not None:
+            extra["sigma_formal"] = _camera_sigma(solution.covariance_formal, o, C, euler)
         cameras[c] = CameraResult(
             intrinsics=Intrinsics(fx=v[0], fy=v[1], cx=v[2], cy=v[3], dist=tuple(v[4:9]), rms_px=float(rms)),
             rotation_cam_to_body=_matrix(C),
             euler_213_deg=_tuple3(euler),
             position_in_body_mm=_tuple3(lay.r_bk_b(x, k)),
-            sigma=CameraSigma(
-                fx=sig[o], fy=sig[o + 1], cx=sig[o + 2], cy=sig[o + 3], dist=tuple(sig[o + 4:o + 9]),
-                euler_213_deg=_tuple3(euler213_sigma_deg(C, rot_cov, euler)),
-                rotation_body_deg=_tuple3(np.degrees(sig[o + 9:o + 12])),
-                position_in_body_mm=_tuple3(sig[o + 12:o + 15]),
-            ),
+            sigma=_camera_sigma(cov, o, C, euler),
+            **extra,
         )
     ot = lay.o_turntable
     C_t_w, r_wt_w, h = lay.C_t_w(x), lay.r_wt_w(x), lay.mount_height(x)
@@ -137,15 +153,19 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
         residuals=Residuals(rms_px=float(total), per_frame=per_frame, sigma_px=solution.sigma_px,
                             outlier_corners=solution.outliers),
         warnings=warnings,
+        **({} if check is None else {"systematic_check": check.to_json()}),
     )
+
 
 
 def calibrate_joint(frames: list[FrameObservation], image_sizes: dict[str, tuple[int, int]], gauge: Gauge,
                     kinematics: Kinematics | str = Kinematics.OUTER_AUX_X, reading_sigma_arcsec: float = 8.0,
                     estimate_nonorthogonality: bool = False,
                     nominal_euler: dict[str, np.ndarray] | None = None,
-                    progress: Callable[[str], None] | None = None) -> tuple[ResultDocument, JointSolution]:
-    """method=joint on detected corners: Zhang per camera, closed-form rig, then the joint fit."""
+                    progress: Callable[[str], None] | None = None,
+                    systematic: bool = True) -> tuple[ResultDocument, JointSolution]:
+    """method=joint on detected corners: Zhang per camera, closed-form rig, then the joint fit
+    (``systematic``: with its leave-one-frame-out check of σ, solver.joint.systematic_check)."""
     camera_ids = sorted(image_sizes)
     check_gauge(gauge)
     check_frames(frames, camera_ids)
@@ -167,7 +187,7 @@ def calibrate_joint(frames: list[FrameObservation], image_sizes: dict[str, tuple
                              C_k_b0=rig.C_k_b, C_t_w0=rig.C_t_w)
     x0 = start_point(frames, cameras, rig, layout)
     sigma0 = max(min(c.rms_px for c in cameras.values()) / np.sqrt(2.0), 0.01)
-    solution = solve_joint(layout, x0, sigma0, progress=say)
+    solution = solve_joint(layout, x0, sigma0, progress=say, systematic=systematic)
     return joint_result(solution, nominal_euler), solution
 
 

@@ -215,6 +215,11 @@ class JointSolution:
     warnings: list[str] = field(default_factory=list)
     sigma_px_per_camera: dict[str, float] = field(default_factory=dict)
     """Estimated 1σ of a corner coordinate per camera, px: each camera's corners are weighed by their own."""
+    covariance_formal: Array | None = None
+    """(J^T J)^-1 at the corner σ, independent corners assumed; ``covariance`` is it after the
+    systematic check's inflation (the same array when nothing was inflated or no check ran)."""
+    systematic: SystematicCheck | None = None
+    """The leave-one-frame-out check of the formal σ, None when it was not run."""
 
     def sigma(self) -> Array:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
@@ -304,8 +309,136 @@ def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float | Array
     return StructuredSolver(scaled, layout.o_readings, layout.nuisance_blocks()).inverse() / np.outer(norms, norms)
 
 
+def frame_jackknife(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array) -> Array:
+    """Leave-one-frame-out jackknife covariance of every parameter, (F-1)/F Σ_f d_f d_fᵀ, with no
+    re-solve: d_f from :func:`frame_influences`."""
+    D = frame_influences(layout, x, sigma_px, inlier, covariance)
+    return (len(D) - 1) / len(D) * (D.T @ D)
+
+
+def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array) -> Array:
+    """(F, P): per frame f, d_f = θ_(f) - θ, what leaving the frame's rows out (its inlier corners and,
+    for a turntable frame, its two reading priors) would change in the estimate, to first order about
+    the optimum (exact for a linear model): d_f = Σ_·f V_fᵀ (I - H_f)⁺ r_f, with V_f and r_f the
+    frame's weighted Jacobian rows (in its W columns) and residuals (model - image), Σ = ``covariance`` (the formal one, at the corner σ ``sigma_px`` per
+    camera) and H_f = V_f Σ V_fᵀ its leverage. The pseudo-inverse drops the directions only the
+    frame itself fixes (a free frame's own pose: there H_f has eigenvalue 1 and r_f none).
+    Frames, not corners, are the independent units, so corner errors correlated within a frame
+    (the detector's bias at that pose, lighting, the board's shape) count, which the formal
+    covariance (independent corners) does not see. Computed in each frame's W columns:
+    V_fᵀ (I - B Bᵀ)⁺ r_f = g + V_fᵀ B (I - Bᵀ B)⁺ Bᵀ r_f, B = V_f L, L Lᵀ = Σ_ff, g = V_fᵀ r_f.
+    """
+    scale = corner_row_scale(layout, sigma_px)
+    keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
+    r_all = layout.residuals(x, 1.0) * scale * keep
+    n_pix = 2 * layout.n_corners
+    r_pix = r_all[:n_pix].reshape(-1, 2)
+    w_pix = (scale * keep)[:n_pix].reshape(-1, 2)
+    tt_pos = np.full(len(layout.frames), -1)
+    tt_pos[layout.tt_frames] = np.arange(len(layout.tt_frames))
+    inv_sr = 1.0 / layout.options.reading_sigma_arcsec
+    D = np.zeros((len(layout.frames), layout.size))
+    for c, cols, vals in layout.jacobian_blocks(x, 1.0):
+        frame = layout.corner_frame[c]
+        starts = np.r_[0, np.flatnonzero(np.diff(frame)) + 1]
+        for s, e in zip(starts, np.r_[starts[1:], len(c)]):
+            f, cl = frame[s], cols[s]
+            V = (vals[s:e] * w_pix[c[s:e]][:, :, None]).reshape(-1, len(cl))
+            r = r_pix[c[s:e]].ravel()
+            if tt_pos[f] >= 0:                       # the frame's reading priors belong to it
+                n = tt_pos[f]
+                prior = np.zeros((2, len(cl)))
+                for m in (0, 1):
+                    prior[m, np.flatnonzero(cl == layout.o_readings + 2 * n + m)[0]] = inv_sr
+                V = np.vstack([V, prior])
+                r = np.r_[r, r_all[n_pix + 2 * n:n_pix + 2 * n + 2]]
+            ev, Q = np.linalg.eigh(covariance[np.ix_(cl, cl)])
+            B = V @ (Q * np.sqrt(np.clip(ev, 0.0, None)))
+            lam, U = np.linalg.eigh(np.eye(len(cl)) - B.T @ B)
+            inv = np.where(lam > 1e-6, 1.0 / np.maximum(lam, 1e-6), 0.0)
+            g = V.T @ r + V.T @ (B @ (U @ (inv * (U.T @ (B.T @ r)))))
+            D[f] = covariance[:, cl] @ g
+    return D
+
+
+SYSTEMATIC_LEVEL = 0.01
+"""False-alarm rate of the frame-level test (:func:`systematic_check`): a camera's σ is inflated only
+when its frames disagree beyond what the formal covariance allows with a chance below this."""
+SYSTEMATIC_OFFSETS = (9, 10, 11)
+"""Where in a camera's block the test looks: C_k^b's rotation about the body axes X_b, Y_b, Z_b."""
+
+
+@dataclass(frozen=True)
+class SystematicCheck:
+    """The leave-one-frame-out check of the formal σ (:func:`systematic_check`), per camera id."""
+
+    ratio: dict[str, float]
+    """√(tr(Σ_formal⁻¹ Σ_jackknife) / 3) over C_k^b's rotation: about 1 when σ is honest at the level of frames."""
+    dof: dict[str, int]
+    """Degrees of freedom of the test: 3 x (the camera's turntable frames - 1)."""
+    factor: dict[str, tuple[float, float, float]]
+    """Per camera, reported σ / formal σ of the rotation about X_b, Y_b, Z_b (1 where not inflated)."""
+    level: float = SYSTEMATIC_LEVEL
+    method: str = "leave-one-frame-out jackknife"
+
+    def to_json(self) -> dict:
+        """result.json's and covariance.json's ``systematic_check`` (docs/FORMATS.md)."""
+        return {"method": self.method, "parameters": "C_k^b rotation about X_b, Y_b, Z_b", "level": self.level,
+                "ratio": dict(self.ratio), "dof": dict(self.dof), "factor": {c: list(f) for c, f in self.factor.items()},
+                "inflated": sorted(c for c, f in self.factor.items() if max(f) > 1.0)}
+
+
+def systematic_check(layout: ParameterLayout, covariance: Array, jackknife: Array,
+                     level: float = SYSTEMATIC_LEVEL) -> tuple[Array, SystematicCheck]:
+    """The covariance with each camera's rotation σ raised to the jackknife's where the frames
+    disagree beyond chance.
+
+    Per camera k, over the rotation of C_k^b (``SYSTEMATIC_OFFSETS``), A and J the formal and the
+    jackknife 3x3 blocks: the test statistic s² = tr(A⁻¹ J) / 3; if σ is honest, dof·s² is about χ²
+    with dof = 3 (n_k - 1) for the camera's n_k turntable frames (the frames that fix C_k^b). Where
+    dof·s² exceeds the χ² 1 - ``level`` quantile, the block becomes the larger of the two in every
+    direction, T = A^½ U max(M, 1) Uᵀ A^½ with U M Uᵀ = A^-½ J A^-½ (so only the directions the
+    frames disagree on grow, and by what they say, no tuned multiplier). The inflated rotations R of
+    all cameras are mapped at once, θ_R -> S θ_R with S_k A_k S_kᵀ = T_k, and every other parameter is
+    carried along by its regression on them: Σ + G (S A_R Sᵀ - A_R) Gᵀ, G = Σ_·R A_R⁻¹ (as
+    solver.intrinsics.inflate_along does for one block). Else the formal covariance is kept.
+    """
+    from scipy.special import chdtri    # χ² quantile from its upper tail; scipy.stats takes seconds to import
+
+    ratio, dof, factor = {}, {}, {}
+    rows: list[int] = []
+    maps: list[Array] = []
+    for k, cam in enumerate(layout.camera_ids):
+        idx = [layout.camera_offset(k) + o for o in SYSTEMATIC_OFFSETS]
+        A, J = covariance[np.ix_(idx, idx)], jackknife[np.ix_(idx, idx)]
+        ev, Q = np.linalg.eigh(A)
+        half, inv_half = (Q * np.sqrt(ev)) @ Q.T, (Q / np.sqrt(ev)) @ Q.T
+        m, U = np.linalg.eigh(inv_half @ J @ inv_half)
+        n_k = int(np.sum(layout.frame_camera[layout.tt_frames] == k))
+        dof[cam] = len(idx) * max(n_k - 1, 1)
+        s2 = float(np.sum(m)) / len(idx)
+        ratio[cam] = float(np.sqrt(max(s2, 0.0)))
+        factor[cam] = (1.0, 1.0, 1.0)
+        if s2 * dof[cam] > float(chdtri(dof[cam], level)):
+            S = half @ (U * np.sqrt(np.maximum(m, 1.0))) @ U.T @ inv_half      # S A Sᵀ = T
+            factor[cam] = tuple(float(v) for v in np.sqrt(np.diag(S @ A @ S.T) / np.diag(A)))
+            rows += idx
+            maps.append(S)
+    if not rows:
+        return covariance, SystematicCheck(ratio=ratio, dof=dof, factor=factor, level=level)
+    # All inflated rotations at once, every other parameter carried along by its regression on them.
+    S = np.zeros((len(rows), len(rows)))
+    for n, M in enumerate(maps):
+        S[3 * n:3 * n + 3, 3 * n:3 * n + 3] = M
+    A = covariance[np.ix_(rows, rows)]
+    G = np.linalg.solve(A, covariance[rows, :]).T
+    out = covariance + G @ (S @ A @ S.T - A) @ G.T
+    out = 0.5 * (out + out.T)
+    return out, SystematicCheck(ratio=ratio, dof=dof, factor=factor, level=level)
+
+
 def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
-                progress: Callable[[str], None] | None = None) -> JointSolution:
+                progress: Callable[[str], None] | None = None, systematic: bool = True) -> JointSolution:
     """Fit every parameter at once from the start ``x0`` (from solver/initial.py and Zhang).
 
     Two passes: the first with corner σ ``sigma_px0``, the second with σ re-estimated from the
@@ -313,6 +446,9 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     estimated per camera (its inliers' misfits over its degrees of freedom, :func:`camera_dof`):
     cameras with different optics or focus have different corner noise, and each camera's corners
     are weighed, and its σ reported, by its own. ``sigma_px`` of the solution is the pooled value.
+    ``systematic``: test the formal covariance against the frames' own scatter (:func:`frame_jackknife`,
+    :func:`systematic_check`) and inflate each camera's rotation σ where they disagree beyond chance
+    (said in the warnings; the formal covariance is kept beside it).
     """
     say = progress or (lambda _msg: None)
     condition = check_observability_of_normal(layout, layout.normal_equations(x0, sigma_px0)[0])
@@ -344,7 +480,15 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         sigma_cam = np.sqrt(sq / dof)
     sigma_px = float(np.sqrt(sq.sum() / dof.sum()))
 
-    covariance = inlier_covariance(layout, x, sigma_cam, inlier)
+    covariance = formal = inlier_covariance(layout, x, sigma_cam, inlier)
+    check = None
+    if systematic:
+        covariance, check = systematic_check(layout, formal, frame_jackknife(layout, x, sigma_cam, inlier, formal))
+        inflated = {c: f for c, f in check.factor.items() if max(f) > 1.0}
+        if inflated:
+            warnings.append("σ of C_k^b's rotation inflated by the leave-one-frame-out check (its frames disagree "
+                            "beyond the formal σ: corner errors correlated within frames): "
+                            + ", ".join(f"{c} x{'/'.join(f'{v:.2f}' for v in f)}" for c, f in inflated.items()))
     outliers: dict[str, int] = {}
     for c in np.nonzero(~inlier)[0]:
         fid = layout.frames[layout.corner_frame[c]].frame_id
@@ -354,7 +498,8 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     return JointSolution(layout=layout, x=x, covariance=covariance, sigma_px=sigma_px,
                          per_frame_rms_px=_per_frame_rms(layout, misfit), outliers=outliers,
                          condition_number=condition, nfev=nfev, message=str(message), warnings=warnings,
-                         sigma_px_per_camera={c: float(v) for c, v in zip(layout.camera_ids, sigma_cam)})
+                         sigma_px_per_camera={c: float(v) for c, v in zip(layout.camera_ids, sigma_cam)},
+                         covariance_formal=formal, systematic=check)
 
 
 def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float, float]]:
@@ -364,5 +509,6 @@ def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float
     return {lay.frames[i].frame_id: (float(d[n, 0]), float(d[n, 1])) for n, i in enumerate(lay.tt_frames)}
 
 
-__all__ = ["JointSolution", "solve_joint", "check_observability", "check_observability_of_normal",
+__all__ = ["JointSolution", "SystematicCheck", "frame_influences", "frame_jackknife", "solve_joint", "systematic_check", "check_observability", "check_observability_of_normal",
            "inlier_covariance", "reading_corrections_arcsec"]
+

@@ -264,6 +264,9 @@ def covariance_document(solution: Any, image_sizes: dict[str, tuple[int, int]], 
     idx, names, units, scale = reported_parameters(solution.layout)
     cov = solution.covariance[np.ix_(idx, idx)] * np.outer(scale, scale) * sigma_scale ** 2
     cov = 0.5 * (cov + cov.T)
+    formal = getattr(solution, "covariance_formal", None)
+    formal = solution.covariance if formal is None else formal
+    check = getattr(solution, "systematic", None)
     proj = joint_projection_uncertainty(solution, image_sizes, distance_mm, threshold_px)
     if sigma_scale != 1.0:
         for p in proj.values():
@@ -278,6 +281,8 @@ def covariance_document(solution: Any, image_sizes: dict[str, tuple[int, int]], 
         "cameras": list(solution.layout.camera_ids),
         "parameters": [{"name": n, "unit": u} for n, u in zip(names, units)],
         "covariance": cov.tolist(),
+        "sigma_formal": (np.sqrt(np.clip(np.diag(formal)[idx], 0.0, None)) * scale).tolist(),
+        "systematic_check": None if check is None else check.to_json(),
         "projection_uncertainty": {c: p.to_json() for c, p in proj.items()},
         "budget": uncertainty_budget(solution, **(budget_inputs or {})),
     }
@@ -290,7 +295,7 @@ ASSUMED_BOARD_SCALE_PPM = 100.0
 ASSUMED_GAUGE_SIGMA_MM = 0.05
 """1σ of the gauge (the turntable's mount height h or the caliper value) when the dataset gives none."""
 COVERAGE_K = 2.0
-BUDGET_SOURCES = ("corner_noise", "turntable_readings", "board_scale", "board_flatness", "gauge_h")
+BUDGET_SOURCES = ("corner_noise", "turntable_readings", "corner_correlated", "board_scale", "board_flatness", "gauge_h")
 
 
 def uncertainty_budget(solution: Any, *, board_scale_ppm: float | None = None, gauge_sigma_mm: float | None = None,
@@ -298,9 +303,12 @@ def uncertainty_budget(solution: Any, *, board_scale_ppm: float | None = None, g
     """Expanded uncertainty U = k·u (k = 2) of every reported parameter, by linear propagation, with
     its budget (1σ per source, in the parameter's unit; null where a source was not evaluated):
 
-    * ``corner_noise`` and ``turntable_readings``: the solve's covariance split exactly into the
-      part from the corner rows and the part from the reading priors (Σ = Σ Jcᵀ Jc Σ + Σ Jpᵀ Jp Σ;
-      the prior rows are δ/σ_reading, so the second is Σ_·R Σ_R· / σ_reading²);
+    * ``corner_noise`` and ``turntable_readings``: the solve's formal covariance (independent corner
+      errors) split exactly into the part from the corner rows and the part from the reading priors
+      (Σ = Σ Jcᵀ Jc Σ + Σ Jpᵀ Jp Σ; the prior rows are δ/σ_reading, so the second is Σ_·R Σ_R· / σ_reading²);
+    * ``corner_correlated``: what the solve's systematic check (solver.joint.systematic_check: the
+      frames disagree beyond the formal σ) added, √(σ² - σ_formal²); 0 where it inflated nothing,
+      null when no check ran;
     * ``board_scale``: a relative scale error ε of the board scales every length the images fix,
       r_wt^w and r_bk^b + h·Z_b (the gauge holds h), and nothing else: δr_bk^b = ε (r_bk^b + h Z_b);
     * ``gauge_h``: an error δh of the gauge moves every r_bk^b by -δh along Z_b (the images fix only
@@ -310,8 +318,13 @@ def uncertainty_budget(solution: Any, *, board_scale_ppm: float | None = None, g
     ``board_scale_ppm`` and ``gauge_sigma_mm`` from the board's certificate and the station when
     given, else the assumed values above, marked ``assumed``.
     """
-    lay, x, cov = solution.layout, solution.x, solution.covariance
+    lay, x = solution.layout, solution.x
+    reported = solution.covariance
+    cov = getattr(solution, "covariance_formal", None)
+    checked = cov is not None and getattr(solution, "systematic", None) is not None
+    cov = reported if cov is None else cov
     idx, names, units, scale = reported_parameters(lay)
+    u_corr = np.sqrt(np.clip(np.diag(reported)[idx] - np.diag(cov)[idx], 0, None)) * scale
     R = np.arange(lay.o_readings, lay.o_free)
     s_r = lay.options.reading_sigma_arcsec
     C_iR = cov[np.ix_(idx, R)]
@@ -334,6 +347,7 @@ def uncertainty_budget(solution: Any, *, board_scale_ppm: float | None = None, g
     rows = []
     for n, (name, unit) in enumerate(zip(names, units)):
         parts = {"corner_noise": float(u_corner[n]), "turntable_readings": float(u_read[n]),
+                 "corner_correlated": float(u_corr[n]) if checked else None,
                  "board_scale": float(u_scale[n]), "board_flatness": None, "gauge_h": float(u_gauge[n])}
         u = float(np.sqrt(sum(v * v for v in parts.values() if v is not None)))
         rows.append({"name": name, "unit": unit, "u": u, "U": COVERAGE_K * u, "budget": parts})

@@ -93,8 +93,10 @@ def test_the_runs_certificate_carries_result_json_and_its_uncertainty(run_folder
             assert sigma == cam["sigma"]["position_in_body_mm"][n]
             assert U == budget[name]["U"]
             parts = budget[name]["budget"]
-            # the corner-noise and reading parts together are exactly result.json's σ; U adds the rest, k = 2
-            assert np.hypot(parts["corner_noise"], parts["turntable_readings"]) == pytest.approx(sigma, rel=1e-6)
+            # the corner-noise, reading and correlated-corner parts together are exactly result.json's σ;
+            # U adds the rest, k = 2
+            assert np.sqrt(parts["corner_noise"] ** 2 + parts["turntable_readings"] ** 2
+                           + (parts["corner_correlated"] or 0.0) ** 2) == pytest.approx(sigma, rel=1e-6)
             total = np.sqrt(sum(v * v for v in parts.values() if v is not None))
             assert U == pytest.approx(2.0 * total, rel=1e-12) and U >= 2.0 * sigma
             assert parts["board_flatness"] is None                 # not evaluated, and not claimed as 0

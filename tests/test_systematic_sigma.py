@@ -1,0 +1,121 @@
+"""The joint solve's leave-one-frame-out check of σ (solver.joint.frame_influences, systematic_check).
+
+Simulated corners of the random station (simulators.capture.simulated_corners, no rendering): with
+independent corner noise the check must leave σ alone; with an error shared by all corners of a
+frame (as the detector's bias at one pose) the formal σ of the cameras' rotations is too small, and
+the checked σ must cover the truth.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from simulators.capture import simulated_corners
+from simulators.scene import load_scenario
+from solver.calibrate import calibrate_joint
+from solver.dataset import Dataset
+from solver.frames import rotation_error_body_deg
+from solver.joint import (
+    OUTLIER_SIGMA, corner_row_scale, frame_influences, levenberg_marquardt,
+)
+from solver.model import FrameObservation, ParameterLayout
+
+
+def station(seed: int, frame_shift_px: float, noise_px: float = 0.01):
+    """Manifest (truth) and corners: truth + independent noise + one random 2D shift per frame."""
+    manifest, obs = simulated_corners(load_scenario("random", seed), seed, noise_px=noise_px)
+    rng = np.random.default_rng(100 + seed)
+    obs = [FrameObservation(f.frame_id, f.camera_id, f.kind, f.reading_deg, f.object_points,
+                            f.image_points + rng.normal(0.0, frame_shift_px, 2)) for f in obs]
+    return manifest, obs
+
+
+def solved(seed: int, frame_shift_px: float):
+    manifest, obs = station(seed, frame_shift_px)
+    sizes = {c.id: (c.width, c.height) for c in manifest.cameras}
+    doc, solution = calibrate_joint(obs, sizes, manifest.gauge)
+    return Dataset(root=Path("."), manifest=manifest).truth_result(), doc, solution
+
+
+def rotation_z(truth, doc) -> tuple[np.ndarray, np.ndarray]:
+    """err/σ of every camera's rotation about the body axes: (formal σ, reported σ)."""
+    zf, zr = [], []
+    for c, cam in doc.cameras.items():
+        e = rotation_error_body_deg(np.asarray(cam.rotation_cam_to_body),
+                                    np.asarray(truth.cameras[c].rotation_cam_to_body))
+        zf.append(e / np.asarray(cam.sigma_formal.rotation_body_deg))
+        zr.append(e / np.asarray(cam.sigma.rotation_body_deg))
+    return np.concatenate(zf), np.concatenate(zr)
+
+
+def test_frame_influence_is_the_change_when_the_frame_is_left_out():
+    """d_f (no re-solve) against re-solving without frame f at the same corner weights."""
+    _, obs = station(1, 0.0)
+    manifest, _ = station(1, 0.0)
+    sizes = {c.id: (c.width, c.height) for c in manifest.cameras}
+    _, sol = calibrate_joint(obs, sizes, manifest.gauge, systematic=False)
+    lay, x = sol.layout, sol.x
+    s = np.array([sol.sigma_px_per_camera[c] for c in lay.camera_ids])
+    inlier = np.linalg.norm(lay.project(x) - lay.image_points, axis=1) < OUTLIER_SIGMA * s[lay.corner_camera] * np.sqrt(2)
+    assert inlier.all()
+    D = frame_influences(lay, x, s, inlier, sol.covariance)
+    shared = lay.o_readings
+    for f in (lay.tt_frames[3], lay.free_frames[2]):
+        sub = ParameterLayout(camera_ids=lay.camera_ids, frames=[g for i, g in enumerate(lay.frames) if i != f],
+                              gauge=lay.gauge, options=lay.options, C_k_b0=lay.C_k_b0, C_t_w0=lay.C_t_w0)
+        drop = np.zeros(lay.size, dtype=bool)
+        if f in lay.tt_frames:
+            n = lay.tt_frames.index(f)
+            drop[lay.o_readings + 2 * n:lay.o_readings + 2 * n + 2] = True
+        else:
+            n = lay.free_frames.index(f)
+            drop[lay.o_free + 6 * n:lay.o_free + 6 * n + 6] = True
+        scale = corner_row_scale(sub, s)
+        fit = levenberg_marquardt(lambda p: sub.residuals(p, 1.0) * scale,
+                                  lambda p, w, r: sub.normal_equations(p, 1.0, w * scale, r / scale), x[~drop])
+        actual = fit.x[:shared] - x[:shared]
+        sigma = np.sqrt(np.diag(sol.covariance)[:shared])
+        # in units of each parameter's σ: the first-order prediction within 2 % of the largest change
+        assert np.max(np.abs(D[f, :shared] - actual) / sigma) < 0.02 * np.max(np.abs(actual) / sigma)
+        assert np.max(np.abs(actual) / sigma) > 0.05          # the frame mattered: not a vacuous test
+
+
+def test_independent_corner_noise_leaves_sigma_alone():
+    for seed in (1, 2):
+        _, doc, sol = solved(seed, 0.0)
+        assert all(f == (1.0, 1.0, 1.0) for f in sol.systematic.factor.values()), sol.systematic.ratio
+        assert all(0.7 < r < 1.4 for r in sol.systematic.ratio.values()), sol.systematic.ratio
+        assert sol.covariance is sol.covariance_formal
+        for cam in doc.cameras.values():
+            assert cam.sigma.rotation_body_deg == cam.sigma_formal.rotation_body_deg
+
+
+def test_a_shared_frame_error_is_found_and_covered():
+    """0.03 px shift per frame on 0.01 px noise: the formal σ misses it, the checked σ covers the truth."""
+    zf, zr, ratios = [], [], []
+    for seed in (1, 2):
+        truth, doc, sol = solved(seed, 0.03)
+        f, r = rotation_z(truth, doc)
+        zf.append(f), zr.append(r)
+        ratios += list(sol.systematic.ratio.values())
+        assert all(max(v) > 1.0 for v in sol.systematic.factor.values())
+        assert any("leave-one-frame-out" in w for w in doc.warnings)
+        check = json.loads(doc.model_dump_json())["systematic_check"]
+        assert check["method"] == "leave-one-frame-out jackknife" and set(check["factor"]) == set(doc.cameras)
+    zf, zr = np.concatenate(zf), np.concatenate(zr)
+    assert min(ratios) > 3.0
+    assert np.abs(zf).max() > 4.0                      # the formal σ: far too small somewhere
+    assert np.abs(zr).max() < 3.0                      # the checked σ covers every component
+    assert 0.4 < np.sqrt(np.mean(zr ** 2)) < 1.3
+
+
+def test_unchecked_solve_is_the_formal_one():
+    manifest, obs = station(1, 0.03)
+    sizes = {c.id: (c.width, c.height) for c in manifest.cameras}
+    doc, sol = calibrate_joint(obs, sizes, manifest.gauge, systematic=False)
+    assert sol.systematic is None and "systematic_check" not in json.loads(doc.model_dump_json())
+    assert sol.covariance is sol.covariance_formal
