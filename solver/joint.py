@@ -309,15 +309,17 @@ def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float | Array
     return StructuredSolver(scaled, layout.o_readings, layout.nuisance_blocks()).inverse() / np.outer(norms, norms)
 
 
-def frame_jackknife(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array) -> Array:
-    """Leave-one-frame-out jackknife covariance of every parameter, (F-1)/F Σ_f d_f d_fᵀ, with no
-    re-solve: d_f from :func:`frame_influences`."""
-    D = frame_influences(layout, x, sigma_px, inlier, covariance)
+def frame_jackknife(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array,
+                    params: Array | None = None) -> Array:
+    """Leave-one-frame-out jackknife covariance, (F-1)/F Σ_f d_f d_fᵀ, with no re-solve: d_f from
+    :func:`frame_influences`, of the parameters ``params`` (indices; default all)."""
+    D = frame_influences(layout, x, sigma_px, inlier, covariance, params)
     return (len(D) - 1) / len(D) * (D.T @ D)
 
 
-def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array) -> Array:
-    """(F, P): per frame f, d_f = θ_(f) - θ, what leaving the frame's rows out (its inlier corners and,
+def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array,
+                     params: Array | None = None) -> Array:
+    """(F, P): per frame f, d_f = θ_(f) - θ (of the parameters ``params``, default all), what leaving the frame's rows out (its inlier corners and,
     for a turntable frame, its two reading priors) would change in the estimate, to first order about
     the optimum (exact for a linear model): d_f = Σ_·f V_fᵀ (I - H_f)⁺ r_f, with V_f and r_f the
     frame's weighted Jacobian rows (in its W columns) and residuals (model - image), Σ = ``covariance`` (the formal one, at the corner σ ``sigma_px`` per
@@ -337,7 +339,8 @@ def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier:
     tt_pos = np.full(len(layout.frames), -1)
     tt_pos[layout.tt_frames] = np.arange(len(layout.tt_frames))
     inv_sr = 1.0 / layout.options.reading_sigma_arcsec
-    D = np.zeros((len(layout.frames), layout.size))
+    rows = np.arange(layout.size) if params is None else np.asarray(params)
+    D = np.zeros((len(layout.frames), len(rows)))
     for c, cols, vals in layout.jacobian_blocks(x, 1.0):
         frame = layout.corner_frame[c]
         starts = np.r_[0, np.flatnonzero(np.diff(frame)) + 1]
@@ -357,7 +360,7 @@ def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier:
             lam, U = np.linalg.eigh(np.eye(len(cl)) - B.T @ B)
             inv = np.where(lam > 1e-6, 1.0 / np.maximum(lam, 1e-6), 0.0)
             g = V.T @ r + V.T @ (B @ (U @ (inv * (U.T @ (B.T @ r)))))
-            D[f] = covariance[:, cl] @ g
+            D[f] = covariance[np.ix_(rows, cl)] @ g
     return D
 
 
@@ -391,7 +394,7 @@ class SystematicCheck:
 def systematic_check(layout: ParameterLayout, covariance: Array, jackknife: Array,
                      level: float = SYSTEMATIC_LEVEL) -> tuple[Array, SystematicCheck]:
     """The covariance with each camera's rotation σ raised to the jackknife's where the frames
-    disagree beyond chance.
+    disagree beyond chance (``jackknife``: :func:`frame_jackknife`, only its rotation blocks are read).
 
     Per camera k, over the rotation of C_k^b (``SYSTEMATIC_OFFSETS``), A and J the formal and the
     jackknife 3x3 blocks: the test statistic s² = tr(A⁻¹ J) / 3; if σ is honest, dof·s² is about χ²
@@ -483,7 +486,10 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     covariance = formal = inlier_covariance(layout, x, sigma_cam, inlier)
     check = None
     if systematic:
-        covariance, check = systematic_check(layout, formal, frame_jackknife(layout, x, sigma_cam, inlier, formal))
+        rot = [layout.camera_offset(k) + o for k in range(K) for o in SYSTEMATIC_OFFSETS]
+        jack = np.zeros_like(formal)
+        jack[np.ix_(rot, rot)] = frame_jackknife(layout, x, sigma_cam, inlier, formal, rot)
+        covariance, check = systematic_check(layout, formal, jack)
         inflated = {c: f for c, f in check.factor.items() if max(f) > 1.0}
         if inflated:
             warnings.append("σ of C_k^b's rotation inflated by the leave-one-frame-out check (its frames disagree "
