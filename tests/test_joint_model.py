@@ -52,16 +52,21 @@ def test_axis_nonorthogonality_is_recovered_when_asked():
 
 def test_an_ignored_nonorthogonality_biases_the_rig_far_beyond_its_sigma():
     """0.3° of axis tilt left out of the model is absorbed by C_t^w and C_k^b (the corner σ moves
-    only from 0.099 to 0.100 px) but biases the installation by tens of σ: why the option exists."""
+    only from 0.099 to 0.100 px) but biases the installation by tens of formal σ: why the option
+    exists. The leave-one-frame-out check sees the frames disagree and inflates σ, but a bias the
+    frames share stays far beyond it."""
     sc = load_scenario("paper")
     tilted = sc.model_copy(update={"turntable": sc.turntable.model_copy(update={"axis_nonorthogonality_deg": 0.3})})
     truth, result, _ = _solve(tilted)
-    worst = max(
-        np.max(np.abs(rotation_error_body_deg(np.array(result.cameras[c].rotation_cam_to_body),
-                                              np.array(truth.cameras[c].rotation_cam_to_body))
-                      / np.array(result.cameras[c].sigma.rotation_body_deg)))
-        for c in truth.cameras)
-    assert worst > 20
+
+    def worst(sigma: str) -> float:
+        return max(
+            np.max(np.abs(rotation_error_body_deg(np.array(result.cameras[c].rotation_cam_to_body),
+                                                  np.array(truth.cameras[c].rotation_cam_to_body))
+                          / np.array(getattr(result.cameras[c], sigma).rotation_body_deg)))
+            for c in truth.cameras)
+    assert worst("sigma_formal") > 20
+    assert worst("sigma") > 10 and result.systematic_check["inflated"]
 
 
 def test_other_kinematics_is_solved_with_its_own_chain():
