@@ -371,6 +371,17 @@ SYSTEMATIC_OFFSETS = (9, 10, 11)
 """Where in a camera's block the test looks: C_k^b's rotation about the body axes X_b, Y_b, Z_b."""
 
 
+def chi2_upper_quantile(dof: int, level: float) -> float:
+    """The χ² value with ``dof`` degrees of freedom exceeded with probability ``level``, by Wilson and
+    Hilferty's cube-root normal approximation (within 0.22 % of SciPy's chdtri for dof >= 3 at level 0.01):
+    the solve path stays free of SciPy (its start-up)."""
+    from statistics import NormalDist
+
+    z = NormalDist().inv_cdf(1.0 - level)
+    a = 2.0 / (9.0 * dof)
+    return float(dof * (1.0 - a + z * np.sqrt(a)) ** 3)
+
+
 @dataclass(frozen=True)
 class SystematicCheck:
     """The leave-one-frame-out check of the formal σ (:func:`systematic_check`), per camera id."""
@@ -406,8 +417,6 @@ def systematic_check(layout: ParameterLayout, covariance: Array, jackknife: Arra
     carried along by its regression on them: Σ + G (S A_R Sᵀ - A_R) Gᵀ, G = Σ_·R A_R⁻¹ (as
     solver.intrinsics.inflate_along does for one block). Else the formal covariance is kept.
     """
-    from scipy.special import chdtri    # χ² quantile from its upper tail; scipy.stats takes seconds to import
-
     ratio, dof, factor = {}, {}, {}
     rows: list[int] = []
     maps: list[Array] = []
@@ -422,7 +431,7 @@ def systematic_check(layout: ParameterLayout, covariance: Array, jackknife: Arra
         s2 = float(np.sum(m)) / len(idx)
         ratio[cam] = float(np.sqrt(max(s2, 0.0)))
         factor[cam] = (1.0, 1.0, 1.0)
-        if s2 * dof[cam] > float(chdtri(dof[cam], level)):
+        if s2 * dof[cam] > chi2_upper_quantile(dof[cam], level):
             S = half @ (U * np.sqrt(np.maximum(m, 1.0))) @ U.T @ inv_half      # S A Sᵀ = T
             factor[cam] = tuple(float(v) for v in np.sqrt(np.diag(S @ A @ S.T) / np.diag(A)))
             rows += idx

@@ -78,10 +78,13 @@ def test_joint_meets_the_papers_bar_with_room_to_spare(joint):
 
 
 def test_reported_sigma_agrees_with_the_cramer_rao_bound(paper_dataset, joint, detected):
-    """At its own estimated corner noise the joint's σ is the bound for these frames and corners."""
+    """At its own estimated corner noise the joint's formal σ is the bound for these frames and corners
+    (the systematic check may only add to it)."""
     result, solution = joint
     bound = cramer_rao(paper_dataset, solution.sigma_px, observations=detected.observations)
-    ratio = solution.sigma() / np.where(bound.sigma > 0, bound.sigma, 1.0)
+    formal = np.sqrt(np.diag(solution.covariance_formal))
+    assert np.all(solution.sigma() >= formal * (1 - 1e-9))
+    ratio = formal / np.where(bound.sigma > 0, bound.sigma, 1.0)
     extrinsic = [i for k in range(3) for i in range(solution.layout.camera_offset(k) + 9, solution.layout.camera_offset(k) + 15)]
     assert np.all((ratio[extrinsic] > 0.8) & (ratio[extrinsic] < 1.25)), ratio[extrinsic]
 

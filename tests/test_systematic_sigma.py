@@ -20,7 +20,7 @@ from solver.calibrate import calibrate_joint
 from solver.dataset import Dataset
 from solver.frames import rotation_error_body_deg
 from solver.joint import (
-    OUTLIER_SIGMA, corner_row_scale, frame_influences, levenberg_marquardt,
+    OUTLIER_SIGMA, chi2_upper_quantile, corner_row_scale, frame_influences, levenberg_marquardt,
 )
 from solver.model import FrameObservation, ParameterLayout
 
@@ -119,3 +119,10 @@ def test_unchecked_solve_is_the_formal_one():
     doc, sol = calibrate_joint(obs, sizes, manifest.gauge, systematic=False)
     assert sol.systematic is None and "systematic_check" not in json.loads(doc.model_dump_json())
     assert sol.covariance is sol.covariance_formal
+
+
+def test_the_chi2_quantile_without_scipy_is_scipys():
+    from scipy.special import chdtri
+
+    for dof in (3, 6, 9, 30, 60, 120):
+        assert chi2_upper_quantile(dof, 0.01) == pytest.approx(float(chdtri(dof, 0.01)), rel=2.5e-3)
