@@ -321,7 +321,7 @@ def pooled(trials: list[dict]) -> None:
     factors = np.array([max(f) for t in trials for f in t.get("systematic_factor", {}).values()])
     if factors.size:
         ratios = np.array([f for t in trials for f in t["systematic_ratio"].values()])
-        print(f"  systematic check (leave-one-frame-out, C_k^b rotation): frame-level ratio median {np.median(ratios):.3f} "
+        print(f"  systematic check (frame-clustered CR2, C_k^b rotation): frame-level ratio median {np.median(ratios):.3f} "
               f"(range {ratios.min():.3f}..{ratios.max():.3f}); σ inflated on {int(np.sum(factors > 1.0))} of "
               f"{factors.size} cameras, largest factor each {np.round(np.sort(factors[factors > 1.0]), 2).tolist()}")
     if all("sigma_formal" in t for t in trials):

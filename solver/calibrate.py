@@ -165,7 +165,7 @@ def calibrate_joint(frames: list[FrameObservation], image_sizes: dict[str, tuple
                     progress: Callable[[str], None] | None = None,
                     systematic: bool = True) -> tuple[ResultDocument, JointSolution]:
     """method=joint on detected corners: Zhang per camera, closed-form rig, then the joint fit
-    (``systematic``: with its leave-one-frame-out check of σ, solver.joint.systematic_check)."""
+    (``systematic``: with its frame-level check of σ, solver.joint.systematic_check)."""
     camera_ids = sorted(image_sizes)
     check_gauge(gauge)
     check_frames(frames, camera_ids)

@@ -219,7 +219,7 @@ class JointSolution:
     """(J^T J)^-1 at the corner σ, independent corners assumed; ``covariance`` is it after the
     systematic check's inflation (the same array when nothing was inflated or no check ran)."""
     systematic: SystematicCheck | None = None
-    """The leave-one-frame-out check of the formal σ, None when it was not run."""
+    """The frame-level check of the formal σ, None when it was not run."""
 
     def sigma(self) -> Array:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
@@ -309,26 +309,34 @@ def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float | Array
     return StructuredSolver(scaled, layout.o_readings, layout.nuisance_blocks()).inverse() / np.outer(norms, norms)
 
 
-def frame_jackknife(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array,
-                    params: Array | None = None) -> Array:
-    """Leave-one-frame-out jackknife covariance, (F-1)/F Σ_f d_f d_fᵀ, with no re-solve: d_f from
-    :func:`frame_influences`, of the parameters ``params`` (indices; default all)."""
-    D = frame_influences(layout, x, sigma_px, inlier, covariance, params)
-    return (len(D) - 1) / len(D) * (D.T @ D)
+def frame_clustered_covariance(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array,
+                               covariance: Array, params: Array | None = None) -> Array:
+    """The frame-clustered sandwich covariance (CR2, Bell and McCaffrey) of the parameters ``params``
+    (indices; default all): Σ (Σ_f g_f g_fᵀ) Σ with g_f = V_fᵀ (I - H_f)^-½ r_f (:func:`frame_influences`
+    with ``power`` ½). Frames, not corners, are the independent units, so corner errors correlated
+    within a frame count. With independent corner errors its expectation is the formal covariance
+    (the leverage correction (I - H_f)^-½ makes it so); the leave-one-frame-out jackknife (``power``
+    1, (I - H_f)⁻¹) overstates it by the frames' leverage. On 20 simulated stations of independent
+    Gaussian corner noise (bench/solver_accuracy.py, scenarios random and paper) the median ratio of
+    the rotation blocks to the formal ones (SystematicCheck.ratio) was 0.98 and 1.02 with CR2,
+    1.10 and 1.16 with the jackknife."""
+    D = frame_influences(layout, x, sigma_px, inlier, covariance, params, power=0.5)
+    return D.T @ D
 
 
 def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array,
-                     params: Array | None = None) -> Array:
-    """(F, P): per frame f, d_f = θ_(f) - θ (of the parameters ``params``, default all), what leaving the frame's rows out (its inlier corners and,
-    for a turntable frame, its two reading priors) would change in the estimate, to first order about
-    the optimum (exact for a linear model): d_f = Σ_·f V_fᵀ (I - H_f)⁺ r_f, with V_f and r_f the
-    frame's weighted Jacobian rows (in its W columns) and residuals (model - image), Σ = ``covariance`` (the formal one, at the corner σ ``sigma_px`` per
-    camera) and H_f = V_f Σ V_fᵀ its leverage. The pseudo-inverse drops the directions only the
-    frame itself fixes (a free frame's own pose: there H_f has eigenvalue 1 and r_f none).
-    Frames, not corners, are the independent units, so corner errors correlated within a frame
-    (the detector's bias at that pose, lighting, the board's shape) count, which the formal
-    covariance (independent corners) does not see. Computed in each frame's W columns:
-    V_fᵀ (I - B Bᵀ)⁺ r_f = g + V_fᵀ B (I - Bᵀ B)⁺ Bᵀ r_f, B = V_f L, L Lᵀ = Σ_ff, g = V_fᵀ r_f.
+                     params: Array | None = None, power: float = 1.0) -> Array:
+    """(F, P): per frame f, Σ_·f V_fᵀ (I - H_f)^-power r_f of the parameters ``params`` (default all).
+
+    V_f and r_f: the frame's weighted Jacobian rows (its inlier corners and, for a turntable frame,
+    its two reading priors; in the frame's W columns) and residuals (model - image), Σ =
+    ``covariance`` (the formal one, at the corner σ ``sigma_px`` per camera), H_f = V_f Σ V_fᵀ its
+    leverage. With ``power`` 1 this is d_f = θ_(f) - θ, what leaving the frame out would change in
+    the estimate, to first order about the optimum (exact for a linear model), with no re-solve;
+    ``power`` ½ gives the CR2 scores of :func:`frame_clustered_covariance`. Directions only the
+    frame itself fixes (a free frame's own pose: H_f has eigenvalue 1 there and r_f no component)
+    are dropped. Computed in the W columns: (I - B Bᵀ)^-p = I + B U diag(((1 - μ)^-p - 1)/μ) Uᵀ Bᵀ
+    with B = V_f L, L Lᵀ = Σ_ff, U diag(μ) Uᵀ = Bᵀ B.
     """
     scale = corner_row_scale(layout, sigma_px)
     keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
@@ -357,16 +365,19 @@ def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier:
                 r = np.r_[r, r_all[n_pix + 2 * n:n_pix + 2 * n + 2]]
             ev, Q = np.linalg.eigh(covariance[np.ix_(cl, cl)])
             B = V @ (Q * np.sqrt(np.clip(ev, 0.0, None)))
-            lam, U = np.linalg.eigh(np.eye(len(cl)) - B.T @ B)
-            inv = np.where(lam > 1e-6, 1.0 / np.maximum(lam, 1e-6), 0.0)
-            g = V.T @ r + V.T @ (B @ (U @ (inv * (U.T @ (B.T @ r)))))
+            mu, U = np.linalg.eigh(B.T @ B)
+            mu = np.clip(mu, 0.0, 1.0)
+            safe = np.clip(mu, 1e-12, 1.0 - 1e-6)
+            coef = np.where(mu > 1.0 - 1e-6, 0.0,
+                            np.where(mu < 1e-12, power, np.expm1(-power * np.log1p(-safe)) / safe))
+            g = V.T @ r + V.T @ (B @ (U @ (coef * (U.T @ (B.T @ r)))))
             D[f] = covariance[np.ix_(rows, cl)] @ g
     return D
 
 
 SYSTEMATIC_LEVEL = 0.01
-"""False-alarm rate of the frame-level test (:func:`systematic_check`): a camera's σ is inflated only
-when its frames disagree beyond what the formal covariance allows with a chance below this."""
+"""False-alarm rate of each frame-level test (:func:`systematic_check`): σ is inflated only when the
+frames disagree beyond what the formal covariance allows with a chance below this."""
 SYSTEMATIC_OFFSETS = (9, 10, 11)
 """Where in a camera's block the test looks: C_k^b's rotation about the body axes X_b, Y_b, Z_b."""
 
@@ -384,60 +395,76 @@ def chi2_upper_quantile(dof: int, level: float) -> float:
 
 @dataclass(frozen=True)
 class SystematicCheck:
-    """The leave-one-frame-out check of the formal σ (:func:`systematic_check`), per camera id."""
+    """The frame-level check of the formal σ (:func:`systematic_check`), per camera id."""
 
     ratio: dict[str, float]
-    """√(tr(Σ_formal⁻¹ Σ_jackknife) / 3) over C_k^b's rotation: about 1 when σ is honest at the level of frames."""
+    """√(tr(Σ_formal⁻¹ Σ_frames) / 3) over C_k^b's rotation, Σ_frames the frame-clustered covariance:
+    about 1 when σ is honest at the level of frames."""
     dof: dict[str, int]
-    """Degrees of freedom of the test: 3 x (the camera's turntable frames - 1)."""
+    """Degrees of freedom of the camera's test: 3 x (its turntable frames - 1)."""
+    station_ratio: float
+    """The same pooled over the cameras (each weighed by its dof)."""
+    station_dof: int
     factor: dict[str, tuple[float, float, float]]
     """Per camera, reported σ / formal σ of the rotation about X_b, Y_b, Z_b (1 where not inflated)."""
     level: float = SYSTEMATIC_LEVEL
-    method: str = "leave-one-frame-out jackknife"
+    method: str = "frame-clustered sandwich (CR2)"
 
     def to_json(self) -> dict:
         """result.json's and covariance.json's ``systematic_check`` (docs/FORMATS.md)."""
         return {"method": self.method, "parameters": "C_k^b rotation about X_b, Y_b, Z_b", "level": self.level,
-                "ratio": dict(self.ratio), "dof": dict(self.dof), "factor": {c: list(f) for c, f in self.factor.items()},
+                "ratio": dict(self.ratio), "dof": dict(self.dof), "station_ratio": self.station_ratio,
+                "station_dof": self.station_dof, "factor": {c: list(f) for c, f in self.factor.items()},
                 "inflated": sorted(c for c, f in self.factor.items() if max(f) > 1.0)}
 
 
-def systematic_check(layout: ParameterLayout, covariance: Array, jackknife: Array,
+def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Array,
                      level: float = SYSTEMATIC_LEVEL) -> tuple[Array, SystematicCheck]:
-    """The covariance with each camera's rotation σ raised to the jackknife's where the frames
-    disagree beyond chance (``jackknife``: :func:`frame_jackknife`, only its rotation blocks are read).
+    """The covariance with the cameras' rotation σ raised to the frame-clustered one's where the
+    frames disagree beyond chance (``clustered``: :func:`frame_clustered_covariance`; only its
+    rotation blocks are read).
 
-    Per camera k, over the rotation of C_k^b (``SYSTEMATIC_OFFSETS``), A and J the formal and the
-    jackknife 3x3 blocks: the test statistic s² = tr(A⁻¹ J) / 3; if σ is honest, dof·s² is about χ²
-    with dof = 3 (n_k - 1) for the camera's n_k turntable frames (the frames that fix C_k^b). Where
-    dof·s² exceeds the χ² 1 - ``level`` quantile, the block becomes the larger of the two in every
-    direction, T = A^½ U max(M, 1) Uᵀ A^½ with U M Uᵀ = A^-½ J A^-½ (so only the directions the
-    frames disagree on grow, and by what they say, no tuned multiplier). The inflated rotations R of
+    Per camera k, over the rotation of C_k^b (``SYSTEMATIC_OFFSETS``), A and C the formal and the
+    clustered 3x3 blocks: s_k² = tr(A⁻¹ C) / 3; if σ is honest, dof_k·s_k² is about χ² with dof_k =
+    3 (n_k - 1) for the camera's n_k turntable frames (the frames that fix C_k^b). Two tests at
+    ``level``: the camera's own, and the station's, Σ dof_k s_k² against χ² with Σ dof_k (corner
+    errors correlated within frames come from the detector, the optics and the board, which the
+    cameras of a station share; pooled, the test has three times the degrees of freedom). A camera
+    whose test or whose station's test rejects gets its block raised to the larger of the two in
+    every direction, T = A^½ U max(M, 1) Uᵀ A^½ with U M Uᵀ = A^-½ C A^-½: only the directions the
+    frames disagree on grow, by what they say, with no tuned multiplier. The inflated rotations R of
     all cameras are mapped at once, θ_R -> S θ_R with S_k A_k S_kᵀ = T_k, and every other parameter is
     carried along by its regression on them: Σ + G (S A_R Sᵀ - A_R) Gᵀ, G = Σ_·R A_R⁻¹ (as
     solver.intrinsics.inflate_along does for one block). Else the formal covariance is kept.
     """
-    ratio, dof, factor = {}, {}, {}
-    rows: list[int] = []
-    maps: list[Array] = []
+    ratio, dof, factor, stat = {}, {}, {}, {}
+    blocks = {}
     for k, cam in enumerate(layout.camera_ids):
         idx = [layout.camera_offset(k) + o for o in SYSTEMATIC_OFFSETS]
-        A, J = covariance[np.ix_(idx, idx)], jackknife[np.ix_(idx, idx)]
+        A, C = covariance[np.ix_(idx, idx)], clustered[np.ix_(idx, idx)]
         ev, Q = np.linalg.eigh(A)
         half, inv_half = (Q * np.sqrt(ev)) @ Q.T, (Q / np.sqrt(ev)) @ Q.T
-        m, U = np.linalg.eigh(inv_half @ J @ inv_half)
+        m, U = np.linalg.eigh(inv_half @ C @ inv_half)
         n_k = int(np.sum(layout.frame_camera[layout.tt_frames] == k))
         dof[cam] = len(idx) * max(n_k - 1, 1)
-        s2 = float(np.sum(m)) / len(idx)
-        ratio[cam] = float(np.sqrt(max(s2, 0.0)))
+        s2 = max(float(np.sum(m)) / len(idx), 0.0)
+        ratio[cam], stat[cam] = float(np.sqrt(s2)), s2 * dof[cam]
         factor[cam] = (1.0, 1.0, 1.0)
-        if s2 * dof[cam] > chi2_upper_quantile(dof[cam], level):
-            S = half @ (U * np.sqrt(np.maximum(m, 1.0))) @ U.T @ inv_half      # S A Sᵀ = T
+        blocks[cam] = (idx, A, half @ (U * np.sqrt(np.maximum(m, 1.0))) @ U.T @ inv_half)   # S A Sᵀ = T
+    station_dof = int(sum(dof.values()))
+    station = sum(stat.values()) > chi2_upper_quantile(station_dof, level)
+    rows: list[int] = []
+    maps: list[Array] = []
+    for cam in layout.camera_ids:
+        if station or stat[cam] > chi2_upper_quantile(dof[cam], level):
+            idx, A, S = blocks[cam]
             factor[cam] = tuple(float(v) for v in np.sqrt(np.diag(S @ A @ S.T) / np.diag(A)))
             rows += idx
             maps.append(S)
+    check = SystematicCheck(ratio=ratio, dof=dof, station_ratio=float(np.sqrt(sum(stat.values()) / station_dof)),
+                            station_dof=station_dof, factor=factor, level=level)
     if not rows:
-        return covariance, SystematicCheck(ratio=ratio, dof=dof, factor=factor, level=level)
+        return covariance, check
     # All inflated rotations at once, every other parameter carried along by its regression on them.
     S = np.zeros((len(rows), len(rows)))
     for n, M in enumerate(maps):
@@ -445,8 +472,7 @@ def systematic_check(layout: ParameterLayout, covariance: Array, jackknife: Arra
     A = covariance[np.ix_(rows, rows)]
     G = np.linalg.solve(A, covariance[rows, :]).T
     out = covariance + G @ (S @ A @ S.T - A) @ G.T
-    out = 0.5 * (out + out.T)
-    return out, SystematicCheck(ratio=ratio, dof=dof, factor=factor, level=level)
+    return 0.5 * (out + out.T), check
 
 
 def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
@@ -458,8 +484,8 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     estimated per camera (its inliers' misfits over its degrees of freedom, :func:`camera_dof`):
     cameras with different optics or focus have different corner noise, and each camera's corners
     are weighed, and its σ reported, by its own. ``sigma_px`` of the solution is the pooled value.
-    ``systematic``: test the formal covariance against the frames' own scatter (:func:`frame_jackknife`,
-    :func:`systematic_check`) and inflate each camera's rotation σ where they disagree beyond chance
+    ``systematic``: test the formal covariance against the frames' own scatter
+    (:func:`frame_clustered_covariance`, :func:`systematic_check`) and inflate each camera's rotation σ where they disagree beyond chance
     (said in the warnings; the formal covariance is kept beside it).
     """
     say = progress or (lambda _msg: None)
@@ -496,12 +522,12 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     check = None
     if systematic:
         rot = [layout.camera_offset(k) + o for k in range(K) for o in SYSTEMATIC_OFFSETS]
-        jack = np.zeros_like(formal)
-        jack[np.ix_(rot, rot)] = frame_jackknife(layout, x, sigma_cam, inlier, formal, rot)
-        covariance, check = systematic_check(layout, formal, jack)
+        clustered = np.zeros_like(formal)
+        clustered[np.ix_(rot, rot)] = frame_clustered_covariance(layout, x, sigma_cam, inlier, formal, rot)
+        covariance, check = systematic_check(layout, formal, clustered)
         inflated = {c: f for c, f in check.factor.items() if max(f) > 1.0}
         if inflated:
-            warnings.append("σ of C_k^b's rotation inflated by the leave-one-frame-out check (its frames disagree "
+            warnings.append("σ of C_k^b's rotation inflated by the frame-level check (its frames disagree "
                             "beyond the formal σ: corner errors correlated within frames): "
                             + ", ".join(f"{c} x{'/'.join(f'{v:.2f}' for v in f)}" for c, f in inflated.items()))
     outliers: dict[str, int] = {}
@@ -524,6 +550,6 @@ def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float
     return {lay.frames[i].frame_id: (float(d[n, 0]), float(d[n, 1])) for n, i in enumerate(lay.tt_frames)}
 
 
-__all__ = ["JointSolution", "SystematicCheck", "frame_influences", "frame_jackknife", "solve_joint", "systematic_check", "check_observability", "check_observability_of_normal",
+__all__ = ["JointSolution", "SystematicCheck", "frame_clustered_covariance", "frame_influences", "solve_joint", "systematic_check", "check_observability", "check_observability_of_normal",
            "inlier_covariance", "reading_corrections_arcsec"]
 

@@ -53,7 +53,7 @@ def test_axis_nonorthogonality_is_recovered_when_asked():
 def test_an_ignored_nonorthogonality_biases_the_rig_far_beyond_its_sigma():
     """0.3° of axis tilt left out of the model is absorbed by C_t^w and C_k^b (the corner σ moves
     only from 0.099 to 0.100 px) but biases the installation by tens of formal σ: why the option
-    exists. The leave-one-frame-out check sees the frames disagree and inflates σ, but a bias the
+    exists. The frame-level check sees the frames disagree and inflates σ, but a bias the
     frames share stays far beyond it."""
     sc = load_scenario("paper")
     tilted = sc.model_copy(update={"turntable": sc.turntable.model_copy(update={"axis_nonorthogonality_deg": 0.3})})

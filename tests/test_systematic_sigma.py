@@ -1,4 +1,5 @@
-"""The joint solve's leave-one-frame-out check of σ (solver.joint.frame_influences, systematic_check).
+"""The joint solve's frame-level check of σ (solver.joint.frame_influences, frame_clustered_covariance,
+systematic_check).
 
 Simulated corners of the random station (simulators.capture.simulated_corners, no rendering): with
 independent corner noise the check must leave σ alone; with an error shared by all corners of a
@@ -103,9 +104,9 @@ def test_a_shared_frame_error_is_found_and_covered():
         zf.append(f), zr.append(r)
         ratios += list(sol.systematic.ratio.values())
         assert all(max(v) > 1.0 for v in sol.systematic.factor.values())
-        assert any("leave-one-frame-out" in w for w in doc.warnings)
+        assert any("frame-level check" in w for w in doc.warnings)
         check = json.loads(doc.model_dump_json())["systematic_check"]
-        assert check["method"] == "leave-one-frame-out jackknife" and set(check["factor"]) == set(doc.cameras)
+        assert check["method"] == "frame-clustered sandwich (CR2)" and set(check["factor"]) == set(doc.cameras)
     zf, zr = np.concatenate(zf), np.concatenate(zr)
     assert min(ratios) > 3.0
     assert np.abs(zf).max() > 4.0                      # the formal σ: far too small somewhere
