@@ -18,6 +18,11 @@ and the pooled honesty of σ over the extrinsic components (each camera's rotati
 body axes and position) is printed against the issue's targets:
 
     .venv/bin/python bench/solver_accuracy.py --render --optics harsh --stations 20 --scenarios random
+
+The targets are judged on the reported σ, after the joint solve's frame-level systematic check
+(solver.joint.systematic_check); the lines "all / rotations / positions" print the formal σ
+(independent corner errors, before the check) beside it, and the check's line how many cameras it
+inflated and by how much.
 """
 
 from __future__ import annotations

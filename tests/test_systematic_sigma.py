@@ -24,6 +24,7 @@ from solver.joint import (
     OUTLIER_SIGMA, chi2_upper_quantile, corner_row_scale, frame_influences, levenberg_marquardt,
 )
 from solver.model import FrameObservation, ParameterLayout
+from solver.uncertainty import covariance_document
 
 
 def station(seed: int, frame_shift_px: float, noise_px: float = 0.01):
@@ -55,8 +56,7 @@ def rotation_z(truth, doc) -> tuple[np.ndarray, np.ndarray]:
 
 def test_frame_influence_is_the_change_when_the_frame_is_left_out():
     """d_f (no re-solve) against re-solving without frame f at the same corner weights."""
-    _, obs = station(1, 0.0)
-    manifest, _ = station(1, 0.0)
+    manifest, obs = station(1, 0.0)
     sizes = {c.id: (c.width, c.height) for c in manifest.cameras}
     _, sol = calibrate_joint(obs, sizes, manifest.gauge, systematic=False)
     lay, x = sol.layout, sol.x
@@ -127,3 +127,27 @@ def test_the_chi2_quantile_without_scipy_is_scipys():
 
     for dof in (3, 6, 9, 30, 60, 120):
         assert chi2_upper_quantile(dof, 0.01) == pytest.approx(float(chdtri(dof, 0.01)), rel=2.5e-3)
+
+
+def test_the_sidecar_keeps_the_formal_sigma_and_budgets_the_added_part():
+    """covariance.json: σ after the check, the formal σ beside it, and the budget's corner_correlated
+    part making up the difference (corner_noise, turntable_readings and it sum to the reported σ)."""
+    manifest, obs = station(1, 0.03)
+    sizes = {c.id: (c.width, c.height) for c in manifest.cameras}
+    doc, sol = calibrate_joint(obs, sizes, manifest.gauge)
+    cov = covariance_document(sol, sizes)
+    names = [p["name"] for p in cov["parameters"]]
+    sigma = np.sqrt(np.diag(np.asarray(cov["covariance"])))
+    formal = np.asarray(cov["sigma_formal"])
+    assert cov["systematic_check"]["inflated"] == sorted(doc.cameras)
+    for cid, cam in doc.cameras.items():
+        for n, axis in enumerate(("X_b", "Y_b", "Z_b")):
+            i = names.index(f"{cid}.C_k^b.{axis}")
+            assert sigma[i] == pytest.approx(cam.sigma.rotation_body_deg[n], rel=1e-9)
+            assert formal[i] == pytest.approx(cam.sigma_formal.rotation_body_deg[n], rel=1e-9)
+            assert sigma[i] >= formal[i] * (1 - 1e-12)
+    assert np.max(sigma / formal) > 3.0
+    for row, s in zip(cov["budget"]["parameters"], sigma):
+        b = row["budget"]
+        assert np.sqrt(b["corner_noise"] ** 2 + b["turntable_readings"] ** 2 + b["corner_correlated"] ** 2) == \
+            pytest.approx(s, rel=1e-6, abs=1e-12)
