@@ -529,7 +529,8 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         if inflated:
             warnings.append("σ of C_k^b's rotation inflated by the frame-level check (its frames disagree "
                             "beyond the formal σ: corner errors correlated within frames): "
-                            + ", ".join(f"{c} x{'/'.join(f'{v:.2f}' for v in f)}" for c, f in inflated.items()))
+                            + "; ".join(f"camera {c} ×{'/'.join(f'{v:.2f}' for v in f)} about X_b/Y_b/Z_b"
+                                        for c, f in inflated.items()))
     outliers: dict[str, int] = {}
     for c in np.nonzero(~inlier)[0]:
         fid = layout.frames[layout.corner_frame[c]].frame_id
