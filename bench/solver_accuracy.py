@@ -299,10 +299,12 @@ def report(scenario_name: str, trials: list[dict]) -> None:
 EXTRINSIC_KEYS = [f"{c}.{g}" for c in CAMERAS for g in ("rotation_body", "position")]
 
 
-def honesty(trials: list[dict], sigma: str = "sigma", keys: list[str] = EXTRINSIC_KEYS) -> tuple[float, float, float, float]:
+def honesty(trials: list[dict], sigma: str = "sigma",
+            keys: list[str] = EXTRINSIC_KEYS) -> tuple[float, float, float, float]:
     """RMS(err/σ), the fractions beyond 2σ and 3σ, and the worst |err/σ| over ``keys`` of every trial."""
     z = np.concatenate([np.ravel(t["joint"][k]) / np.ravel(t[sigma][k]) for t in trials for k in keys])
-    return float(np.sqrt(np.mean(z ** 2))), float(np.mean(np.abs(z) > 2)), float(np.mean(np.abs(z) > 3)), float(np.abs(z).max())
+    return (float(np.sqrt(np.mean(z ** 2))), float(np.mean(np.abs(z) > 2)), float(np.mean(np.abs(z) > 3)),
+            float(np.abs(z).max()))
 
 
 def pooled(trials: list[dict]) -> None:
@@ -326,7 +328,8 @@ def pooled(trials: list[dict]) -> None:
     factors = np.array([max(f) for t in trials for f in t.get("systematic_factor", {}).values()])
     if factors.size:
         ratios = np.array([f for t in trials for f in t["systematic_ratio"].values()])
-        print(f"  systematic check (frame-clustered CR2, C_k^b rotation): frame-level ratio median {np.median(ratios):.3f} "
+        print(f"  systematic check (frame-clustered CR2, C_k^b rotation): frame-level ratio median "
+              f"{np.median(ratios):.3f} "
               f"(range {ratios.min():.3f}..{ratios.max():.3f}); σ inflated on {int(np.sum(factors > 1.0))} of "
               f"{factors.size} cameras, largest factor each {np.round(np.sort(factors[factors > 1.0]), 2).tolist()}")
     if all("sigma_formal" in t for t in trials):
@@ -335,7 +338,8 @@ def pooled(trials: list[dict]) -> None:
             cells = []
             for sigma in ("sigma_formal", "sigma"):
                 r, o2, o3, w = honesty(trials, sigma, keys)
-                cells.append(f"{'formal' if sigma == 'sigma_formal' else 'reported'} RMS {r:.3f}, >2σ {100 * o2:.1f} %, "
+                label_s = "formal" if sigma == "sigma_formal" else "reported"
+                cells.append(f"{label_s} RMS {r:.3f}, >2σ {100 * o2:.1f} %, "
                              f">3σ {100 * o3:.2f} %, worst {w:.2f}σ")
             print(f"  {label:9}: " + "; ".join(cells))
     if "corner_rms_cam" in trials[0]:

@@ -32,7 +32,8 @@ VERIFY_MAX_RMS_PX = 0.3
 PAPER_BAR = {"deg": 0.1, "mm": 0.6}
 """The paper's calibration errors (1σ): 0.1 deg per rotation, 0.6 mm per position; U is held to 2x."""
 SOURCE_LABELS = {"corner_noise": "corner noise", "turntable_readings": "turntable readings",
-                 "corner_correlated": "correlated corner errors", "board_scale": "board scale", "board_flatness": "board flatness", "gauge_h": "gauge h"}
+                 "corner_correlated": "correlated corner errors", "board_scale": "board scale",
+                 "board_flatness": "board flatness", "gauge_h": "gauge h"}
 
 _CSS = """
 body { font: 11pt/1.35 "DejaVu Sans", Arial, sans-serif; color: #111; margin: 18mm; }

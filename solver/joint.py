@@ -5,8 +5,9 @@ turntable frame under the turntable's accuracy prior, and a free pose per free f
 (solver/model.py). Exact sparse Jacobian by the chain rule (``ParameterLayout.jacobian``; the
 grouped finite differences here remain for checking it), Levenberg-Marquardt on the normal
 equations with a Huber loss (as iteratively reweighted least squares), outlier corners reported, σ of the corners estimated per camera from the residuals, 1σ of every parameter
-from the covariance at the optimum, and an observability check at the start point that
-names what the frames leave undetermined.
+from the covariance at the optimum, checked against the frames' own scatter (a frame-clustered
+sandwich covariance; the cameras' rotation σ inflated where the frames disagree beyond chance), and
+an observability check at the start point that names what the frames leave undetermined.
 """
 
 from __future__ import annotations
@@ -485,8 +486,9 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     cameras with different optics or focus have different corner noise, and each camera's corners
     are weighed, and its σ reported, by its own. ``sigma_px`` of the solution is the pooled value.
     ``systematic``: test the formal covariance against the frames' own scatter
-    (:func:`frame_clustered_covariance`, :func:`systematic_check`) and inflate each camera's rotation σ where they disagree beyond chance
-    (said in the warnings; the formal covariance is kept beside it).
+    (:func:`frame_clustered_covariance`, :func:`systematic_check`) and inflate the cameras' rotation
+    σ where they disagree beyond chance (said in the warnings; the formal covariance is kept beside
+    it, ``covariance_formal``).
     """
     say = progress or (lambda _msg: None)
     condition = check_observability_of_normal(layout, layout.normal_equations(x0, sigma_px0)[0])
@@ -551,6 +553,7 @@ def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float
     return {lay.frames[i].frame_id: (float(d[n, 0]), float(d[n, 1])) for n, i in enumerate(lay.tt_frames)}
 
 
-__all__ = ["JointSolution", "SystematicCheck", "frame_clustered_covariance", "frame_influences", "solve_joint", "systematic_check", "check_observability", "check_observability_of_normal",
+__all__ = ["JointSolution", "SystematicCheck", "frame_clustered_covariance", "frame_influences", "solve_joint",
+           "systematic_check", "check_observability", "check_observability_of_normal",
            "inlier_covariance", "reading_corrections_arcsec"]
 

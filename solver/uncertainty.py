@@ -305,7 +305,8 @@ def uncertainty_budget(solution: Any, *, board_scale_ppm: float | None = None, g
 
     * ``corner_noise`` and ``turntable_readings``: the solve's formal covariance (independent corner
       errors) split exactly into the part from the corner rows and the part from the reading priors
-      (Σ = Σ Jcᵀ Jc Σ + Σ Jpᵀ Jp Σ; the prior rows are δ/σ_reading, so the second is Σ_·R Σ_R· / σ_reading²);
+      (Σ = Σ Jcᵀ Jc Σ + Σ Jpᵀ Jp Σ; the prior rows are δ/σ_reading, so the second is
+      Σ_·R Σ_R· / σ_reading²);
     * ``corner_correlated``: what the solve's systematic check (solver.joint.systematic_check: the
       frames disagree beyond the formal σ) added, √(σ² - σ_formal²); 0 where it inflated nothing,
       null when no check ran;

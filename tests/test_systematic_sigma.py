@@ -61,7 +61,8 @@ def test_frame_influence_is_the_change_when_the_frame_is_left_out():
     _, sol = calibrate_joint(obs, sizes, manifest.gauge, systematic=False)
     lay, x = sol.layout, sol.x
     s = np.array([sol.sigma_px_per_camera[c] for c in lay.camera_ids])
-    inlier = np.linalg.norm(lay.project(x) - lay.image_points, axis=1) < OUTLIER_SIGMA * s[lay.corner_camera] * np.sqrt(2)
+    misfit = np.linalg.norm(lay.project(x) - lay.image_points, axis=1)
+    inlier = misfit < OUTLIER_SIGMA * s[lay.corner_camera] * np.sqrt(2)
     assert inlier.all()
     D = frame_influences(lay, x, s, inlier, sol.covariance)
     shared = lay.o_readings
