@@ -5,8 +5,9 @@ turntable frame under the turntable's accuracy prior, and a free pose per free f
 (solver/model.py). Exact sparse Jacobian by the chain rule (``ParameterLayout.jacobian``; the
 grouped finite differences here remain for checking it), Levenberg-Marquardt on the normal
 equations with a Huber loss (as iteratively reweighted least squares), outlier corners reported, σ of the corners estimated per camera from the residuals, 1σ of every parameter
-from the covariance at the optimum, and an observability check at the start point that
-names what the frames leave undetermined.
+from the covariance at the optimum, checked against the frames' own scatter (a frame-clustered
+sandwich covariance; the cameras' rotation σ inflated where the frames disagree beyond chance), and
+an observability check at the start point that names what the frames leave undetermined.
 """
 
 from __future__ import annotations
@@ -215,6 +216,11 @@ class JointSolution:
     warnings: list[str] = field(default_factory=list)
     sigma_px_per_camera: dict[str, float] = field(default_factory=dict)
     """Estimated 1σ of a corner coordinate per camera, px: each camera's corners are weighed by their own."""
+    covariance_formal: Array | None = None
+    """(J^T J)^-1 at the corner σ, independent corners assumed; ``covariance`` is it after the
+    systematic check's inflation (the same array when nothing was inflated or no check ran)."""
+    systematic: SystematicCheck | None = None
+    """The frame-level check of the formal σ, None when it was not run."""
 
     def sigma(self) -> Array:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
@@ -304,8 +310,174 @@ def inlier_covariance(layout: ParameterLayout, x: Array, sigma_px: float | Array
     return StructuredSolver(scaled, layout.o_readings, layout.nuisance_blocks()).inverse() / np.outer(norms, norms)
 
 
+def frame_clustered_covariance(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array,
+                               covariance: Array, params: Array | None = None) -> Array:
+    """The frame-clustered sandwich covariance (CR2, Bell and McCaffrey) of the parameters ``params``
+    (indices; default all): Σ (Σ_f g_f g_fᵀ) Σ with g_f = V_fᵀ (I - H_f)^-½ r_f (:func:`frame_influences`
+    with ``power`` ½). Frames, not corners, are the independent units, so corner errors correlated
+    within a frame count. With independent corner errors its expectation is the formal covariance
+    (the leverage correction (I - H_f)^-½ makes it so); the leave-one-frame-out jackknife (``power``
+    1, (I - H_f)⁻¹) overstates it by the frames' leverage. On 20 simulated stations of independent
+    Gaussian corner noise (bench/solver_accuracy.py, scenarios random and paper) the median ratio of
+    the rotation blocks to the formal ones (SystematicCheck.ratio) was 0.98 and 1.02 with CR2,
+    1.10 and 1.16 with the jackknife."""
+    D = frame_influences(layout, x, sigma_px, inlier, covariance, params, power=0.5)
+    return D.T @ D
+
+
+def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array,
+                     params: Array | None = None, power: float = 1.0) -> Array:
+    """(F, P): per frame f, Σ_·f V_fᵀ (I - H_f)^-power r_f of the parameters ``params`` (default all).
+
+    V_f and r_f: the frame's weighted Jacobian rows (its inlier corners and, for a turntable frame,
+    its two reading priors; in the frame's W columns) and residuals (model - image), Σ =
+    ``covariance`` (the formal one, at the corner σ ``sigma_px`` per camera), H_f = V_f Σ V_fᵀ its
+    leverage. With ``power`` 1 this is d_f = θ_(f) - θ, what leaving the frame out would change in
+    the estimate, to first order about the optimum (exact for a linear model), with no re-solve;
+    ``power`` ½ gives the CR2 scores of :func:`frame_clustered_covariance`. Directions only the
+    frame itself fixes (a free frame's own pose: H_f has eigenvalue 1 there and r_f no component)
+    are dropped. Computed in the W columns: (I - B Bᵀ)^-p = I + B U diag(((1 - μ)^-p - 1)/μ) Uᵀ Bᵀ
+    with B = V_f L, L Lᵀ = Σ_ff, U diag(μ) Uᵀ = Bᵀ B.
+    """
+    scale = corner_row_scale(layout, sigma_px)
+    keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
+    r_all = layout.residuals(x, 1.0) * scale * keep
+    n_pix = 2 * layout.n_corners
+    r_pix = r_all[:n_pix].reshape(-1, 2)
+    w_pix = (scale * keep)[:n_pix].reshape(-1, 2)
+    tt_pos = np.full(len(layout.frames), -1)
+    tt_pos[layout.tt_frames] = np.arange(len(layout.tt_frames))
+    inv_sr = 1.0 / layout.options.reading_sigma_arcsec
+    rows = np.arange(layout.size) if params is None else np.asarray(params)
+    D = np.zeros((len(layout.frames), len(rows)))
+    for c, cols, vals in layout.jacobian_blocks(x, 1.0):
+        frame = layout.corner_frame[c]
+        starts = np.r_[0, np.flatnonzero(np.diff(frame)) + 1]
+        for s, e in zip(starts, np.r_[starts[1:], len(c)]):
+            f, cl = frame[s], cols[s]
+            V = (vals[s:e] * w_pix[c[s:e]][:, :, None]).reshape(-1, len(cl))
+            r = r_pix[c[s:e]].ravel()
+            if tt_pos[f] >= 0:                       # the frame's reading priors belong to it
+                n = tt_pos[f]
+                prior = np.zeros((2, len(cl)))
+                for m in (0, 1):
+                    prior[m, np.flatnonzero(cl == layout.o_readings + 2 * n + m)[0]] = inv_sr
+                V = np.vstack([V, prior])
+                r = np.r_[r, r_all[n_pix + 2 * n:n_pix + 2 * n + 2]]
+            ev, Q = np.linalg.eigh(covariance[np.ix_(cl, cl)])
+            B = V @ (Q * np.sqrt(np.clip(ev, 0.0, None)))
+            mu, U = np.linalg.eigh(B.T @ B)
+            mu = np.clip(mu, 0.0, 1.0)
+            safe = np.clip(mu, 1e-12, 1.0 - 1e-6)
+            coef = np.where(mu > 1.0 - 1e-6, 0.0,
+                            np.where(mu < 1e-12, power, np.expm1(-power * np.log1p(-safe)) / safe))
+            g = V.T @ r + V.T @ (B @ (U @ (coef * (U.T @ (B.T @ r)))))
+            D[f] = covariance[np.ix_(rows, cl)] @ g
+    return D
+
+
+SYSTEMATIC_LEVEL = 0.01
+"""False-alarm rate of each frame-level test (:func:`systematic_check`): σ is inflated only when the
+frames disagree beyond what the formal covariance allows with a chance below this."""
+SYSTEMATIC_OFFSETS = (9, 10, 11)
+"""Where in a camera's block the test looks: C_k^b's rotation about the body axes X_b, Y_b, Z_b."""
+
+
+def chi2_upper_quantile(dof: int, level: float) -> float:
+    """The χ² value with ``dof`` degrees of freedom exceeded with probability ``level``, by Wilson and
+    Hilferty's cube-root normal approximation (within 0.22 % of SciPy's chdtri for dof >= 3 at level 0.01):
+    the solve path stays free of SciPy (its start-up)."""
+    from statistics import NormalDist
+
+    z = NormalDist().inv_cdf(1.0 - level)
+    a = 2.0 / (9.0 * dof)
+    return float(dof * (1.0 - a + z * np.sqrt(a)) ** 3)
+
+
+@dataclass(frozen=True)
+class SystematicCheck:
+    """The frame-level check of the formal σ (:func:`systematic_check`), per camera id."""
+
+    ratio: dict[str, float]
+    """√(tr(Σ_formal⁻¹ Σ_frames) / 3) over C_k^b's rotation, Σ_frames the frame-clustered covariance:
+    about 1 when σ is honest at the level of frames."""
+    dof: dict[str, int]
+    """Degrees of freedom of the camera's test: 3 x (its turntable frames - 1)."""
+    station_ratio: float
+    """The same pooled over the cameras (each weighed by its dof)."""
+    station_dof: int
+    factor: dict[str, tuple[float, float, float]]
+    """Per camera, reported σ / formal σ of the rotation about X_b, Y_b, Z_b (1 where not inflated)."""
+    level: float = SYSTEMATIC_LEVEL
+    method: str = "frame-clustered sandwich (CR2)"
+
+    def to_json(self) -> dict:
+        """result.json's and covariance.json's ``systematic_check`` (docs/FORMATS.md)."""
+        return {"method": self.method, "parameters": "C_k^b rotation about X_b, Y_b, Z_b", "level": self.level,
+                "ratio": dict(self.ratio), "dof": dict(self.dof), "station_ratio": self.station_ratio,
+                "station_dof": self.station_dof, "factor": {c: list(f) for c, f in self.factor.items()},
+                "inflated": sorted(c for c, f in self.factor.items() if max(f) > 1.0)}
+
+
+def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Array,
+                     level: float = SYSTEMATIC_LEVEL) -> tuple[Array, SystematicCheck]:
+    """The covariance with the cameras' rotation σ raised to the frame-clustered one's where the
+    frames disagree beyond chance (``clustered``: :func:`frame_clustered_covariance`; only its
+    rotation blocks are read).
+
+    Per camera k, over the rotation of C_k^b (``SYSTEMATIC_OFFSETS``), A and C the formal and the
+    clustered 3x3 blocks: s_k² = tr(A⁻¹ C) / 3; if σ is honest, dof_k·s_k² is about χ² with dof_k =
+    3 (n_k - 1) for the camera's n_k turntable frames (the frames that fix C_k^b). Two tests at
+    ``level``: the camera's own, and the station's, Σ dof_k s_k² against χ² with Σ dof_k (corner
+    errors correlated within frames come from the detector, the optics and the board, which the
+    cameras of a station share; pooled, the test has three times the degrees of freedom). A camera
+    whose test or whose station's test rejects gets its block raised to the larger of the two in
+    every direction, T = A^½ U max(M, 1) Uᵀ A^½ with U M Uᵀ = A^-½ C A^-½: only the directions the
+    frames disagree on grow, by what they say, with no tuned multiplier. The inflated rotations R of
+    all cameras are mapped at once, θ_R -> S θ_R with S_k A_k S_kᵀ = T_k, and every other parameter is
+    carried along by its regression on them: Σ + G (S A_R Sᵀ - A_R) Gᵀ, G = Σ_·R A_R⁻¹ (as
+    solver.intrinsics.inflate_along does for one block). Else the formal covariance is kept.
+    """
+    ratio, dof, factor, stat = {}, {}, {}, {}
+    blocks = {}
+    for k, cam in enumerate(layout.camera_ids):
+        idx = [layout.camera_offset(k) + o for o in SYSTEMATIC_OFFSETS]
+        A, C = covariance[np.ix_(idx, idx)], clustered[np.ix_(idx, idx)]
+        ev, Q = np.linalg.eigh(A)
+        half, inv_half = (Q * np.sqrt(ev)) @ Q.T, (Q / np.sqrt(ev)) @ Q.T
+        m, U = np.linalg.eigh(inv_half @ C @ inv_half)
+        n_k = int(np.sum(layout.frame_camera[layout.tt_frames] == k))
+        dof[cam] = len(idx) * max(n_k - 1, 1)
+        s2 = max(float(np.sum(m)) / len(idx), 0.0)
+        ratio[cam], stat[cam] = float(np.sqrt(s2)), s2 * dof[cam]
+        factor[cam] = (1.0, 1.0, 1.0)
+        blocks[cam] = (idx, A, half @ (U * np.sqrt(np.maximum(m, 1.0))) @ U.T @ inv_half)   # S A Sᵀ = T
+    station_dof = int(sum(dof.values()))
+    station = sum(stat.values()) > chi2_upper_quantile(station_dof, level)
+    rows: list[int] = []
+    maps: list[Array] = []
+    for cam in layout.camera_ids:
+        if station or stat[cam] > chi2_upper_quantile(dof[cam], level):
+            idx, A, S = blocks[cam]
+            factor[cam] = tuple(float(v) for v in np.sqrt(np.diag(S @ A @ S.T) / np.diag(A)))
+            rows += idx
+            maps.append(S)
+    check = SystematicCheck(ratio=ratio, dof=dof, station_ratio=float(np.sqrt(sum(stat.values()) / station_dof)),
+                            station_dof=station_dof, factor=factor, level=level)
+    if not rows:
+        return covariance, check
+    # All inflated rotations at once, every other parameter carried along by its regression on them.
+    S = np.zeros((len(rows), len(rows)))
+    for n, M in enumerate(maps):
+        S[3 * n:3 * n + 3, 3 * n:3 * n + 3] = M
+    A = covariance[np.ix_(rows, rows)]
+    G = np.linalg.solve(A, covariance[rows, :]).T
+    out = covariance + G @ (S @ A @ S.T - A) @ G.T
+    return 0.5 * (out + out.T), check
+
+
 def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
-                progress: Callable[[str], None] | None = None) -> JointSolution:
+                progress: Callable[[str], None] | None = None, systematic: bool = True) -> JointSolution:
     """Fit every parameter at once from the start ``x0`` (from solver/initial.py and Zhang).
 
     Two passes: the first with corner σ ``sigma_px0``, the second with σ re-estimated from the
@@ -313,6 +485,10 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     estimated per camera (its inliers' misfits over its degrees of freedom, :func:`camera_dof`):
     cameras with different optics or focus have different corner noise, and each camera's corners
     are weighed, and its σ reported, by its own. ``sigma_px`` of the solution is the pooled value.
+    ``systematic``: test the formal covariance against the frames' own scatter
+    (:func:`frame_clustered_covariance`, :func:`systematic_check`) and inflate the cameras' rotation
+    σ where they disagree beyond chance (said in the warnings; the formal covariance is kept beside
+    it, ``covariance_formal``).
     """
     say = progress or (lambda _msg: None)
     condition = check_observability_of_normal(layout, layout.normal_equations(x0, sigma_px0)[0])
@@ -344,7 +520,19 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         sigma_cam = np.sqrt(sq / dof)
     sigma_px = float(np.sqrt(sq.sum() / dof.sum()))
 
-    covariance = inlier_covariance(layout, x, sigma_cam, inlier)
+    covariance = formal = inlier_covariance(layout, x, sigma_cam, inlier)
+    check = None
+    if systematic:
+        rot = [layout.camera_offset(k) + o for k in range(K) for o in SYSTEMATIC_OFFSETS]
+        clustered = np.zeros_like(formal)
+        clustered[np.ix_(rot, rot)] = frame_clustered_covariance(layout, x, sigma_cam, inlier, formal, rot)
+        covariance, check = systematic_check(layout, formal, clustered)
+        inflated = {c: f for c, f in check.factor.items() if max(f) > 1.0}
+        if inflated:
+            warnings.append("σ of C_k^b's rotation inflated by the frame-level check (its frames disagree "
+                            "beyond the formal σ: corner errors correlated within frames): "
+                            + "; ".join(f"camera {c} ×{'/'.join(f'{v:.2f}' for v in f)} about X_b/Y_b/Z_b"
+                                        for c, f in inflated.items()))
     outliers: dict[str, int] = {}
     for c in np.nonzero(~inlier)[0]:
         fid = layout.frames[layout.corner_frame[c]].frame_id
@@ -354,7 +542,8 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
     return JointSolution(layout=layout, x=x, covariance=covariance, sigma_px=sigma_px,
                          per_frame_rms_px=_per_frame_rms(layout, misfit), outliers=outliers,
                          condition_number=condition, nfev=nfev, message=str(message), warnings=warnings,
-                         sigma_px_per_camera={c: float(v) for c, v in zip(layout.camera_ids, sigma_cam)})
+                         sigma_px_per_camera={c: float(v) for c, v in zip(layout.camera_ids, sigma_cam)},
+                         covariance_formal=formal, systematic=check)
 
 
 def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float, float]]:
@@ -364,5 +553,7 @@ def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float
     return {lay.frames[i].frame_id: (float(d[n, 0]), float(d[n, 1])) for n, i in enumerate(lay.tt_frames)}
 
 
-__all__ = ["JointSolution", "solve_joint", "check_observability", "check_observability_of_normal",
+__all__ = ["JointSolution", "SystematicCheck", "frame_clustered_covariance", "frame_influences", "solve_joint",
+           "systematic_check", "check_observability", "check_observability_of_normal",
            "inlier_covariance", "reading_corrections_arcsec"]
+
