@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from solver.frames import Kinematics
-from solver.image_prefetch import DECODE_FLAGS, PNG_HEADER_BYTES, ImagePrefetch, png_header
+from solver.image_prefetch import PNG_HEADER_BYTES, ImagePrefetch, decode_frame, png_header
 
 DATASET_FORMAT = "mfns-dataset/1"
 RESULT_FORMAT = "mfns-result/1"
@@ -382,7 +382,7 @@ class Dataset:
         if camera is not None and (height, width) != (camera.height, camera.width):
             raise DatasetError(f"{path}: image is {width} x {height}, camera {camera.id} is "
                                f"{camera.width} x {camera.height} (frame {frame.id!r})")
-        image = decoded if decoded is not None else cv2.imdecode(np.frombuffer(data, np.uint8), DECODE_FLAGS)
+        image = decoded if decoded is not None else decode_frame(data)
         if image is None:
             raise DatasetError(f"{path}: not a decodable image (frame {frame.id!r}, {len(data)} bytes)")
         if image.shape != (height, width):  # pragma: no cover - the decoder keeps to the header

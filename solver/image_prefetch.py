@@ -1,8 +1,8 @@
 """Read and decode a capture folder's images ahead of their use, in threads, so decoding overlaps other work.
 
-``mfns solve`` spends about a third of its CPU time decoding PNGs (zlib's inflate: 8-11 ms a
-1280 x 1024 frame) and, before the first frame is detected, importing pydantic and the solver and
-validating the manifest (pure Python, holding the GIL). cv2.imdecode releases the GIL, so the
+``mfns solve`` spent about a third of its CPU time decoding PNGs (cv2.imdecode: 9-11 ms a
+1280 x 1024 frame; ``decode_grey8`` below halves that) and, before the first frame is detected,
+importing pydantic and the solver and validating the manifest (pure Python, holding the GIL). Decoding releases the GIL, so the
 frames decoded here meanwhile are decoded on the other core: ``ImagePrefetch.for_folder`` starts
 on the raw manifest (json only; nothing validated, nothing trusted) and
 ``solver.dataset.Dataset.load_image`` takes each frame's bytes and image from it, then checks
@@ -16,7 +16,8 @@ busy with other work) it changed nothing measurable in ``mfns solve`` of the 63-
 27 MB of peak memory (167 MB against 140 MB).
 
 Only ``ahead`` frames are held at a time (each about 1.8 MB: the file and its pixels), so memory
-does not grow with the frames. This module needs only the standard library, NumPy and OpenCV.
+does not grow with the frames. This module needs only the standard library, NumPy and OpenCV
+(and ISA-L's ``isal`` if installed, for a faster inflate).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import zlib
 from concurrent.futures import CancelledError, Future, ThreadPoolExecutor
 from pathlib import Path
 
@@ -37,6 +39,16 @@ DECODE_FLAGS = cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH
 DEFAULT_AHEAD = 24
 """Frames read and decoded ahead of their use at most (about 43 MB for 1280 x 1024 frames)."""
 
+try:  # ISA-L's inflate, zlib's format: 2.3x zlib's speed on these frames (optional; zlib otherwise)
+    from isal import isal_zlib as _inflate
+    _INFLATE_ERRORS: tuple[type[BaseException], ...] = (_inflate.error, zlib.error, ValueError, MemoryError)
+except ImportError:  # pragma: no cover - depends on what is installed
+    _inflate = zlib
+    _INFLATE_ERRORS = (zlib.error, ValueError, MemoryError)
+_FAST_CHUNKS = frozenset((b"IHDR", b"IDAT", b"IEND", b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs"))
+"""Chunks the fast decoder accepts: the image's own and text or metadata that do not change its pixels
+(no gamma, palette, transparency or significant-bits chunk: those go to OpenCV)."""
+
 
 def png_header(data: bytes) -> tuple[int, int, int, int] | None:
     """(width, height, bit depth, colour type) from a PNG's IHDR, or None if ``data`` does not start
@@ -45,6 +57,97 @@ def png_header(data: bytes) -> tuple[int, int, int, int] | None:
         return None
     width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
     return width, height, data[24], data[25]
+
+
+_scratch = threading.local()
+
+
+def _unfilter_sub(filtered: np.ndarray) -> np.ndarray:
+    """PNG's Sub filter undone on 8-bit grey rows (R, W), a new array: each byte plus the unfiltered
+    byte before it, mod 256, is a prefix sum along the row, taken in ceil(log2 W) whole-array steps
+    (uint8 wraps mod 256) between the result and a scratch buffer kept per thread. The first step
+    reads ``filtered`` itself (e.g. a view of the inflated bytes), so nothing is copied first."""
+    shape = filtered.shape
+    steps = (shape[1] - 1).bit_length()                 # 2**steps >= the row's length
+    result = np.empty(shape, np.uint8)
+    if steps == 0:
+        result[:] = filtered
+        return result
+    scratch = getattr(_scratch, "buffer", None)
+    if scratch is None or scratch.size < result.size:
+        scratch = _scratch.buffer = np.empty(result.size, np.uint8)
+    scratch = scratch[:result.size].reshape(shape)
+    # step s writes into `result` when steps - s is even, so the last step's output is `result`
+    src, k = filtered, 1
+    for s in range(1, steps + 1):
+        dst = result if (steps - s) % 2 == 0 else scratch
+        dst[:, :k] = src[:, :k]
+        np.add(src[:, k:], src[:, :-k], out=dst[:, k:])
+        src, k = dst, 2 * k
+    return result
+
+
+def decode_grey8(data: bytes) -> np.ndarray | None:
+    """The pixels of an 8-bit grey, non-interlaced PNG whose rows are filtered with None or Sub (what
+    OpenCV's encoder writes), the same array cv2.imdecode gives; None for any other PNG, a damaged
+    one (a chunk's CRC, zlib's stream or checksum, the data's length), or not a PNG: decode those with
+    OpenCV, which then says what is wrong.
+
+    Why: decoding was a third of ``mfns solve``'s CPU. On the rendered paper station's 63 frames
+    (1280 x 1024; best of 3 passes, one thread, load average 9 on 2 cores): cv2.imdecode 11.0 ms a
+    frame, this 5.6 ms with ISA-L's inflate (``isal``, when installed) and 7.8 ms with the standard
+    library's zlib; the Sub filter costs 1.6 ms of it. Inflate and NumPy release the GIL, as OpenCV does.
+    """
+    header = png_header(data)
+    if (header is None or header[2:] != (8, 0) or data[8:12] != b"\x00\x00\x00\x0d"   # IHDR's length
+            or data[26:29] != b"\x00\x00\x00"):                                     # compression, filter, interlace
+        return None
+    width, height = header[:2]
+    if width == 0 or height == 0 or width * height > 1 << 28:
+        return None
+    view = memoryview(data)
+    pos, end, idat, crc = 8, len(data), [], _inflate.crc32
+    while True:
+        if pos + 12 > end:
+            return None                                   # no IEND
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        stop = pos + 8 + length
+        if kind not in _FAST_CHUNKS or stop + 4 > end:
+            return None
+        if crc(view[pos + 4:stop]) != int.from_bytes(data[stop:stop + 4], "big"):
+            return None
+        if kind == b"IDAT":
+            idat.append(view[pos + 8:stop])
+        elif kind == b"IEND":
+            break
+        pos = stop + 4
+    stride = width + 1                                    # a filter byte, then the row
+    try:
+        raw = _inflate.decompress(b"".join(idat), bufsize=height * stride)
+    except _INFLATE_ERRORS:
+        return None
+    if len(raw) != height * stride:
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
+    filters, filtered = rows[:, 0], rows[:, 1:]
+    if not filters.any():
+        return np.ascontiguousarray(filtered)
+    sub = filters == 1
+    if sub.all():
+        return _unfilter_sub(filtered)
+    if not (sub | (filters == 0)).all():
+        return None                                       # Up, Average or Paeth rows: OpenCV's
+    image = np.ascontiguousarray(filtered)
+    image[sub] = _unfilter_sub(filtered[sub])
+    return image
+
+
+def decode_frame(data: bytes) -> np.ndarray | None:
+    """A frame's image as ``cv2.imdecode(data, DECODE_FLAGS)`` gives it (None if undecodable): by
+    ``decode_grey8`` when it can, else by OpenCV."""
+    image = decode_grey8(data)
+    return image if image is not None else cv2.imdecode(np.frombuffer(data, np.uint8), DECODE_FLAGS)
 
 
 class ImagePrefetch:
@@ -108,7 +211,7 @@ class ImagePrefetch:
             header = png_header(data)
             if header is None or header[3] != 0 or header[:2] != self._sizes.get(file):
                 return None
-            image = cv2.imdecode(np.frombuffer(data, np.uint8), DECODE_FLAGS)
+            image = decode_frame(data)
             if image is None or image.shape != (header[1], header[0]):
                 return None
             return data, image
@@ -147,4 +250,4 @@ class ImagePrefetch:
         self.close()
 
 
-__all__ = ["DECODE_FLAGS", "ImagePrefetch", "png_header"]
+__all__ = ["DECODE_FLAGS", "ImagePrefetch", "decode_frame", "decode_grey8", "png_header"]
