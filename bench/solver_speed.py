@@ -16,11 +16,17 @@ Zhang, start, joint solve with covariance, result files, covariance.json), CPU o
 The load average is printed at the start and the end: on a shared machine wall times scale with it,
 so ours and the peer's run interleaved and their ratio is the figure; CPU time is the steadier one.
 
+The project's own modules are byte-compiled first (``compileall`` into their ``__pycache__``), as
+``pip install`` does for an installed package and as NumPy's and OpenCV's already are: an editable
+install in an environment with PYTHONDONTWRITEBYTECODE set (this one) otherwise compiles cli/ and
+solver/ from source in every process, about 0.05 s of CPU per ``mfns solve`` (import of the solver
+0.20 s against 0.15-0.17 s, measured at load 6-9); ``--no-compile`` measures without it.
+
 Targets (issue 15): ``mfns solve`` of the 63-frame station at or under the OpenCV pipeline's wall
 time; ``mfns --help`` under 0.5 s; the joint solve well under 1 s; the 201-frame station under
 3x the 63-frame time and under 500 MB peak; the last lines say which are met.
 
-    .venv/bin/python bench/solver_speed.py [--repeat 5] [--stations paper paper-201]
+    .venv/bin/python bench/solver_speed.py [--repeat 5] [--stations paper paper-201] [--no-compile]
 """
 
 from __future__ import annotations
@@ -257,6 +263,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--stations", nargs="+", default=list(STATIONS), choices=list(STATIONS))
+    ap.add_argument("--no-compile", action="store_true", help="do not byte-compile the project's modules first")
     ap.add_argument("--opencv-pipeline", type=Path, metavar="FOLDER", help=argparse.SUPPRESS)
     ap.add_argument("--breakdown", type=Path, metavar="FOLDER", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -267,6 +274,10 @@ def main() -> None:
         opencv_pipeline(args.opencv_pipeline)
         return
     folders = {name: station(name) for name in args.stations}
+    if not args.no_compile:
+        import compileall
+        ok = all(compileall.compile_dir(ROOT / package, quiet=1) for package in ("cli", "solver"))
+        print(f"byte-compiled cli/ and solver/ first, as an installed package is{'' if ok else ' (some failed)'}")
     load_before = os.getloadavg()
     print(f"load average (1, 5, 15 min) at the start: {', '.join(f'{v:.1f}' for v in load_before)} "
           f"on {os.cpu_count()} cores: wall times scale with it, compare ratios within this run")

@@ -140,6 +140,14 @@ def _sample(gray_f: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return out.reshape(shape).astype(np.float64)
 
 
+def _sample_xy(gray_f: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``_sample`` at points given by their x and y arrays (same shape), float64."""
+    mapx = x.astype(np.float32).reshape(1, -1)
+    mapy = y.astype(np.float32).reshape(1, -1)
+    out = cv2.remap(gray_f, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(x.shape).astype(np.float64)
+
+
 def _edge_distance(points: np.ndarray, width: int, height: int) -> float:
     x, y = points[:, 0], points[:, 1]
     return float(min(x.min(), y.min(), (width - 1) - x.max(), (height - 1) - y.max()))
@@ -166,11 +174,15 @@ def _edge_width_px(gray_f: np.ndarray, a: np.ndarray, b: np.ndarray, black_on_le
     n[~black_on_left] *= -1.0
     mid = a + 0.5 * d
     steps = np.linspace(0.0, 0.45, 46)                       # fraction of the edge length
-    offsets = steps[None, :, None] * length[:, None, None] * n[:, None, :]
-    # average over a short stretch along the edge to beat noise
-    along = np.array([-0.15, 0.0, 0.15])[None, :, None] * d[:, None, :]
-    pts = mid[:, None, None, :] + offsets[:, :, None, :] + along[:, None, :, :]
-    prof = _sample(gray_f, pts).mean(axis=2)                 # (E, 46): edge -> black centre
+    # Sample points mid + steps·length·n + along·d, averaged over a short stretch along the edge
+    # (along) to beat noise: laid out (along, step, edge) per coordinate, so NumPy's loops run over
+    # the edges (a layout of (edge, step, along, xy) cost 3x the time), with the same operations
+    # in the same order per point, so the same bits.
+    reach = steps[:, None] * length[None, :]                 # (46, E)
+    along = np.array([-0.15, 0.0, 0.15])
+    xy = [(mid[:, c] + reach * n[:, c])[None, :, :] + (along[:, None] * d[:, c])[:, None, :] for c in (0, 1)]
+    s = _sample_xy(gray_f, xy[0], xy[1])                     # (3, 46, E)
+    prof = ((s[0] + s[1] + s[2]) / 3.0).T                    # (E, 46): edge -> black centre, the mean over along
     edge = prof[:, 0]
     black = prof[:, -6:].mean(axis=1)
     rise = edge - black
