@@ -278,6 +278,8 @@ def main() -> None:
         import compileall
         ok = all(compileall.compile_dir(ROOT / package, quiet=1) for package in ("cli", "solver"))
         print(f"byte-compiled cli/ and solver/ first, as an installed package is{'' if ok else ' (some failed)'}")
+    from solver.image_prefetch import _inflate
+    print(f"PNG inflate of the frames: {'ISA-L (isal)' if _inflate.__name__ != 'zlib' else 'zlib (isal not installed)'}")
     load_before = os.getloadavg()
     print(f"load average (1, 5, 15 min) at the start: {', '.join(f'{v:.1f}' for v in load_before)} "
           f"on {os.cpu_count()} cores: wall times scale with it, compare ratios within this run")
