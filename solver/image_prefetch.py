@@ -123,8 +123,11 @@ def decode_grey8(data: bytes) -> np.ndarray | None:
             break
         pos = stop + 4
     stride = width + 1                                    # a filter byte, then the row
+    stream = b"".join(idat)
+    if height * stride > 1032 * len(stream) + 1024:      # more than deflate can expand to: damaged
+        return None
     try:
-        raw = _inflate.decompress(b"".join(idat), bufsize=height * stride)
+        raw = _inflate.decompress(stream, bufsize=height * stride)
     except _INFLATE_ERRORS:
         return None
     if len(raw) != height * stride:

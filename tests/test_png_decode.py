@@ -119,3 +119,10 @@ def test_every_row_length_up_to_a_power_of_two_and_past_it():
         image = rng.integers(0, 256, (3, width), dtype=np.uint8)
         data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB])[1].tobytes()
         assert np.array_equal(decode_grey8(data), image), width
+
+
+def test_a_header_claiming_more_than_the_data_can_hold_allocates_nothing():
+    """Deflate expands at most about 1032:1, so a few bytes cannot be a 16384 x 16384 image (an all-black
+    1280 x 1024 frame at zlib level 9 is 2,645 bytes, 496:1, and decodes here)."""
+    data = _png(16384, 16384, b"\x00" * 100)
+    assert decode_grey8(data) is None
