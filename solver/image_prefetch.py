@@ -106,7 +106,7 @@ def decode_grey8(data: bytes) -> np.ndarray | None:
     if width == 0 or height == 0 or width * height > 1 << 28:
         return None
     view = memoryview(data)
-    pos, end, idat, crc = 8, len(data), [], _inflate.crc32
+    pos, end, idat, crc, idat_done = 8, len(data), [], _inflate.crc32, False
     while True:
         if pos + 12 > end:
             return None                                   # no IEND
@@ -118,9 +118,15 @@ def decode_grey8(data: bytes) -> np.ndarray | None:
         if crc(view[pos + 4:stop]) != int.from_bytes(data[stop:stop + 4], "big"):
             return None
         if kind == b"IDAT":
+            if idat and idat_done:
+                return None                               # IDAT chunks must follow one another
             idat.append(view[pos + 8:stop])
         elif kind == b"IEND":
             break
+        elif kind == b"IHDR" and pos != 8:
+            return None                                   # a second header
+        else:
+            idat_done = bool(idat)
         pos = stop + 4
     stride = width + 1                                    # a filter byte, then the row
     stream = b"".join(idat)

@@ -126,3 +126,19 @@ def test_a_header_claiming_more_than_the_data_can_hold_allocates_nothing():
     1280 x 1024 frame at zlib level 9 is 2,645 bytes, 496:1, and decodes here)."""
     data = _png(16384, 16384, b"\x00" * 100)
     assert decode_grey8(data) is None
+
+
+def test_chunks_out_of_order_are_left_to_opencv():
+    good = cv2.imencode(".png", _images()[1], [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB])[1].tobytes()
+    assert decode_grey8(good) is not None
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
+    ihdr, rest = good[:33], good[33:]
+    assert decode_grey8(ihdr + good[8:33] + rest) is None                     # a second IHDR
+    first_idat_end = 33 + 12 + int.from_bytes(rest[:4], "big")
+    split = good[:first_idat_end] + chunk(b"tEXt", b"k\x00v") + good[first_idat_end:]
+    if good[first_idat_end + 4:first_idat_end + 8] == b"IDAT":                 # more than one IDAT chunk
+        assert decode_grey8(split) is None                                  # a text chunk between them
+    texted = good[:33] + chunk(b"tEXt", b"k\x00v") + good[33:]
+    assert np.array_equal(decode_grey8(texted), _opencv(texted))            # before the image data: fine
