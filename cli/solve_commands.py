@@ -3,7 +3,9 @@
 The solver is imported inside the commands, not here: ``mfns solve`` first starts reading and
 decoding the frames (solver/image_prefetch.py: the standard library, NumPy and OpenCV, which
 releases the GIL while it decodes), and imports pydantic and the solver (pure Python, about half
-of its start-up) while those threads decode on the other core.
+of its start-up) while those threads decode on the other core; once the manifest is loaded the
+prefetch starts no more frames and the detection threads decode the rest where they detect them
+(less CPU and peak memory: solver/image_prefetch.py).
 """
 
 from __future__ import annotations
@@ -79,6 +81,8 @@ def solve(
 
         try:
             ds = load_dataset(dataset, prefetch=prefetch)
+            if prefetch is not None:
+                prefetch.stop_starting()
             result = solve_dataset(ds, method, detector=detector, estimate_nonorthogonality=nonorthogonality,
                                    progress=lambda m: typer.echo(m, err=True), detection_progress=_detection_progress)
         except (DatasetError, ObservabilityError, PaperMethodError, CalibrationError, ValueError) as exc:

@@ -13,7 +13,13 @@ reached is read and decoded by the caller as before, so the result never depends
 The overlap pays where a core is free: at a load average of 40 on the 2 shared cores (both always
 busy with other work) it changed nothing measurable in ``mfns solve`` of the 63-frame station,
 6.58 s against 6.42 s median wall without it over 7 interleaved runs, 2.18 s CPU both, and cost
-27 MB of peak memory (167 MB against 140 MB).
+27 MB of peak memory (167 MB against 140 MB). Left running beside the detection threads it cost
+CPU too (frames handed from thread to thread, decoded out of the detecting thread's cache), so
+``mfns solve`` calls ``stop_starting`` once the manifest is loaded: the detection threads decode
+the rest themselves. 63-frame station, 12 interleaved runs at load 4-6: prefetch running
+throughout 1.53 s CPU, 2.00 s wall, 155 MB peak; stopped at the manifest 1.52 s, 1.88 s, 135 MB;
+no prefetch 1.49 s, 1.88 s, 120 MB (10 more runs: 1.57 / 1.55 / 1.49 s CPU, 1.42 / 1.39 / 1.40 s
+wall). Stopped, it keeps the overlap with the imports for a machine with a core free.
 
 Only ``ahead`` frames are held at a time (each about 1.8 MB: the file and its pixels), so memory
 does not grow with the frames. This module needs only the standard library, NumPy and OpenCV
@@ -182,6 +188,7 @@ class ImagePrefetch:
         self._pool = ThreadPoolExecutor(max_workers=max(1, min(workers or os.cpu_count() or 1, 4)),
                                         thread_name_prefix="prefetch")
         self._closed = False
+        self._starting = True
         with self._lock:
             self._fill()
 
@@ -206,7 +213,8 @@ class ImagePrefetch:
 
     def _fill(self) -> None:
         """Start files until ``ahead`` are held or running (caller holds the lock)."""
-        while not self._closed and len(self._pending) < self._ahead and self._next < len(self._queue):
+        while (self._starting and not self._closed and len(self._pending) < self._ahead
+               and self._next < len(self._queue)):
             key = self._queue[self._next]
             self._next += 1
             if key not in self._pending and key not in self._skip:
@@ -242,6 +250,13 @@ class ImagePrefetch:
             return future.result()
         except (Exception, CancelledError):  # noqa: BLE001 - whatever went wrong here, the caller's own read says
             return None
+
+    def stop_starting(self) -> None:
+        """Start no more files: those started are still handed over by ``take``, the rest are read by
+        the caller (e.g. once detection runs in its own threads, which decode a frame where they
+        detect it, while it is in their cache, instead of taking it from another thread)."""
+        with self._lock:
+            self._starting = False
 
     def close(self) -> None:
         """Drop what was not taken and stop the threads (idempotent)."""
