@@ -244,10 +244,11 @@ def check_observability_of_normal(layout: ParameterLayout, A: Array, threshold: 
     dead = [names[i] for i in np.nonzero(norms == 0)[0]]
     if dead:
         raise ObservabilityError(f"unobservable: {', '.join(dead[:6])} (no frame constrains them)")
-    eig, vec = np.linalg.eigh(A / np.outer(norms, norms))
+    scaled = A / np.outer(norms, norms)
+    eig = np.linalg.eigvalsh(scaled)  # the eigenvectors only when refusing: 8.3 -> 3.6 ms at 297 parameters
     ratio = np.sqrt(max(eig[0], 0.0) / eig[-1])
     if ratio < threshold:
-        null = np.abs(vec[:, 0])
+        null = np.abs(np.linalg.eigh(scaled)[1][:, 0])
         worst = [names[i] for i in np.argsort(null)[::-1][:4] if null[i] > 0.1]
         raise ObservabilityError(
             "unobservable with these frames: " + ", ".join(worst)
