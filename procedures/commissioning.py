@@ -511,7 +511,11 @@ def check_camera(station: StationFile, camera_id: str, *, frames: int = 10,
             dropped += int(frame.metadata.get("dropped_retried", 0)) + int(frame.metadata.get("incomplete_discarded", 0))
             got.append(frame)
         elapsed = time.monotonic() - t0
-        rate = len(got) / elapsed if elapsed > 0 else 0.0
+        # frames per second from the intervals between the frames' own timestamps (the device's clock where it
+        # has one): N frames at r frames/s span (N-1)/r s, and a frame already buffered comes back at once, so
+        # N/elapsed overstated it (11.7 frames/s for the simulator's 10 over 3 frames)
+        span = got[-1].timestamp_s - got[0].timestamp_s if len(got) > 1 else 0.0
+        rate = (len(got) - 1) / span if span > 0 else 0.0
         counters = [f.frame_counter for f in got]
         gaps = sum(1 for a, b in zip(counters, counters[1:]) if b != a + 1)
         detail = (f"{len(got)} of {frames} frames in {elapsed:.2f} s ({rate:.1f} frames/s); "

@@ -160,7 +160,9 @@ class SimulatedStation:
 
     def capture(self, camera_id: str, exposure_us: float | None, gain_db: float | None) -> Shot:
         """Render camera ``camera_id``'s view now: the board it sees, at the table's true angles, with
-        the laser's spot when the laser is on."""
+        the laser's spot when the laser is on. Its timestamp is the exposure's start, as a GigE camera's
+        is, not the end of the rendering (which takes longer for a scene not yet cached)."""
+        exposed_at = time.monotonic() - self._t0
         main, aux = self.true_angles()
         C_k_w, r_wk_w = self.lab.camera_pose(camera_id, main, aux)
         spot = (self.lab.laser_spot_w(main, aux)
@@ -180,7 +182,7 @@ class SimulatedStation:
         self.capture_truth[camera_id][counter] = {
             "turntable_deg": None if held else {"main": main, "aux": aux},
             "rvec": rvec.tolist(), "tvec_mm": tvec.tolist(), "held_board": held}
-        return Shot(encode_png(image), counter, time.monotonic() - self._t0, exposure)
+        return Shot(encode_png(image), counter, exposed_at, exposure)
 
     def truth_result(self) -> dict:
         """The scenario's truth as a result document, with the board where the technician has put it now."""
