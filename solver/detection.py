@@ -130,22 +130,32 @@ def to_gray8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.round((f - lo) * (255.0 / (hi - lo))), 0, 255).astype(np.uint8)
 
 
+_REMAP_MAX_COLUMNS = 32_000
+"""cv2.remap refuses maps of 32767 columns or more, so points go in rows of at most this many."""
+
+
+def _remap_points(gray_f: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float32 image at the points (x[i], y[i]) (flat arrays), float32."""
+    n = x.size
+    cols = max(1, min(n, _REMAP_MAX_COLUMNS))
+    rows = -(-n // cols)
+    mapx = np.zeros(rows * cols, np.float32)
+    mapy = np.zeros(rows * cols, np.float32)
+    mapx[:n], mapy[:n] = x, y
+    out = cv2.remap(gray_f, mapx.reshape(rows, cols), mapy.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1)[:n]
+
+
 def _sample(gray_f: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Bilinear samples of a float32 image at points (..., 2), OpenCV pixel convention."""
-    shape = pts.shape[:-1]
-    flat = pts.reshape(-1, 2).astype(np.float32)
-    mapx = np.ascontiguousarray(flat[:, 0].reshape(1, -1))
-    mapy = np.ascontiguousarray(flat[:, 1].reshape(1, -1))
-    out = cv2.remap(gray_f, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(shape).astype(np.float64)
+    flat = pts.reshape(-1, 2)
+    return _remap_points(gray_f, flat[:, 0], flat[:, 1]).reshape(pts.shape[:-1]).astype(np.float64)
 
 
 def _sample_xy(gray_f: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """``_sample`` at points given by their x and y arrays (same shape), float64."""
-    mapx = x.astype(np.float32).reshape(1, -1)
-    mapy = y.astype(np.float32).reshape(1, -1)
-    out = cv2.remap(gray_f, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(x.shape).astype(np.float64)
+    return _remap_points(gray_f, x.reshape(-1), y.reshape(-1)).reshape(x.shape).astype(np.float64)
 
 
 def _edge_distance(points: np.ndarray, width: int, height: int) -> float:

@@ -7,7 +7,7 @@
 | service     | cli (and simulators)                              |
 
 Only tests/, bench/, simulators/ itself and the simulator entry point cli/sim_commands.py may
-import ``simulators``. ``solver`` uses numpy, scipy, OpenCV and pydantic besides the standard
+import ``simulators``. ``solver`` uses numpy, scipy, OpenCV, pydantic and isal (inflate) besides the standard
 library. web/ holds no Python: it talks to the service over HTTP only.
 """
 
@@ -31,7 +31,7 @@ FORBIDDEN = {
 }
 SIMULATOR_ROOMS = {"tests", "bench", "simulators"}
 SIMULATOR_ENTRY_POINTS = {"cli/sim_commands.py"}
-SOLVER_THIRD_PARTY = {"numpy", "scipy", "cv2", "pydantic", "pydantic_core"}
+SOLVER_THIRD_PARTY = {"numpy", "scipy", "cv2", "pydantic", "pydantic_core", "isal"}  # isal: ISA-L's zlib inflate for PNG frames
 
 
 def _package_of(rel: PurePosixPath) -> list[str]:
@@ -91,7 +91,7 @@ def violations(rel: str | PurePosixPath, source: str) -> list[str]:
             found.append(f"{rel}:{line}: only tests/, bench/ and cli/sim_commands.py may import {name}")
         elif room == "solver" and top not in SOLVER_THIRD_PARTY and top != "solver" \
                 and top not in sys.stdlib_module_names and top != "__future__":
-            found.append(f"{rel}:{line}: solver/ may use numpy, scipy, OpenCV and pydantic, not {name}")
+            found.append(f"{rel}:{line}: solver/ may use numpy, scipy, OpenCV, pydantic and isal, not {name}")
     return sorted(set(found))
 
 

@@ -375,3 +375,23 @@ def test_xfit_refinement_refuses_a_corner_where_there_is_none():
 def test_unknown_refinement_refused():
     with pytest.raises(ValueError, match="refinement"):
         detect_board(np.zeros((100, 100), np.uint8), spec(), refine="magic")
+
+
+def test_the_sharpness_of_a_board_with_hundreds_of_edges_is_measured():
+    """cv2.remap refuses maps of 32767 columns or more and the edge-width test samples 138 points an
+    edge: a 15 x 11 board's 304 edges once crashed it. Here 400 edges of one vertical step edge
+    blurred by a known Gaussian: the measured 10-90 % width is the blur's (2.563 σ)."""
+    from solver.detection import _edge_width_px
+
+    sigma = 1.5
+    x = np.arange(400, dtype=np.float64)
+    step = np.where(x < 200, 30.0, 220.0)             # black left of column 200, white right
+    kernel = np.exp(-0.5 * (np.arange(-8, 9) / sigma) ** 2)
+    row = np.convolve(np.pad(step, 8, mode="edge"), kernel / kernel.sum(), mode="valid")
+    gray = np.tile(row, (400, 1)).astype(np.float32)
+    n = 400                                            # edges along x = 199.5, from y to y + 60, black on the left
+    ys = np.linspace(20, 320, n)
+    a = np.stack([np.full(n, 199.5), ys], axis=1)
+    b = np.stack([np.full(n, 199.5), ys + 60.0], axis=1)
+    width = _edge_width_px(gray, a, b, np.ones(n, bool))  # n = (-d_y, d_x) = (-60, 0): towards the black side
+    assert width == pytest.approx(2.563 * sigma, rel=0.1)
