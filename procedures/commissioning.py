@@ -496,6 +496,7 @@ def check_camera(station: StationFile, camera_id: str, *, frames: int = 10,
                              "set the camera's region of interest to the full sensor or correct width/height"))
         camera.configure(exposure_us=cfg.exposure_us, gain_db=cfg.gain_db, strict=False)
         got: list[Frame] = []
+        arrived: list[float] = []  # host monotonic s, when each good frame came
         failed: list[str] = []
         dropped = 0
         t0 = time.monotonic()
@@ -510,12 +511,9 @@ def check_camera(station: StationFile, camera_id: str, *, frames: int = 10,
                 continue
             dropped += int(frame.metadata.get("dropped_retried", 0)) + int(frame.metadata.get("incomplete_discarded", 0))
             got.append(frame)
+            arrived.append(time.monotonic())
         elapsed = time.monotonic() - t0
-        # frames per second from the intervals between the frames' own timestamps (the device's clock where it
-        # has one): N frames at r frames/s span (N-1)/r s, and a frame already buffered comes back at once, so
-        # N/elapsed overstated it (11.7 frames/s for the simulator's 10 over 3 frames)
-        span = got[-1].timestamp_s - got[0].timestamp_s if len(got) > 1 else 0.0
-        rate = (len(got) - 1) / span if span > 0 else 0.0
+        rate = frame_rate_hz(got, arrived)
         counters = [f.frame_counter for f in got]
         gaps = sum(1 for a, b in zip(counters, counters[1:]) if b != a + 1)
         detail = (f"{len(got)} of {frames} frames in {elapsed:.2f} s ({rate:.1f} frames/s); "
@@ -552,6 +550,21 @@ JUMBO_PACKET_BYTES = 9000
 JUMBO_NEEDED_BYTES_PER_S = 0.25 * GIGABIT_WIRE_BYTES_PER_S
 """This project's rule: a camera streaming more than a quarter of a gigabit link (31 MB/s, over 21 000 packets
 a second at 1500 bytes) gets jumbo frames, so the host handles six times fewer packets."""
+
+
+def frame_rate_hz(frames: list[Frame], arrived_s: list[float]) -> float:
+    """Frames per second from the intervals between frames: N frames at r frames/s span (N-1)/r s, and
+    a frame already buffered comes back at once, so N over the elapsed time overstates r (11.7 for the
+    simulator's 10 over 3 frames). The device's timestamps where every frame has one and they increase,
+    else the host's arrival times (``arrived_s``, monotonic s); 0 with fewer than two frames."""
+    if len(frames) < 2:
+        return 0.0
+    stamps = [f.timestamp_s for f in frames]
+    device = (all(f.timestamp_source == "device" for f in frames)
+              and all(b > a for a, b in zip(stamps, stamps[1:])))
+    times = stamps if device else arrived_s
+    span = times[-1] - times[0]
+    return (len(frames) - 1) / span if span > 0 else 0.0
 
 
 def packet_check(dev: str, link: LinkSettings | None, *, frame_bytes: int, measured_rate_hz: float) -> Check:

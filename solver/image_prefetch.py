@@ -147,13 +147,13 @@ def decode_grey8(data: bytes) -> np.ndarray | None:
     rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
     filters, filtered = rows[:, 0], rows[:, 1:]
     if not filters.any():
-        return np.ascontiguousarray(filtered)
+        return np.array(filtered)  # a copy, writable and owned (a one-row image would be a view of the bytes)
     sub = filters == 1
     if sub.all():
         return _unfilter_sub(filtered)
     if not (sub | (filters == 0)).all():
         return None                                       # Up, Average or Paeth rows: OpenCV's
-    image = np.ascontiguousarray(filtered)
+    image = np.array(filtered)
     image[sub] = _unfilter_sub(filtered[sub])
     return image
 

@@ -14,8 +14,14 @@ export function may(role) {
 
 const main = document.getElementById("main");
 let cleanup = [];
-/** Register a function to call when the page is left (close a stream, stop a timer). */
-export function onLeave(fn) { cleanup.push(fn); }
+let routing = 0;
+/** Register a function to call when the page is left (close a stream, stop a timer). ``el``, the
+ * page's element: a page left while it was still loading (``el`` no longer on the screen) has it
+ * called at once, so the streams and timers it started late do not run on behind the next page. */
+export function onLeave(fn, el) {
+  if (el && !el.isConnected) { try { fn(); } catch (e) { console.error(e); } return; }
+  cleanup.push(fn);
+}
 
 function leave() {
   for (const fn of cleanup.splice(0)) { try { fn(); } catch (e) { console.error(e); } }
@@ -26,6 +32,7 @@ export function go(hash) {
 }
 
 function loginPage(message) {
+  routing++;  // a page still loading leaves the login form alone
   leave();
   document.getElementById("nav").hidden = true;
   document.getElementById("who").hidden = true;
@@ -80,7 +87,6 @@ const pages = {
   commission: () => import("./commission.js").then((m) => m.commissionPage),
 };
 
-let routing = 0;
 /** Show the page the address names. A click that comes while an earlier page is still loading
  * wins: the earlier one, when its module or data arrive, leaves the screen alone. */
 export async function route() {

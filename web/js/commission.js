@@ -53,7 +53,7 @@ export async function commissionPage(el, name) {
 
   let timer = null;
   const stopPolling = () => { if (timer) { clearTimeout(timer); timer = null; } };
-  onLeave(stopPolling);
+  onLeave(stopPolling, el);
 
   function show(report) {
     const running = report.state === "running";

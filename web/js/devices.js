@@ -112,5 +112,5 @@ export async function devicesPage(el, name) {
     },
     onState: (s, e) => { if (s === "error" && e) box.error(e); },
   });
-  onLeave(() => { devStream.close(); views.forEach((v) => v.stop()); });
+  onLeave(() => { devStream.close(); views.forEach((v) => v.stop()); }, el);
 }

@@ -980,7 +980,7 @@ export async function runPage(el, runId) {
   const poll = setInterval(() => { if (!TERMINAL.has(st.state)) refresh(); }, 5000);
   const tick = setInterval(() => { if (st.clock.running) { renderOverall(); screen?.update(); } }, 1000);  // the time left counts down
   loadTypical();
-  onLeave(() => { runStream.close(); devStream.close(); clearInterval(poll); clearInterval(tick); screen?.stop?.(); });
+  onLeave(() => { runStream.close(); devStream.close(); clearInterval(poll); clearInterval(tick); screen?.stop?.(); }, el);
 }
 
 /** A worst-σ / target ratio for the page: 3 significant figures (5.13, 27.1, 3933). */

@@ -45,7 +45,7 @@ export async function runsPage(el) {
     box, table);
   await load();
   const timer = setInterval(() => { if (!table.contains(document.activeElement)) load().catch(() => {}); }, 5000);
-  onLeave(() => clearInterval(timer));
+  onLeave(() => clearInterval(timer), el);
 }
 
 export async function newRunPage(el) {

@@ -48,5 +48,5 @@ export async function schedulePage(el) {
   await load();
   // refreshed while nobody is using the page's controls (a refresh would move the keyboard focus)
   const timer = setInterval(() => { if (!host.contains(document.activeElement)) load().catch((e) => box.error(e)); }, 5000);
-  onLeave(() => clearInterval(timer));
+  onLeave(() => clearInterval(timer), el);
 }
