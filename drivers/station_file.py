@@ -239,4 +239,21 @@ def dump_station(station: StationFile) -> str:
     return "\n".join(table("", data)) + "\n"
 
 
-__all__ = ["StationFile", "StationFileError", "load_station", "parse_station", "dump_station"]
+def with_camera_settings(text: str, settings: dict[str, dict[str, float]]) -> str:
+    """The station file's TOML ``text`` with each named camera's keys set (``{camera: {"exposure_us":
+    ..., "gain_db": ...}}``; a None leaves the key as it is) and everything else as the lab wrote it: comments, order, layout,
+    relative paths (tomlkit edits the document in place; dump_station would write it anew)."""
+    import tomlkit
+
+    doc = tomlkit.parse(text)
+    cameras = doc.get("cameras")
+    for cid, values in settings.items():
+        if cameras is None or cid not in cameras:
+            raise StationFileError(f"station file: no [cameras.{cid}] to write {', '.join(values)} to")
+        for key, value in values.items():
+            if value is not None:  # None: not set, the file's own value (or its absence) stays
+                cameras[cid][key] = value
+    return tomlkit.dumps(doc)
+
+
+__all__ = ["StationFile", "StationFileError", "load_station", "parse_station", "dump_station", "with_camera_settings"]

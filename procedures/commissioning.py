@@ -679,43 +679,33 @@ def propose_camera_setup(sf: StationFile) -> dict:
     return {"proposals": proposals, "lines": lines, "station": sf.model_copy(update={"cameras": updated})}
 
 
-def _as_written(sf: StationFile, path) -> StationFile:  # noqa: ANN001 - a Path
-    """``sf`` with its turntable profile and accelerometer dialect as the file at ``path`` names them: a path
-    relative to the station file stays relative (load_station resolved it), so the folder can still move."""
-    import tomllib
-
-    raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    profile = (raw.get("turntable") or {}).get("profile")
-    if isinstance(profile, str) and Path(sf.turntable.profile) == (path.parent / profile).resolve():
-        sf = sf.model_copy(update={"turntable": sf.turntable.model_copy(update={"profile": profile})})
-    dialect = (raw.get("accelerometer") or {}).get("dialect")
-    if (isinstance(dialect, str) and sf.accelerometer is not None
-            and Path(sf.accelerometer.dialect) == (path.parent / dialect).resolve()):
-        sf = sf.model_copy(update={"accelerometer": sf.accelerometer.model_copy(update={"dialect": dialect})})
-    return sf
-
-
 def setup_cameras_in_file(path) -> dict:  # noqa: ANN001 - a str or Path
     """Propose each camera's exposure and gain (:func:`propose_camera_setup`) and write them to the station
     file at ``path`` (the previous file kept as ``path.bak``). Returns ``{"proposals": {camera: {...}},
     "lines": [what was done, one line per camera], "station": the station file written}``."""
     import shutil
 
-    from drivers.station_file import dump_station, load_station
+    from drivers.station_file import load_station, with_camera_settings
 
     path = Path(path)
     found = propose_camera_setup(load_station(path))
     if found["proposals"]:
-        found["station"] = _as_written(found["station"], path)
+        proposed = found["station"].cameras
+        # only these keys change: the lab's comments, layout and relative paths stay as written
+        text = with_camera_settings(path.read_text(encoding="utf-8"), {
+            cid: {"exposure_us": proposed[cid].exposure_us, "gain_db": proposed[cid].gain_db}
+            for cid in found["proposals"]})
         shutil.copyfile(path, path.with_name(path.name + ".bak"))
         # written beside it, then renamed over it: a write that fails half way (a full disk) leaves the file
         # as it was, never a truncated station file the next start cannot read
         tmp = path.with_name(path.name + ".tmp")
         try:
-            tmp.write_text(dump_station(found["station"]), encoding="utf-8")
+            tmp.write_text(text, encoding="utf-8")
+            load_station(tmp)  # what is written must load, before it replaces the file
             tmp.replace(path)
         finally:
             tmp.unlink(missing_ok=True)
+        found["station"] = load_station(path)
         found["lines"].append(f"wrote {path} (previous file: {path.name}.bak)")
     return found
 

@@ -386,3 +386,36 @@ def test_a_check_abandoned_while_it_looks_for_the_board_closes_the_camera_it_ope
         await asyncio.to_thread(closed.wait, 10)
     asyncio.run(abandon())
     assert closed.is_set()
+
+
+def test_camera_setup_keeps_the_station_files_comments_and_layout(station_path, tmp_path, monkeypatch):
+    """The lab's comments and layout survive camera set-up: only the proposed camera's exposure_us and
+    gain_db lines change, everything else is the file as written (it used to be rewritten from the model,
+    comments gone, and only the .bak kept them)."""
+    import procedures.commissioning as commissioning
+
+    text = station_path.read_text()
+    head = f"[cameras.{BOARD_CAMERA}]"
+    assert head in text
+    commented = ("# Lab 3, bench B: the MFNS station. Ask Dana before changing the turntable section.\n"
+                 + text.replace(head, f"# camera {BOARD_CAMERA}: lens 16 mm, focus locked 2026-12-01\n{head}"))
+    path = tmp_path / "station.toml"
+    path.write_text(commented)
+    sf = load_station(path)
+    cameras = {**sf.cameras, BOARD_CAMERA: sf.cameras[BOARD_CAMERA].model_copy(update={"exposure_us": 4321.5,
+                                                                                         "gain_db": 1.25})}
+    monkeypatch.setattr(commissioning, "propose_camera_setup", lambda s: {
+        "proposals": {BOARD_CAMERA: {"exposure_us": 4321.5, "gain_db": 1.25}}, "lines": [],
+        "station": s.model_copy(update={"cameras": cameras})})
+    done = setup_cameras_in_file(path)
+    after = path.read_text()
+    assert after.startswith("# Lab 3, bench B") and f"# camera {BOARD_CAMERA}: lens 16 mm" in after
+    import difflib
+
+    diff = [d for d in difflib.ndiff(commented.splitlines(), after.splitlines()) if d[:2] in ("- ", "+ ")]
+    assert diff and all(d[2:].split("=")[0].strip() in ("exposure_us", "gain_db") for d in diff), diff
+    assert "+ exposure_us = 4321.5" in diff and "+ gain_db = 1.25" in diff
+    reread = load_station(path)
+    assert reread.cameras[BOARD_CAMERA].exposure_us == 4321.5 and reread.cameras[BOARD_CAMERA].gain_db == 1.25
+    assert reread.model_dump(exclude={"cameras"}) == sf.model_dump(exclude={"cameras"})
+    assert done["station"].cameras[BOARD_CAMERA].exposure_us == 4321.5
