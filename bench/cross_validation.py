@@ -21,7 +21,7 @@ image i added (pairs where it is not positive are left out and counted): a consi
 an independent one. The split halves at seeds 10-49 are independent of the check's one constant
 (solver.intrinsics.CLUSTER_TEST_LEVEL, chosen on seeds 0-9 and 50-99).
 
-``--data synthetic``: known truth and independent corner noise (:func:`synthetic_views`, opencv-left's
+``--data synthetic``: known truth and independent corner noise (simulators.plain_views.synthetic_views, opencv-left's
 geometry made up), where the formal σ is right by construction and the check should stay quiet:
 RMS((θ - truth)/σ) of the 13-view calibrations and of their 6/7 halves, and how often σ was
 inflated (seeds 0-99 chose the constant: report from 100). ``--sag-mm 0.5`` bends each view's
@@ -51,6 +51,7 @@ from solver.detection import detect_many  # noqa: E402
 from solver.intrinsics import calibrate_intrinsics, intrinsics_covariance  # noqa: E402
 from solver.model import distort_project  # noqa: E402
 from solver.uncertainty import mean_frames_projection_uncertainty, rays  # noqa: E402
+from simulators.plain_views import K as SYNTHETIC_K, synthetic_views  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 KEYS = ("fx", "fy", "cx", "cy")
@@ -217,34 +218,6 @@ def leave_one_image_out(name: str, views: dict, size: tuple[int, int], how_sigma
         print(f"{name:12} leave-one-image-out ({len(views)} images), σ {how_sigma}, {label}: RMS (θ_(i)-θ)/√(σ_(i)²-σ²) "
               + "  ".join(f"{k} {v:.2f}" for k, v in rms.items())
               + (f" ({bad} pairs with σ_(i) <= σ left out)" if bad else "") + f"; {_verdict(list(rms.values()))}")
-
-
-SYNTHETIC_K = np.array([[533.0, 0.0, 342.0], [0.0, 533.2, 235.0], [0.0, 0.0, 1.0]])
-SYNTHETIC_DIST = np.array([-0.28, 0.1, 0.001, -0.0005, 0.0])
-
-
-def synthetic_views(seed: int, noise_px: float = 0.1, n_views: int = 13, sag_mm: float = 0.0) -> dict:
-    """opencv-left's geometry made up: 13 views of a 9 x 6, 25 mm board at 330-480 mm, tilted up to
-    ±0.6 rad, all corners inside 640 x 480, a camera like its (fx 533, k1 -0.28), and independent
-    Gaussian corner noise of ``noise_px`` per coordinate: what the formal σ assumes. ``sag_mm``:
-    each view's board bent by its own random sag (solver/board_shape.py's, 1σ ``sag_mm`` at the
-    centre) and calibrated flat, an error all corners of a view share."""
-    from solver.board_shape import BoardExtent, warp
-
-    rng = np.random.default_rng(seed)
-    obj = CheckerboardSpec(inner_corners=(9, 6), square_mm=25.0).object_points()
-    extent = BoardExtent.of([obj])
-    out = {}
-    while len(out) < n_views:
-        rvec = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3)])
-        R = cv2.Rodrigues(rvec)[0]
-        t = -R @ np.array([100.0, 62.5, 0]) + np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(330, 480)])
-        bent = warp(obj, rng.normal(0.0, sag_mm, 2), extent) if sag_mm else obj
-        img = cv2.projectPoints(bent, rvec, t, SYNTHETIC_K, SYNTHETIC_DIST)[0].reshape(-1, 2)
-        if img.min() < 5 or img[:, 0].max() > 635 or img[:, 1].max() > 475:
-            continue
-        out[f"v{len(out)}"] = (obj, img + rng.normal(0, noise_px, img.shape))
-    return out
 
 
 def synthetic(seeds: range, how_sigma: str, sag_mm: float = 0.0) -> None:

@@ -3,38 +3,14 @@ unbiased on independent corner noise, covering the truth when errors are shared 
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
-from solver.board_shape import BoardExtent, warp
-from solver.dataset import CheckerboardSpec
+from simulators.plain_views import IMAGE_SIZE, TRUTH, synthetic_views
 from solver.intrinsics import calibrate_intrinsics, cluster_test_scales, view_cluster_ratios
 
-K = np.array([[533.0, 0.0, 342.0], [0.0, 533.2, 235.0], [0.0, 0.0, 1.0]])
-DIST = np.array([-0.28, 0.1, 0.001, -0.0005, 0.0])
-TRUTH = {"fx": 533.0, "fy": 533.2, "cx": 342.0, "cy": 235.0}
-SIZE = (640, 480)
-
-
-def _views(seed: int, noise_px: float = 0.1, sag_mm: float = 0.0, n_views: int = 13) -> dict:
-    """opencv-left's geometry made up (bench/cross_validation.py's synthetic set); with ``sag_mm``
-    each view's board bent by its own random sag (1σ ``sag_mm`` at the centre), an error every
-    corner of that view shares and no pose absorbs, while the calibration takes the board flat."""
-    rng = np.random.default_rng(seed)
-    obj = CheckerboardSpec(inner_corners=(9, 6), square_mm=25.0).object_points()
-    extent = BoardExtent.of([obj])
-    out = {}
-    while len(out) < n_views:
-        rvec = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3)])
-        R = cv2.Rodrigues(rvec)[0]
-        t = -R @ np.array([100.0, 62.5, 0]) + np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(330, 480)])
-        bent = warp(obj, rng.normal(0.0, sag_mm, 2), extent) if sag_mm else obj
-        img = cv2.projectPoints(bent, rvec, t, K, DIST)[0].reshape(-1, 2)
-        if img.min() < 5 or img[:, 0].max() > 635 or img[:, 1].max() > 475:
-            continue
-        out[f"v{len(out)}"] = (obj, img + rng.normal(0, noise_px, img.shape))
-    return out
+SIZE = IMAGE_SIZE
+_views = synthetic_views
 
 
 def test_cluster_ratios_are_unbiased_and_quiet_on_independent_noise():
