@@ -178,6 +178,17 @@ def settle(measure, target: float, timeout_s: float = 30.0) -> float:  # noqa: A
     return value
 
 
+def fds_bound(baseline_fds: int) -> float:
+    """The most open files the service may hold after a burst, against its ``baseline_fds``: 10 % more, and
+    at least the store's idle connections on top (each SQLite connection in WAL mode holds the database,
+    its -wal and its -shm: 3 files; the bounded pool keeps up to MAX_IDLE of them), so a pool that kept
+    one more idle connection than at the baseline is not taken for a leak (the leak of issue 14 was
+    about 75 files a burst)."""
+    from procedures.store import SqliteRunStore
+
+    return baseline_fds + max(0.1 * baseline_fds, 3 * SqliteRunStore.MAX_IDLE)
+
+
 @dataclass
 class SoakFigures:
     baseline_fds: int = 0
@@ -222,7 +233,7 @@ def soak(url: str, pid: int, paths: list[str], stream_path: str, *, bursts: int 
         figures.statuses += b.statuses + s.statuses
         figures.errors += b.errors + s.errors
         time.sleep(idle_s)
-        fds = settle(lambda: open_fds(pid), 1.1 * figures.baseline_fds, timeout_s=10.0)
+        fds = settle(lambda: open_fds(pid), fds_bound(figures.baseline_fds), timeout_s=10.0)
         rss = settle(lambda: rss_kb(pid), 1.1 * figures.baseline_rss_kb, timeout_s=2.0)
         row = {"burst": k + 1, "fds": fds, "rss_kb": rss, "threads": threads(pid),
                "5xx": len(b.server_errors) + len(s.server_errors), "errors": len(b.errors) + len(s.errors),

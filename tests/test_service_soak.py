@@ -23,7 +23,7 @@ from drivers.station_file import dump_station
 from service_helpers import free_port, wait_for
 from simulators.scene import load_scenario
 from simulators.station import StationThread
-from soak_client import SOAK_TOKEN, soak, start_service, wait_up
+from soak_client import SOAK_TOKEN, fds_bound, soak, start_service, wait_up
 
 CAPTURING = {"skip": ["levelling", "laser_alignment", "free_frames"], "turntable_frames_per_camera": 100}
 
@@ -75,7 +75,7 @@ def test_twenty_bursts_and_dropped_streams_while_a_run_captures_leave_nothing_be
     assert figures.server_errors == 0 and not figures.errors, (figures.server_errors, figures.errors[:3])
     assert set(figures.statuses) <= {200, 404}
     for row in figures.after:
-        assert row["fds"] <= 1.1 * figures.baseline_fds, row
+        assert row["fds"] <= fds_bound(figures.baseline_fds), row
         assert row["rss_kb"] <= 1.1 * figures.baseline_rss_kb, row
     assert run["state"] in ("running", "done"), run["message"]  # it captured all along, untroubled
     assert frames > 0
