@@ -340,6 +340,23 @@ def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier:
     are dropped. Computed in the W columns: (I - B Bᵀ)^-p = I + B U diag(((1 - μ)^-p - 1)/μ) Uᵀ Bᵀ
     with B = V_f L, L Lᵀ = Σ_ff, U diag(μ) Uᵀ = Bᵀ B.
     """
+    rows = np.arange(layout.size) if params is None else np.asarray(params)
+    D = np.zeros((len(layout.frames), len(rows)))
+    for f, cl, V, r, B, U, mu in _frame_blocks(layout, x, sigma_px, inlier, covariance):
+        g = V.T @ r + V.T @ (B @ (U @ (_leverage_coef(mu, power) * (U.T @ (B.T @ r)))))
+        D[f] = covariance[np.ix_(rows, cl)] @ g
+    return D
+
+
+def _leverage_coef(mu: Array, power: float) -> Array:
+    """((1 - μ)^-power - 1)/μ of the leverage eigenvalues μ (0 where μ is 1: directions only the frame fixes)."""
+    safe = np.clip(mu, 1e-12, 1.0 - 1e-6)
+    return np.where(mu > 1.0 - 1e-6, 0.0, np.where(mu < 1e-12, power, np.expm1(-power * np.log1p(-safe)) / safe))
+
+
+def _frame_blocks(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array):
+    """Per frame f: (f, its columns cl, V_f, r_f, B = V_f L with L Lᵀ = Σ_ff, U and μ of Bᵀ B = U diag(μ) Uᵀ)
+    (:func:`frame_influences`)."""
     scale = corner_row_scale(layout, sigma_px)
     keep = np.concatenate([np.repeat(inlier, 2), np.ones(2 * len(layout.tt_frames), dtype=bool)])
     r_all = layout.residuals(x, 1.0) * scale * keep
@@ -349,8 +366,6 @@ def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier:
     tt_pos = np.full(len(layout.frames), -1)
     tt_pos[layout.tt_frames] = np.arange(len(layout.tt_frames))
     inv_sr = 1.0 / layout.options.reading_sigma_arcsec
-    rows = np.arange(layout.size) if params is None else np.asarray(params)
-    D = np.zeros((len(layout.frames), len(rows)))
     for c, cols, vals in layout.jacobian_blocks(x, 1.0):
         frame = layout.corner_frame[c]
         starts = np.r_[0, np.flatnonzero(np.diff(frame)) + 1]
@@ -368,13 +383,39 @@ def frame_influences(layout: ParameterLayout, x: Array, sigma_px: Array, inlier:
             ev, Q = np.linalg.eigh(covariance[np.ix_(cl, cl)])
             B = V @ (Q * np.sqrt(np.clip(ev, 0.0, None)))
             mu, U = np.linalg.eigh(B.T @ B)
-            mu = np.clip(mu, 0.0, 1.0)
-            safe = np.clip(mu, 1e-12, 1.0 - 1e-6)
-            coef = np.where(mu > 1.0 - 1e-6, 0.0,
-                            np.where(mu < 1e-12, power, np.expm1(-power * np.log1p(-safe)) / safe))
-            g = V.T @ r + V.T @ (B @ (U @ (coef * (U.T @ (B.T @ r)))))
-            D[f] = covariance[np.ix_(rows, cl)] @ g
-    return D
+            yield f, cl, V, r, B, U, np.clip(mu, 0.0, 1.0)
+
+
+def clustered_score_gram(layout: ParameterLayout, x: Array, sigma_px: Array, inlier: Array, covariance: Array,
+                         params: Array) -> Array:
+    """(F p, F p), p = len(``params``): E[g_f g_gᵀ] of the CR2 scores of :func:`frame_clustered_covariance`
+    (g_f its frame f's row, restricted to ``params``) when the corner errors are independent at the formal
+    σ, to first order (exact for a linear model with Gaussian errors), for :func:`systematic_check`'s
+    effective degrees of freedom.
+
+    With weighted errors e ~ N(0, I), r = (I - J Σ Jᵀ) e, so g_f = Σ_R· V_fᵀ (I - H_f)^-½ r_f is linear in e
+    and E[g_f g_gᵀ] = δ_fg Z_fᵀ Z_f - L_fᵀ Σ L_g with Z_f = (I - H_f)^-½ V_f Σ_·R and L_f = V_fᵀ Z_f. Its
+    diagonal blocks add up to the formal Σ_RR (what makes CR2 unbiased); their spread over the frames, and
+    the off-diagonal blocks, say how far the clustered covariance scatters about it.
+    """
+    rows = np.asarray(params)
+    p, F = len(rows), len(layout.frames)
+    Z2 = np.zeros((F, p, p))
+    Ls: list[tuple[int, Array, Array]] = []
+    LS = np.zeros((F * p, layout.size))                  # rows f: L_fᵀ Σ_cl·
+    for f, cl, V, _r, B, U, mu in _frame_blocks(layout, x, sigma_px, inlier, covariance):
+        Y = V @ covariance[np.ix_(cl, rows)]
+        Z = Y + B @ (U @ (_leverage_coef(mu, 0.5)[:, None] * (U.T @ (B.T @ Y))))
+        Z2[f] += Z.T @ Z
+        L = V.T @ Z
+        Ls.append((f, cl, L))
+        LS[f * p:(f + 1) * p] += L.T @ covariance[cl]
+    gram = np.zeros((F * p, F * p))
+    for f, cl, L in Ls:
+        gram[:, f * p:(f + 1) * p] -= LS[:, cl] @ L
+    for f in range(F):
+        gram[f * p:(f + 1) * p, f * p:(f + 1) * p] += Z2[f]
+    return 0.5 * (gram + gram.T)
 
 
 SYSTEMATIC_LEVEL = 0.01
@@ -384,7 +425,7 @@ SYSTEMATIC_OFFSETS = (9, 10, 11)
 """Where in a camera's block the test looks: C_k^b's rotation about the body axes X_b, Y_b, Z_b."""
 
 
-def chi2_upper_quantile(dof: int, level: float) -> float:
+def chi2_upper_quantile(dof: float, level: float) -> float:
     """The χ² value with ``dof`` degrees of freedom exceeded with probability ``level``, by Wilson and
     Hilferty's cube-root normal approximation (within 0.22 % of SciPy's chdtri for dof >= 3 at level 0.01):
     the solve path stays free of SciPy (its start-up)."""
@@ -402,11 +443,13 @@ class SystematicCheck:
     ratio: dict[str, float]
     """√(tr(Σ_formal⁻¹ Σ_frames) / 3) over C_k^b's rotation, Σ_frames the frame-clustered covariance:
     about 1 when σ is honest at the level of frames."""
-    dof: dict[str, int]
-    """Degrees of freedom of the camera's test: 3 x (its turntable frames - 1)."""
+    dof: dict[str, float]
+    """Effective degrees of freedom of the camera's test: Pearson's three-moment h of its null
+    distribution (:func:`systematic_check`), 3 (n - 1) for n frames of equal information."""
     station_ratio: float
     """The same pooled over the cameras (each weighed by its dof)."""
-    station_dof: int
+    station_dof: float
+    """The same of the station's pooled test."""
     factor: dict[str, tuple[float, float, float]]
     """Per camera, reported σ / formal σ of the rotation about X_b, Y_b, Z_b (1 where not inflated)."""
     level: float = SYSTEMATIC_LEVEL
@@ -420,41 +463,96 @@ class SystematicCheck:
                 "inflated": sorted(c for c, f in self.factor.items() if max(f) > 1.0)}
 
 
+def _block_diag(blocks: list[Array]) -> Array:
+    n = sum(len(b) for b in blocks)
+    out, i = np.zeros((n, n)), 0
+    for b in blocks:
+        out[i:i + len(b), i:i + len(b)] = b
+        i += len(b)
+    return out
+
+
+def _null_moments(gram: Array, whiten: Array, cols: list[int], p: int) -> tuple[float, float, float]:
+    """(tr M, tr M², tr M³) of T = Σ_f g_fᵀ W g_f, W = whitenᵀ whiten and g_f the ``cols`` of frame f's p
+    scores in ``gram`` (:func:`clustered_score_gram`): with Gaussian errors T is the quadratic form
+    Σ_i λ_i z_i² over the eigenvalues λ of M, the whitened gram of those columns over all frames, so its
+    mean, half its variance and an eighth of its third central moment are these traces."""
+    F = gram.shape[0] // p
+    sel = (np.arange(F)[:, None] * p + np.asarray(cols)[None, :]).ravel()
+    c = len(cols)
+    M = np.matmul(whiten, gram[np.ix_(sel, sel)].reshape(F, c, F * c)).reshape(F * c * F, c) @ whiten.T
+    M = M.reshape(F * c, F * c)
+    M3 = np.sum((M.astype(np.float32) @ M.astype(np.float32)) * M)     # single precision: half the time
+    return float(np.trace(M)), float(np.sum(M * M)), max(float(M3), 1e-300)
+
+
+def _pearson(moments: tuple[float, float, float]) -> tuple[float, float, float]:
+    """(h, E[T], scale) of Pearson's three-moment fit T ≈ E[T] + scale (χ²_h - h), h = (tr M²)³ / (tr M³)²
+    and scale = √(tr M² / h): it matches T's mean, variance and skewness. With all λ equal (frames of equal
+    information) h is their number, 3F, and the test is the χ² one; unequal λ give a smaller h and a longer
+    tail. (Satterthwaite's two-moment h = (tr M)² / tr M² has the right variance but too short a tail: on 40
+    simulated stations its 1 % test rejected 1.5 % of the exact distribution Σ λ_i z_i², this one 1.03 %.)"""
+    k1, k2, k3 = moments
+    h = k2 ** 3 / k3 ** 2
+    return h, k1, float(np.sqrt(k2 / h))
+
+
 def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Array,
-                     level: float = SYSTEMATIC_LEVEL) -> tuple[Array, SystematicCheck]:
+                     level: float = SYSTEMATIC_LEVEL, gram: Array | None = None) -> tuple[Array, SystematicCheck]:
     """The covariance with the cameras' rotation σ raised to the frame-clustered one's where the
     frames disagree beyond chance (``clustered``: :func:`frame_clustered_covariance`; only its
     rotation blocks are read).
 
     Per camera k, over the rotation of C_k^b (``SYSTEMATIC_OFFSETS``), A and C the formal and the
-    clustered 3x3 blocks: s_k² = tr(A⁻¹ C) / 3; if σ is honest, dof_k·s_k² is about χ² with dof_k =
-    3 (n_k - 1) for the camera's n_k turntable frames (the frames that fix C_k^b). Two tests at
-    ``level``: the camera's own, and the station's, Σ dof_k s_k² against χ² with Σ dof_k (corner
+    clustered 3x3 blocks: s_k² = tr(A⁻¹ C) / 3. If σ is honest, T_k = 3 s_k² is a quadratic form in the
+    corner errors whose mean (3), variance and skewness ``gram`` (:func:`clustered_score_gram`) gives;
+    T_k is tested as E + scale_k (χ²_h - h) with Pearson's three-moment h_k (``dof``, :func:`_pearson`):
+    h = 3 (n - 1) for n frames of equal information, less when a few frames carry most of it (their
+    scatter is then a sum of few terms, with a long tail). The nominal 3 (n_k - 1) over the camera's
+    n_k turntable frames, the check's first form (what is used without ``gram``), ignored how unequal
+    the frames are and raised false alarms: on 20 simulated stations of scenario paper with
+    independent corner noise it inflated 4 of 60 cameras, Satterthwaite's two-moment dof 2, this 1
+    (scenario random: 0 of 60 with each). Two tests at ``level``: the camera's own, and the station's,
+    Σ_k T_k / scale_k, with its own three moments from ``gram`` (the cameras share the turntable's
+    poses, so their T_k correlate; without ``gram`` Σ_k dof_k s_k² against χ² with Σ_k dof_k): corner
     errors correlated within frames come from the detector, the optics and the board, which the
-    cameras of a station share; pooled, the test has three times the degrees of freedom). A camera
-    whose test or whose station's test rejects gets its block raised to the larger of the two in
-    every direction, T = A^½ U max(M, 1) Uᵀ A^½ with U M Uᵀ = A^-½ C A^-½: only the directions the
+    cameras of a station share, and pooled the test has more degrees of freedom. A camera whose test
+    or whose station's test rejects gets its block raised to the larger of the two in every
+    direction, T = A^½ U max(M, 1) Uᵀ A^½ with U M Uᵀ = A^-½ C A^-½: only the directions the
     frames disagree on grow, by what they say, with no tuned multiplier. The inflated rotations R of
     all cameras are mapped at once, θ_R -> S θ_R with S_k A_k S_kᵀ = T_k, and every other parameter is
     carried along by its regression on them: Σ + G (S A_R Sᵀ - A_R) Gᵀ, G = Σ_·R A_R⁻¹ (as
     solver.intrinsics.inflate_along does for one block). Else the formal covariance is kept.
     """
     ratio, dof, factor, stat = {}, {}, {}, {}
-    blocks = {}
+    blocks, whiten, pooled = {}, [], {}
+    p = 3 * len(layout.camera_ids)
     for k, cam in enumerate(layout.camera_ids):
         idx = [layout.camera_offset(k) + o for o in SYSTEMATIC_OFFSETS]
         A, C = covariance[np.ix_(idx, idx)], clustered[np.ix_(idx, idx)]
         ev, Q = np.linalg.eigh(A)
         half, inv_half = (Q * np.sqrt(ev)) @ Q.T, (Q / np.sqrt(ev)) @ Q.T
         m, U = np.linalg.eigh(inv_half @ C @ inv_half)
-        n_k = int(np.sum(layout.frame_camera[layout.tt_frames] == k))
-        dof[cam] = len(idx) * max(n_k - 1, 1)
         s2 = max(float(np.sum(m)) / len(idx), 0.0)
-        ratio[cam], stat[cam] = float(np.sqrt(s2)), s2 * dof[cam]
+        ratio[cam] = float(np.sqrt(s2))
+        if gram is None:
+            n_k = int(np.sum(layout.frame_camera[layout.tt_frames] == k))
+            h, mean, scale = float(len(idx) * max(n_k - 1, 1)), float(len(idx)), len(idx) / (len(idx) * max(n_k - 1, 1))
+        else:
+            h, mean, scale = _pearson(_null_moments(gram, inv_half, [3 * k + j for j in range(3)], p))
+        dof[cam] = h
+        stat[cam] = h + (s2 * len(idx) - mean) / scale      # about χ²_h, T = tr(A⁻¹ C) = 3 s²
+        whiten.append(inv_half / np.sqrt(scale))
+        pooled[cam] = s2 * len(idx) / scale
         factor[cam] = (1.0, 1.0, 1.0)
         blocks[cam] = (idx, A, half @ (U * np.sqrt(np.maximum(m, 1.0))) @ U.T @ inv_half)   # S A Sᵀ = T
-    station_dof = int(sum(dof.values()))
-    station = sum(stat.values()) > chi2_upper_quantile(station_dof, level)
+    if gram is None:
+        station_dof, station_stat = float(sum(dof.values())), sum(stat.values())
+    else:   # Σ_k T_k / scale_k: the cameras share the turntable's poses, so their T_k correlate
+        h, mean, scale = _pearson(_null_moments(gram, _block_diag(whiten), list(range(p)), p))
+        station_dof = h
+        station_stat = h + (sum(pooled.values()) - mean) / scale
+    station = station_stat > chi2_upper_quantile(station_dof, level)
     rows: list[int] = []
     maps: list[Array] = []
     for cam in layout.camera_ids:
@@ -463,7 +561,8 @@ def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Arra
             factor[cam] = tuple(float(v) for v in np.sqrt(np.diag(S @ A @ S.T) / np.diag(A)))
             rows += idx
             maps.append(S)
-    check = SystematicCheck(ratio=ratio, dof=dof, station_ratio=float(np.sqrt(sum(stat.values()) / station_dof)),
+    check = SystematicCheck(ratio=ratio, dof=dof,
+                            station_ratio=float(np.sqrt(sum(dof[c] * ratio[c] ** 2 for c in ratio) / sum(dof.values()))),
                             station_dof=station_dof, factor=factor, level=level)
     if not rows:
         return covariance, check
@@ -527,7 +626,8 @@ def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
         rot = [layout.camera_offset(k) + o for k in range(K) for o in SYSTEMATIC_OFFSETS]
         clustered = np.zeros_like(formal)
         clustered[np.ix_(rot, rot)] = frame_clustered_covariance(layout, x, sigma_cam, inlier, formal, rot)
-        covariance, check = systematic_check(layout, formal, clustered)
+        gram = clustered_score_gram(layout, x, sigma_cam, inlier, formal, rot)
+        covariance, check = systematic_check(layout, formal, clustered, gram=gram)
         inflated = {c: f for c, f in check.factor.items() if max(f) > 1.0}
         if inflated:
             warnings.append("σ of C_k^b's rotation inflated by the frame-level check (its frames disagree "
@@ -555,6 +655,6 @@ def reading_corrections_arcsec(solution: JointSolution) -> dict[str, tuple[float
 
 
 __all__ = ["JointSolution", "SystematicCheck", "frame_clustered_covariance", "frame_influences", "solve_joint",
-           "systematic_check", "check_observability", "check_observability_of_normal",
+           "systematic_check", "clustered_score_gram", "check_observability", "check_observability_of_normal",
            "inlier_covariance", "reading_corrections_arcsec"]
 

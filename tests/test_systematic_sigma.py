@@ -152,3 +152,68 @@ def test_the_sidecar_keeps_the_formal_sigma_and_budgets_the_added_part():
         b = row["budget"]
         assert np.sqrt(b["corner_noise"] ** 2 + b["turntable_readings"] ** 2 + b["corner_correlated"] ** 2) == \
             pytest.approx(s, rel=1e-6, abs=1e-12)
+
+
+def toy_gram(J_frames: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """A linear model y = J θ + e, e ~ N(0, I), its rows grouped in frames: (Σ, the exact E[g_f g_gᵀ] of
+    the CR2 scores g_f = Σ J_fᵀ (I - H_f)^-½ r_f, the per-frame maps e -> g_f), by brute force."""
+    J = np.vstack(J_frames)
+    S = np.linalg.inv(J.T @ J)
+    M = np.eye(len(J)) - J @ S @ J.T                      # r = M e
+    maps, start = [], 0
+    for Jf in J_frames:
+        n = len(Jf)
+        ev, Q = np.linalg.eigh(np.eye(n) - Jf @ S @ Jf.T)
+        maps.append(S @ Jf.T @ (Q / np.sqrt(ev)) @ Q.T @ M[start:start + n])
+        start += n
+    G = np.vstack(maps)
+    return S, G @ G.T, maps
+
+
+def test_the_effective_dof_counts_the_frames_and_their_balance():
+    """Frames of equal information: h is 3 (F - 1), the nominal count; one frame carrying most of
+    the information: h falls, and Pearson's fit matches the true 99 % quantile and mean of T."""
+    from solver.joint import _null_moments, _pearson
+
+    F = 8
+    equal = [np.eye(3) for _ in range(F)]
+    S, gram, _ = toy_gram(equal)
+    ev, Q = np.linalg.eigh(S)
+    h, mean, scale = _pearson(_null_moments(gram, (Q / np.sqrt(ev)) @ Q.T, [0, 1, 2], 3))
+    assert h == pytest.approx(3 * (F - 1), rel=1e-5) and mean == pytest.approx(3.0, rel=1e-9)
+
+    rng = np.random.default_rng(3)
+    unequal = [rng.normal(size=(4, 3)) * (6.0 if f == 0 else 1.0) for f in range(F)]
+    S, gram, maps = toy_gram(unequal)
+    ev, Q = np.linalg.eigh(S)
+    h, mean, scale = _pearson(_null_moments(gram, (Q / np.sqrt(ev)) @ Q.T, [0, 1, 2], 3))
+    assert h < 0.6 * 3 * (F - 1)
+    assert mean == pytest.approx(3.0, rel=1e-9)           # CR2: E[tr(A⁻¹ C)] = 3 however unequal
+    e = rng.normal(size=(sum(len(j) for j in unequal), 40000))
+    Ainv = np.linalg.inv(S)
+    T = sum(np.einsum("in,ij,jn->n", g, Ainv, g) for g in (m @ e for m in maps))
+    q_fit = mean + scale * (chi2_upper_quantile(h, 0.01) - h)
+    assert np.mean(T) == pytest.approx(3.0, rel=0.02)
+    assert q_fit == pytest.approx(np.quantile(T, 0.99), rel=0.04)
+    assert np.mean(T > q_fit) < 0.013                      # the 1 % test holds its level
+    assert np.mean(T > 3.0 / (3 * (F - 1)) * chi2_upper_quantile(3 * (F - 1), 0.01)) > 0.02   # the nominal dof did not
+
+
+def test_the_score_gram_of_a_station_sums_to_the_formal_covariance():
+    """clustered_score_gram's frame blocks add up to the formal rotation covariance (CR2's unbiasedness:
+    E[tr(A⁻¹ C)] = 3), and each camera's effective dof is positive and below 3 x its frames."""
+    from solver.joint import SYSTEMATIC_OFFSETS, clustered_score_gram
+
+    manifest, obs = station(1, 0.0)
+    sizes = {c.id: (c.width, c.height) for c in manifest.cameras}
+    _, sol = calibrate_joint(obs, sizes, manifest.gauge)
+    lay, x = sol.layout, sol.x
+    s = np.array([sol.sigma_px_per_camera[c] for c in lay.camera_ids])
+    inlier = np.linalg.norm(lay.project(x) - lay.image_points, axis=1) < OUTLIER_SIGMA * s[lay.corner_camera] * np.sqrt(2)
+    rot = [lay.camera_offset(k) + o for k in range(len(lay.camera_ids)) for o in SYSTEMATIC_OFFSETS]
+    gram = clustered_score_gram(lay, x, s, inlier, sol.covariance_formal, rot)
+    p = len(rot)
+    total = sum(gram[f * p:(f + 1) * p, f * p:(f + 1) * p] for f in range(len(lay.frames)))
+    A = sol.covariance_formal[np.ix_(rot, rot)]
+    assert np.max(np.abs(total - A)) < 1e-6 * np.max(np.abs(A))
+    assert all(0.0 < h < 3 * len(lay.frames) for h in sol.systematic.dof.values())
