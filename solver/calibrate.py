@@ -157,7 +157,6 @@ def joint_result(solution: JointSolution, nominal_euler: dict[str, np.ndarray] |
     )
 
 
-
 def calibrate_joint(frames: list[FrameObservation], image_sizes: dict[str, tuple[int, int]], gauge: Gauge,
                     kinematics: Kinematics | str = Kinematics.OUTER_AUX_X, reading_sigma_arcsec: float = 8.0,
                     estimate_nonorthogonality: bool = False,

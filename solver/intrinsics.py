@@ -358,27 +358,15 @@ def view_clustered_covariance(result: IntrinsicsResult, views: Mapping[str, tupl
     quadratic form in the corner errors, so ν·ratio² is about χ²_ν when σ is honest (ν at most the
     number of views, fewer when a few views carry a parameter). No calibration is repeated. Corners are weighted by
     their view's σ (``per_view_noise``); the board's sag, when estimated, is a shared parameter."""
-    shared = [i for i in range(9) if result.sigma[SIGMA_NAMES[i]] is not None or i < 4]
-    fixed_aspect = bool(result.flags & cv2.CALIB_FIX_ASPECT_RATIO)
+    shared, fixed_aspect = _estimated_intrinsics(result)
     blocks = []
-    for name in result.rvecs:
-        if name not in views:
-            continue
-        flat = np.asarray(views[name][0], np.float64).reshape(-1, 3)
-        proj, jac = cv2.projectPoints(_board_points(result, flat), result.rvecs[name], result.tvecs[name],
-                                      result.K, result.dist)
-        r = (np.asarray(views[name][1], np.float64).reshape(-1, 2) - proj.reshape(-1, 2)).ravel()
-        Ji = np.hstack([jac[:, 6:10], jac[:, 10:15]])[:, shared]
-        if fixed_aspect:                                  # fx = a·fy: one focal parameter, fy
-            Ji[:, 1] += Ji[:, 0] * result.fx / result.fy
+    for name, flat, Ji, jac, r in _view_jacobians(result, views):
         if result.board_sag_mm is not None:               # d pixel / d board Z (along the board's +Z) · basis
             from solver.board_shape import BoardExtent
 
             dq_dz = jac[:, 3:6] @ cv2.Rodrigues(result.rvecs[name])[0][:, 2]
             basis = BoardExtent(*result.board_extent).basis(flat)
             Ji = np.hstack([Ji, dq_dz[:, None] * np.repeat(basis, 2, axis=0)])
-        if fixed_aspect:
-            Ji = Ji[:, 1:]
         w = 1.0 / result.view_sigma_px[name] if result.view_sigma_px else 1.0
         Jp = jac[:, 0:6]
         blocks.append(((Ji - Jp @ np.linalg.solve(Jp.T @ Jp, Jp.T @ Ji)) * w, r * w))
@@ -420,29 +408,40 @@ def _focal_centre_variances(result: IntrinsicsResult, views: Mapping[str, tuple[
     :func:`intrinsics_covariance`'s, without inflation, by the Schur complement of the views' 6x6
     pose blocks (the normal matrix is block-arrow shaped), so the check costs little besides its
     calibrations."""
-    shared = [i for i in range(9) if result.sigma[SIGMA_NAMES[i]] is not None or i < 4]
-    fixed_aspect = bool(result.flags & cv2.CALIB_FIX_ASPECT_RATIO)
-    S = np.zeros((len(shared), len(shared)))
+    _, fixed_aspect = _estimated_intrinsics(result)
+    S = sum(Ji.T @ Ji - Ji.T @ jac[:, 0:6] @ np.linalg.solve(jac[:, 0:6].T @ jac[:, 0:6], jac[:, 0:6].T @ Ji)
+            for _, _, Ji, jac, _ in _view_jacobians(result, views))
+    norms = np.sqrt(np.diag(S))
+    var = np.diag(np.linalg.inv(S / np.outer(norms, norms)) / np.outer(norms, norms)) * sigma_px ** 2
+    if fixed_aspect:                                      # the focal parameter is fy; fx = a·fy
+        return np.r_[var[0] * (result.fx / result.fy) ** 2, var[:3]]
+    return var[:4]
+
+
+def _estimated_intrinsics(result: IntrinsicsResult) -> tuple[list[int], bool]:
+    """(indices in SIGMA_NAMES of the estimated intrinsics, whether fx is tied to fy by a fixed aspect ratio)."""
+    return ([i for i in range(9) if result.sigma[SIGMA_NAMES[i]] is not None or i < 4],
+            bool(result.flags & cv2.CALIB_FIX_ASPECT_RATIO))
+
+
+def _view_jacobians(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]]):
+    """Per view of ``result`` found in ``views``: (name, its object points (N, 3) mm as given, the
+    reprojection Jacobian (2N, P) of the estimated intrinsics (:func:`_estimated_intrinsics`; with a
+    fixed aspect ratio one focal parameter, fy, carrying fx = a·fy), OpenCV's full projectPoints
+    Jacobian (2N, 15: rvec, tvec, fx, fy, cx, cy, k1..k3), the residuals image - model (2N) px)."""
+    shared, fixed_aspect = _estimated_intrinsics(result)
     for name in result.rvecs:
         if name not in views:
             continue
-        obj = _board_points(result, views[name][0])
-        _, jac = cv2.projectPoints(obj, result.rvecs[name], result.tvecs[name], result.K, result.dist)
+        flat = np.asarray(views[name][0], np.float64).reshape(-1, 3)
+        proj, jac = cv2.projectPoints(_board_points(result, flat), result.rvecs[name], result.tvecs[name],
+                                      result.K, result.dist)
+        r = (np.asarray(views[name][1], np.float64).reshape(-1, 2) - proj.reshape(-1, 2)).ravel()
         Ji = np.hstack([jac[:, 6:10], jac[:, 10:15]])[:, shared]
-        if fixed_aspect:                                  # fx = a·fy: one focal parameter, fy
+        if fixed_aspect:
             Ji[:, 1] += Ji[:, 0] * result.fx / result.fy
-            Ji[:, 0] = 0.0
-        Jp = jac[:, 0:6]
-        App = Jp.T @ Jp
-        S += Ji.T @ Ji - Ji.T @ Jp @ np.linalg.solve(App, Jp.T @ Ji)
-    keep = [k for k in range(len(shared)) if not (fixed_aspect and k == 0)]
-    norms = np.sqrt(np.diag(S)[keep])
-    C = np.zeros_like(S)
-    C[np.ix_(keep, keep)] = np.linalg.inv(S[np.ix_(keep, keep)] / np.outer(norms, norms)) / np.outer(norms, norms)
-    var = np.diag(C)[:4].copy() * sigma_px ** 2
-    if fixed_aspect:
-        var[0] = var[1] * (result.fx / result.fy) ** 2
-    return var
+            Ji = Ji[:, 1:]
+        yield name, flat, Ji, jac, r
 
 
 def reprojection_errors(result: IntrinsicsResult, views: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -523,12 +522,15 @@ def _inflated(result: IntrinsicsResult, cov: np.ndarray) -> np.ndarray:
 
 def inflate_along(cov: np.ndarray, index: list[int], factors: np.ndarray) -> np.ndarray:
     """The covariance with parameters S = ``index`` given σ times ``factors`` while everything else
-    keeps its distribution given S: Σ + Σ_·S Σ_SS⁻¹ (F Σ_SS F - Σ_SS) Σ_SS⁻¹ Σ_S·. A systematic term
+    keeps its distribution given S: Σ + Σ_·S Σ_SS⁻¹ (F Σ_SS Fᵀ - Σ_SS) Σ_SS⁻¹ Σ_S·. A systematic term
     in the directions of S that carries what is correlated with them (a cx error and the board
-    rotations that compensate it move together), so projections stay consistent."""
+    rotations that compensate it move together), so projections stay consistent. ``factors``: one
+    per parameter (F diagonal), or the map F itself, square (solver.joint.systematic_check's, which
+    raises a rotation block direction by direction)."""
     S = np.asarray(index)
     A = cov[np.ix_(S, S)]
-    F = np.diag(factors)
+    F = np.asarray(factors, dtype=float)
+    F = np.diag(F) if F.ndim == 1 else F
     G = cov[:, S] @ np.linalg.pinv(A, rcond=1e-12, hermitian=True)  # pinv: fx, fy tied by a fixed aspect ratio
-    out = cov + G @ (F @ A @ F - A) @ G.T
+    out = cov + G @ (F @ A @ F.T - A) @ G.T
     return 0.5 * (out + out.T)

@@ -497,8 +497,8 @@ def _pearson(moments: tuple[float, float, float]) -> tuple[float, float, float]:
     return h, k1, float(np.sqrt(k2 / h))
 
 
-def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Array,
-                     level: float = SYSTEMATIC_LEVEL, gram: Array | None = None) -> tuple[Array, SystematicCheck]:
+def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Array, gram: Array,
+                     level: float = SYSTEMATIC_LEVEL) -> tuple[Array, SystematicCheck]:
     """The covariance with the cameras' rotation σ raised to the frame-clustered one's where the
     frames disagree beyond chance (``clustered``: :func:`frame_clustered_covariance`; only its
     rotation blocks are read).
@@ -509,20 +509,20 @@ def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Arra
     T_k is tested as E + scale_k (χ²_h - h) with Pearson's three-moment h_k (``dof``, :func:`_pearson`):
     h = 3 (n - 1) for n frames of equal information, less when a few frames carry most of it (their
     scatter is then a sum of few terms, with a long tail). The nominal 3 (n_k - 1) over the camera's
-    n_k turntable frames, the check's first form (what is used without ``gram``), ignored how unequal
+    n_k turntable frames, the check's first form, ignored how unequal
     the frames are and raised false alarms: on 20 simulated stations of scenario paper with
     independent corner noise it inflated 4 of 60 cameras, Satterthwaite's two-moment dof 2, this 1
     (scenario random: 0 of 60 with each). Two tests at ``level``: the camera's own, and the station's,
     Σ_k T_k / scale_k, with its own three moments from ``gram`` (the cameras share the turntable's
-    poses, so their T_k correlate; without ``gram`` Σ_k dof_k s_k² against χ² with Σ_k dof_k): corner
+    poses, so their T_k correlate): corner
     errors correlated within frames come from the detector, the optics and the board, which the
     cameras of a station share, and pooled the test has more degrees of freedom. A camera whose test
     or whose station's test rejects gets its block raised to the larger of the two in every
     direction, T = A^½ U max(M, 1) Uᵀ A^½ with U M Uᵀ = A^-½ C A^-½: only the directions the
     frames disagree on grow, by what they say, with no tuned multiplier. The inflated rotations R of
     all cameras are mapped at once, θ_R -> S θ_R with S_k A_k S_kᵀ = T_k, and every other parameter is
-    carried along by its regression on them: Σ + G (S A_R Sᵀ - A_R) Gᵀ, G = Σ_·R A_R⁻¹ (as
-    solver.intrinsics.inflate_along does for one block). Else the formal covariance is kept.
+    carried along by its regression on them (solver.intrinsics.inflate_along with the map S). Else
+    the formal covariance is kept.
     """
     ratio, dof, factor, stat = {}, {}, {}, {}
     blocks, whiten, pooled = {}, [], {}
@@ -535,23 +535,16 @@ def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Arra
         m, U = np.linalg.eigh(inv_half @ C @ inv_half)
         s2 = max(float(np.sum(m)) / len(idx), 0.0)
         ratio[cam] = float(np.sqrt(s2))
-        if gram is None:
-            n_k = int(np.sum(layout.frame_camera[layout.tt_frames] == k))
-            h, mean, scale = float(len(idx) * max(n_k - 1, 1)), float(len(idx)), len(idx) / (len(idx) * max(n_k - 1, 1))
-        else:
-            h, mean, scale = _pearson(_null_moments(gram, inv_half, [3 * k + j for j in range(3)], p))
+        h, mean, scale = _pearson(_null_moments(gram, inv_half, [3 * k + j for j in range(3)], p))
         dof[cam] = h
         stat[cam] = h + (s2 * len(idx) - mean) / scale      # about χ²_h, T = tr(A⁻¹ C) = 3 s²
         whiten.append(inv_half / np.sqrt(scale))
         pooled[cam] = s2 * len(idx) / scale
         factor[cam] = (1.0, 1.0, 1.0)
         blocks[cam] = (idx, A, half @ (U * np.sqrt(np.maximum(m, 1.0))) @ U.T @ inv_half)   # S A Sᵀ = T
-    if gram is None:
-        station_dof, station_stat = float(sum(dof.values())), sum(stat.values())
-    else:   # Σ_k T_k / scale_k: the cameras share the turntable's poses, so their T_k correlate
-        h, mean, scale = _pearson(_null_moments(gram, _block_diag(whiten), list(range(p)), p))
-        station_dof = h
-        station_stat = h + (sum(pooled.values()) - mean) / scale
+    # Σ_k T_k / scale_k: the cameras share the turntable's poses, so their T_k correlate
+    station_dof, mean, scale = _pearson(_null_moments(gram, _block_diag(whiten), list(range(p)), p))
+    station_stat = station_dof + (sum(pooled.values()) - mean) / scale
     station = station_stat > chi2_upper_quantile(station_dof, level)
     rows: list[int] = []
     maps: list[Array] = []
@@ -567,13 +560,9 @@ def systematic_check(layout: ParameterLayout, covariance: Array, clustered: Arra
     if not rows:
         return covariance, check
     # All inflated rotations at once, every other parameter carried along by its regression on them.
-    S = np.zeros((len(rows), len(rows)))
-    for n, M in enumerate(maps):
-        S[3 * n:3 * n + 3, 3 * n:3 * n + 3] = M
-    A = covariance[np.ix_(rows, rows)]
-    G = np.linalg.solve(A, covariance[rows, :]).T
-    out = covariance + G @ (S @ A @ S.T - A) @ G.T
-    return 0.5 * (out + out.T), check
+    from solver.intrinsics import inflate_along
+
+    return inflate_along(covariance, rows, _block_diag(maps)), check
 
 
 def solve_joint(layout: ParameterLayout, x0: Array, sigma_px0: float = 0.1,
