@@ -419,3 +419,22 @@ def test_camera_setup_keeps_the_station_files_comments_and_layout(station_path, 
     assert reread.cameras[BOARD_CAMERA].exposure_us == 4321.5 and reread.cameras[BOARD_CAMERA].gain_db == 1.25
     assert reread.model_dump(exclude={"cameras"}) == sf.model_dump(exclude={"cameras"})
     assert done["station"].cameras[BOARD_CAMERA].exposure_us == 4321.5
+
+
+def test_the_frame_rate_is_read_from_the_intervals_and_survives_a_clock_that_jumps():
+    """10 frames/s: the device's clock where it increases; a clock reset mid-burst (a camera rebooted,
+    a 32-bit tick counter wrapped) or host-stamped frames fall back to the host's arrival times; a
+    first frame that was already buffered does not make the camera look faster."""
+    import numpy as np
+
+    from drivers.cameras.base import Frame
+    from procedures.commissioning import frame_rate_hz
+
+    def frames(stamps, source="device"):
+        return [Frame(np.zeros((2, 2), np.uint8), n, "device", t, source, "S", "Mono8") for n, t in enumerate(stamps)]
+
+    arrived = [100.0, 100.02, 100.12, 100.22, 100.32]      # the first came at once, from the buffer
+    assert frame_rate_hz(frames([5.0, 5.1, 5.2, 5.3, 5.4]), arrived) == pytest.approx(10.0)
+    assert frame_rate_hz(frames([5.0, 5.1, 0.0, 0.1, 0.2]), arrived) == pytest.approx(4 / 0.32)
+    assert frame_rate_hz(frames([1e9, 1e9 + 0.1, 1e9 + 0.2, 1e9 + 0.3, 1e9 + 0.4], "host"), arrived) == pytest.approx(4 / 0.32)
+    assert frame_rate_hz(frames([5.0]), [100.0]) == 0.0
